@@ -1,0 +1,1 @@
+"""Built-in predictors; importing this package registers them (see stopnet.prediction)."""

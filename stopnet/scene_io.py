@@ -1,0 +1,84 @@
+"""Saving and loading lists of Scenes as ``.npz`` shards (the simulated-data format).
+
+A shard holds N scenes, their arrays concatenated along the first axis with per-scene offsets,
+plus a JSON list of SceneMeta. Files are written atomically (temp file + rename), and loading
+never unpickles anything (``allow_pickle=False``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tempfile
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from stopnet.errors import DataFormatError
+from stopnet.scene import _DTYPES, Scene, SceneMeta
+
+_FORMAT = "stopnet-scenes-v1"
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` via a temp file in the same folder and an atomic rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_text(path: str | Path, text: str) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def save_scenes(path: str | Path, scenes: list[Scene]) -> None:
+    """Write scenes to one ``.npz`` shard atomically."""
+    import io
+
+    arrays: dict[str, np.ndarray] = {}
+    for name in _DTYPES:
+        parts = [getattr(s, name) for s in scenes]
+        arrays[name] = np.concatenate(parts, axis=0) if parts else np.zeros((0,), _DTYPES[name][0])
+        arrays[f"{name}__len"] = np.array([p.shape[0] for p in parts], np.int64)
+    metas = [dataclasses.asdict(s.meta) for s in scenes]
+    arrays["__meta__"] = np.frombuffer(json.dumps({"format": _FORMAT, "meta": metas}).encode(), np.uint8)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_scenes(path: str | Path) -> list[Scene]:
+    """Read a shard written by ``save_scenes``; raise DataFormatError naming the file if it is bad."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            header = json.loads(bytes(z["__meta__"]).decode())
+            if header.get("format") != _FORMAT:
+                raise DataFormatError(f"{path}: not a {_FORMAT} shard (format {header.get('format')!r})")
+            data = {name: z[name] for name in _DTYPES}
+            lens = {name: z[f"{name}__len"] for name in _DTYPES}
+    except DataFormatError:
+        raise
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile, EOFError, json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DataFormatError(f"{path}: cannot read scene shard ({type(e).__name__}: {e})") from e
+    metas = header["meta"]
+    scenes = []
+    offsets = {name: np.concatenate([[0], np.cumsum(lens[name])]) for name in _DTYPES}
+    for k, m in enumerate(metas):
+        fields = {name: data[name][offsets[name][k] : offsets[name][k + 1]] for name in _DTYPES}
+        m = dict(m)
+        m["future_times"] = tuple(m["future_times"])
+        m["origin_xy"] = tuple(m["origin_xy"])
+        scenes.append(Scene(**fields, meta=SceneMeta(**m)))
+    return scenes
