@@ -15,7 +15,7 @@ import numpy as np
 
 from stopnet.config import DataConfig
 from stopnet.grid import Grid
-from stopnet.scene import HEADING, LENGTH, WIDTH, X, Y, Scene
+from stopnet.scene import HEADING, LENGTH, WIDTH, Scene, X, Y
 
 _EPS = 1e-6  # [m] touching is not overlapping
 _MAX_CANDIDATES = 4_000_000  # cells tested per chunk (bounds memory to ~100 MB)
@@ -155,7 +155,9 @@ def trajectories_to_occupancy(
     C = config.num_occupancy_classes
     cls = agent_occupancy_class(scene, config)
     ext = last_extent(scene)
-    heading = _heading_along(trajectories, scene.agent_history[:, -1, [X, Y]], scene.agent_history[:, -1, HEADING])  # [A, K, T]
+    heading = _heading_along(
+        trajectories, scene.agent_history[:, -1, [X, Y]], scene.agent_history[:, -1, HEADING]
+    )  # [A, K, T]
     if stddevs is None:
         offsets = np.zeros((1, 2))
         ow = np.ones(1)

@@ -39,7 +39,9 @@ class Prediction:
     def num_modes(self) -> int:
         return 0 if self.trajectories is None else int(self.trajectories.shape[1])
 
-    def validate(self, scene: Scene, occupancy_shape: tuple[int, int, int, int] | None = None, name: str = "predictor") -> Prediction:
+    def validate(
+        self, scene: Scene, occupancy_shape: tuple[int, int, int, int] | None = None, name: str = "predictor"
+    ) -> Prediction:
         """Check shapes, ranges and finiteness against ``scene``; raise PredictionError naming ``name``."""
         who = f"{name} on scene {scene.meta.scene_id!r}"
         if self.occupancy is None and self.trajectories is None:
@@ -47,7 +49,9 @@ class Prediction:
         if self.occupancy is not None:
             occ = self.occupancy
             if not isinstance(occ, np.ndarray) or occ.ndim != 4:
-                raise PredictionError(f"{who}: occupancy must be a [C, T, H, W] array, got {getattr(occ, 'shape', type(occ))}")
+                raise PredictionError(
+                    f"{who}: occupancy must be a [C, T, H, W] array, got {getattr(occ, 'shape', type(occ))}"
+                )
             if occupancy_shape is not None and occ.shape != tuple(occupancy_shape):
                 raise PredictionError(f"{who}: occupancy has shape {occ.shape}, expected {tuple(occupancy_shape)}")
             if occ.shape[1] != scene.future_steps:
@@ -63,7 +67,9 @@ class Prediction:
                 raise PredictionError(f"{who}: trajectories have shape {tr.shape}, expected [{A}, K, {T}, 2]")
             K = tr.shape[1]
             if pr is None or pr.shape != (A, K):
-                raise PredictionError(f"{who}: probabilities have shape {getattr(pr, 'shape', None)}, expected [{A}, {K}]")
+                raise PredictionError(
+                    f"{who}: probabilities have shape {getattr(pr, 'shape', None)}, expected [{A}, {K}]"
+                )
             if sd is None or sd.shape != tr.shape:
                 raise PredictionError(f"{who}: stddevs have shape {getattr(sd, 'shape', None)}, expected {tr.shape}")
             for label, arr in (("trajectories", tr), ("probabilities", pr), ("stddevs", sd)):

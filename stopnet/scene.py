@@ -183,7 +183,9 @@ class Scene:
             if got != shape:
                 raise SceneError(f"{sid}: field {name} has shape {got}, expected {shape}")
         if T != len(self.meta.future_times):
-            raise SceneError(f"{sid}: agent_future has {T} steps but meta.future_times has {len(self.meta.future_times)}")
+            raise SceneError(
+                f"{sid}: agent_future has {T} steps but meta.future_times has {len(self.meta.future_times)}"
+            )
         if A == 0:
             raise SceneError(f"{sid}: the scene has no agents (agent_history has shape {self.agent_history.shape})")
         self._check_finite(sid, "agent_history", self.agent_history, self.agent_history_valid)
@@ -197,7 +199,9 @@ class Scene:
             bad = mask & ((arr <= -np.pi - 1e-5) | (arr > np.pi + 1e-5))
             if bad.any():
                 a, t = np.argwhere(bad)[0]
-                raise SceneError(f"{sid}: field {name} heading {arr[a, t]:.4f} rad at agent {a}, step {t} is outside (-pi, pi]")
+                raise SceneError(
+                    f"{sid}: field {name} heading {arr[a, t]:.4f} rad at agent {a}, step {t} is outside (-pi, pi]"
+                )
         ext = self.agent_history[..., [LENGTH, WIDTH]]
         bad = self.agent_history_valid & ~(ext > 0).all(-1)
         if bad.any():
@@ -316,6 +320,7 @@ def finite_differences(xy: np.ndarray, valid: np.ndarray, dt: float) -> tuple[np
     Uses backward differences where the previous step is valid, forward ones at the first valid
     step; entries with no valid neighbour are 0. Shared by every loader that lacks velocities.
     """
+
     def diff(a: np.ndarray, m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         d = np.zeros_like(a)
         ok = np.zeros(m.shape, bool)

@@ -3,9 +3,8 @@ import pytest
 import torch
 
 from stopnet.batch import collate_scenes
-from stopnet.errors import SceneError
+from stopnet.errors import DataFormatError, SceneError
 from stopnet.scene_io import load_scenes, save_scenes
-from stopnet.errors import DataFormatError
 
 
 def test_collate_pads_with_masks(scene_factory):
