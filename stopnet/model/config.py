@@ -1,0 +1,170 @@
+"""Model configuration: network sizes, variant and loss weights, embedding a DataConfig.
+
+``ModelConfig`` is everything a checkpoint needs to rebuild a network (with its anchors). Named
+presets live in ``MODEL_PRESETS``; each embeds the DataConfig preset of the same name
+(``tiny`` uses the ``small`` data preset with fewer channels and points, for CPU training).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from stopnet.config import DataConfig, data_preset
+from stopnet.errors import ConfigError
+
+VARIANTS = ("T", "O", "TO")
+REGRESSION_LOSSES = ("l2", "nll")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Network sizes, training variant and loss weights.
+
+    Attributes:
+        data: the DataConfig the model reads and predicts (FOV, grids, history, future).
+        variant: "T" trajectory losses only (M_T), "O" occupancy only (M_O), "TO" both + consistency (M_TO).
+        points_per_side: agent boxes are sampled with points_per_side x points_per_side interior points.
+        pillar_channels: width of the per-point FC (Linear -> BatchNorm -> ReLU) and of the pillar map.
+        backbone_channels: channels of each ResNet stage.
+        backbone_blocks: BasicBlocks per stage (torchvision style, e.g. (2, 2, 2)).
+        backbone_strides: stride of each stage's first block.
+        decoder_channels: channels of the scene feature map at the occupancy resolution.
+        occupancy_hidden: hidden channels of the per-step occupancy head.
+        patch_size: the trajectory decoder's per-agent patch is patch_size x patch_size samples.
+        patch_spacing_m: distance between patch samples [m] (the patch is rotated to the agent heading).
+        traj_hidden: hidden width of the per-agent MLP before MultiPathHead.
+        num_anchors: K anchors (trajectory modes).
+        agent_state_in_head: concatenate the agent's current state (agent frame) to its patch features.
+        lambda_o, lambda_s, lambda_r, lambda_c: loss weights (occupancy, anchor softmax, regression,
+            consistency); the paper's defaults.
+        regression_loss: "l2" (squared L2 in the assigned anchor, the paper) or "nll" (Gaussian NLL).
+        consistency_softness_m: edge softness of the soft box rendering in the consistency loss [m].
+    """
+
+    data: DataConfig = field(default_factory=DataConfig)
+    variant: str = "TO"
+    points_per_side: int = 8
+    pillar_channels: int = 64
+    backbone_channels: tuple[int, ...] = (64, 128, 256)
+    backbone_blocks: tuple[int, ...] = (2, 2, 2)
+    backbone_strides: tuple[int, ...] = (1, 2, 2)
+    decoder_channels: int = 32
+    occupancy_hidden: int = 32
+    patch_size: int = 11
+    patch_spacing_m: float = 1.0  # [m]
+    traj_hidden: int = 128
+    num_anchors: int = 16
+    agent_state_in_head: bool = True
+    lambda_o: float = 100.0
+    lambda_s: float = 1.0
+    lambda_r: float = 0.16
+    lambda_c: float = 10.0
+    regression_loss: str = "l2"
+    consistency_softness_m: float = 0.2  # [m]
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ConfigError(f"ModelConfig.variant must be one of {VARIANTS}, got {self.variant!r}")
+        if self.regression_loss not in REGRESSION_LOSSES:
+            raise ConfigError(
+                f"ModelConfig.regression_loss must be one of {REGRESSION_LOSSES}, got {self.regression_loss!r}"
+            )
+        n = len(self.backbone_channels)
+        if n == 0 or len(self.backbone_blocks) != n or len(self.backbone_strides) != n:
+            raise ConfigError(
+                "ModelConfig.backbone_channels, backbone_blocks and backbone_strides must be non-empty and of equal "
+                f"length, got {self.backbone_channels}, {self.backbone_blocks}, {self.backbone_strides}"
+            )
+        for name in (
+            "points_per_side",
+            "pillar_channels",
+            "decoder_channels",
+            "occupancy_hidden",
+            "patch_size",
+            "traj_hidden",
+            "num_anchors",
+        ):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"ModelConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if not self.patch_spacing_m > 0 or not self.consistency_softness_m > 0:
+            raise ConfigError("ModelConfig.patch_spacing_m and consistency_softness_m must be > 0")
+
+    @property
+    def predicts_trajectories(self) -> bool:
+        return "T" in self.variant
+
+    @property
+    def predicts_occupancy(self) -> bool:
+        return "O" in self.variant
+
+    def replace(self, **changes) -> ModelConfig:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["data"] = self.data.to_dict()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ModelConfig:
+        d = dict(d)
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ConfigError(f"ModelConfig.from_dict: unknown fields {sorted(unknown)}")
+        d["data"] = DataConfig.from_dict(d["data"])
+        for name in ("backbone_channels", "backbone_blocks", "backbone_strides"):
+            if name in d:
+                d[name] = tuple(d[name])
+        return cls(**d)
+
+
+MODEL_PRESETS: dict[str, ModelConfig] = {
+    # The paper: 160 m FOV, 80 x 80 pillars, 400 x 400 x 10 occupancy, 8 x 8 points per box.
+    "paper": ModelConfig(data=data_preset("paper")),
+    # CPU-friendly: 80 m FOV, 40 x 40 pillars, 100 x 100 occupancy, narrower network.
+    "small": ModelConfig(
+        data=data_preset("small"),
+        points_per_side=8,
+        pillar_channels=32,
+        backbone_channels=(32, 64, 96),
+        decoder_channels=32,
+        occupancy_hidden=32,
+        patch_spacing_m=1.6,
+        traj_hidden=128,
+    ),
+    # Smaller still, for training on a shared 2-core CPU in ~20 minutes (small data preset, 4 x 4 points).
+    "tiny": ModelConfig(
+        data=data_preset("small"),
+        points_per_side=4,
+        pillar_channels=32,
+        backbone_channels=(32, 48, 64),
+        backbone_blocks=(1, 1, 1),
+        decoder_channels=24,
+        occupancy_hidden=16,
+        patch_spacing_m=1.6,
+        traj_hidden=96,
+    ),
+    # ETH/UCY: 8 observed / 12 predicted at 2.5 Hz, 40 m FOV, pedestrians only, K = 20.
+    "eth_ucy": ModelConfig(
+        data=data_preset("eth_ucy"),
+        points_per_side=4,
+        pillar_channels=32,
+        backbone_channels=(32, 64, 96),
+        decoder_channels=32,
+        occupancy_hidden=16,
+        patch_spacing_m=0.8,
+        traj_hidden=128,
+        num_anchors=20,
+    ),
+}
+
+
+def model_preset(name: str, **overrides) -> ModelConfig:
+    """Return the named ModelConfig preset (with optional field overrides, e.g. ``variant="T"``)."""
+    try:
+        cfg = MODEL_PRESETS[name]
+    except KeyError:
+        raise ConfigError(f"unknown model preset {name!r}; choose one of {sorted(MODEL_PRESETS)}") from None
+    return cfg.replace(**overrides) if overrides else cfg
