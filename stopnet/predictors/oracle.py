@@ -1,0 +1,55 @@
+"""The ground-truth oracle: predicts exactly the scene's own future (an upper bound for planners).
+
+Use it on scenes whose ``agent_future`` holds the truth (e.g. ``env.oracle_scene()`` or logged
+data). Trajectories (K = 1, probability 1, standard deviation 0): ``agent_future`` where valid,
+the constant-velocity extrapolation where not. Occupancy: ``stopnet.occupancy.future_occupancy``,
+the ground-truth boxes (including agents not observed at t = 0), as float32.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+from stopnet.config import DataConfig
+from stopnet.occupancy import future_occupancy
+from stopnet.prediction import Prediction, register_predictor
+from stopnet.predictors.constant_velocity import constant_velocity_positions, require_scene_frame, resolve_data_config
+from stopnet.scene import Scene
+
+
+@register_predictor("oracle")
+@dataclass
+class OraclePredictor:
+    """Ground-truth future as the prediction (see the module docstring).
+
+    Attributes:
+        data_config: DataConfig or preset name; gives the occupancy grid and classes.
+    """
+
+    data_config: DataConfig | str = "small"
+    name: ClassVar[str] = "oracle"
+
+    def __post_init__(self) -> None:
+        self.data_config = resolve_data_config(self.data_config)
+
+    def predict(self, scene: Scene) -> Prediction:
+        """Scene (scene frame, future filled) -> Prediction [A, 1, T, 2] + occupancy [C, T, H, W]."""
+        require_scene_frame(scene, self.name)
+        t0 = time.perf_counter()
+        fallback = constant_velocity_positions(scene)
+        traj = np.where(scene.agent_future_valid[..., None], scene.agent_future[..., :2], fallback)[:, None]
+        A, _, T, _ = traj.shape
+        t1 = time.perf_counter()
+        occ = future_occupancy(scene, self.data_config).astype(np.float32)
+        t2 = time.perf_counter()
+        return Prediction(
+            occupancy=occ,
+            trajectories=traj.astype(np.float32),
+            probabilities=np.ones((A, 1), np.float32),
+            stddevs=np.zeros((A, 1, T, 2), np.float32),
+            timing={"trajectories": t1 - t0, "occupancy": t2 - t1, "total": t2 - t0},
+        )
