@@ -1,0 +1,126 @@
+"""PointNet-style agent-centric encoder (as CBP uses it) + the MultiPath trajectory decoder.
+
+For every target agent the scene is re-encoded in that agent's frame: the history points of the
+agent itself and of its N - 1 nearest neighbours, its R_k nearest road points and L_k nearest
+traffic lights. A shared PointNet (per-kind input Linear, then a shared MLP, then max-pool over
+all the target's points) gives a per-agent world embedding, concatenated with an embedding of the
+target's own state history and fed to ``MultiPathHead``. The point count, hence the cost, is
+A x (N x H + R_k + L_k): linear in the number of agents.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from stopnet.baselines.agent_frame import (
+    AgentPose,
+    agent_pose,
+    agent_state_features,
+    current_lights,
+    gather_rows,
+    light_state_one_hot,
+    masked_max,
+    nearest,
+    neighbours,
+    road_type_one_hot,
+    to_agent_frame,
+)
+from stopnet.baselines.decoder import AgentDecoder, StateEmbedding, mlp
+from stopnet.batch import SceneBatch
+from stopnet.model.config import ModelConfig
+from stopnet.model.output import ModelOutput
+from stopnet.model.registry import register_model
+from stopnet.types import NUM_LIGHT_STATES, NUM_ROAD_TYPES
+
+
+@dataclass(frozen=True)
+class AgentCentricConfig:
+    """Sizes of the agent-centric inputs (shared by the PointNet and VectorNet baselines).
+
+    Attributes:
+        num_neighbours: agents per target, the target itself included.
+        num_road_points: nearest road points per target (PointNet).
+        num_polylines: nearest road polyline chunks per target (VectorNet).
+        polyline_points: points per road polyline chunk (VectorNet).
+        num_lights: nearest traffic lights per target.
+        hidden: width of the point / vector MLPs.
+    """
+
+    num_neighbours: int = 32
+    num_road_points: int = 256
+    num_polylines: int = 48
+    polyline_points: int = 16
+    num_lights: int = 8
+    hidden: int = 64
+
+
+class PointNetEncoder(nn.Module):
+    """Per-target PointNet over the target-frame points: -> [B, A, F] world embeddings."""
+
+    def __init__(self, history_steps: int, ac: AgentCentricConfig, out_features: int) -> None:
+        super().__init__()
+        self.ac = ac
+        h = ac.hidden
+        agent_in = 14 + history_steps
+        self.agent_in = nn.Linear(agent_in, h)
+        self.road_in = nn.Linear(2 + NUM_ROAD_TYPES, h)
+        self.light_in = nn.Linear(2 + NUM_LIGHT_STATES, h)
+        self.shared = mlp([h, 2 * h, out_features], final_activation=True)
+
+    def forward(self, batch: SceneBatch, pose: AgentPose) -> torch.Tensor:
+        B, A, H, _ = batch.agent_history.shape
+        ac = self.ac
+        # Agents: the target and its neighbours, every history step, in the target frame.
+        nb_idx, nb_mask = neighbours(pose, ac.num_neighbours)  # [B, A, N]
+        hist = gather_rows(batch.agent_history, nb_idx)  # [B, A, N, H, 9]
+        hvalid = gather_rows(batch.agent_history_valid, nb_idx) & nb_mask[..., None]  # [B, A, N, H]
+        atype = gather_rows(batch.agent_type, nb_idx)  # [B, A, N]
+        agent_x = self.agent_in(agent_state_features(hist, hvalid, atype, pose)).flatten(2, 3)  # [B, A, N*H, h]
+        agent_m = hvalid.flatten(2, 3)
+        # Road points nearest to each target.
+        r_idx, r_mask = nearest(pose.xy, batch.road_points, batch.road_mask, ac.num_road_points)  # [B, A, Rk]
+        r_xy = to_agent_frame(gather_rows(batch.road_points, r_idx), pose)  # [B, A, Rk, 2]
+        r_type = road_type_one_hot(gather_rows(batch.road_type, r_idx), r_xy.dtype)
+        road_x = self.road_in(torch.cat([r_xy, r_type], -1))  # [B, A, Rk, h]
+        # Traffic lights at t = 0.
+        l_xy, l_state, l_valid = current_lights(batch)
+        l_idx, l_mask = nearest(pose.xy, l_xy, l_valid, ac.num_lights)  # [B, A, Lk]
+        l_feat = torch.cat(
+            [
+                to_agent_frame(gather_rows(l_xy, l_idx), pose),
+                light_state_one_hot(gather_rows(l_state, l_idx), l_xy.dtype),
+            ],
+            -1,
+        )
+        light_x = self.light_in(l_feat)  # [B, A, Lk, h]
+        x = torch.cat([agent_x, road_x, light_x], 2)  # [B, A, P, h], P = N*H + Rk + Lk
+        mask = torch.cat([agent_m, r_mask, l_mask], 2)  # [B, A, P]
+        return masked_max(self.shared(torch.relu(x)), mask, dim=-2)  # [B, A, F]
+
+
+@register_model("pointnet")
+class PointNetModel(nn.Module):
+    """CBP-style agent-centric PointNet encoder + per-agent state embedding + MultiPath decoder."""
+
+    def __init__(self, cfg: ModelConfig, ac: AgentCentricConfig | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.ac = ac or AgentCentricConfig()
+        H = cfg.data.history_steps
+        self.encoder = PointNetEncoder(H, self.ac, cfg.traj_hidden)
+        self.state = StateEmbedding(H, cfg.traj_hidden)
+        self.decoder = AgentDecoder(2 * cfg.traj_hidden, cfg)
+        self.register_buffer("anchors", self.decoder.default_anchors())
+
+    def encode(self, batch: SceneBatch) -> tuple[torch.Tensor, AgentPose]:
+        """Per-agent features [B, A, 2F] (world embedding, own state embedding) and the agents' poses."""
+        pose = agent_pose(batch)
+        world = self.encoder(batch, pose)
+        return torch.cat([world, self.state(batch, pose)], -1), pose
+
+    def forward(self, batch: SceneBatch) -> ModelOutput:
+        feats, pose = self.encode(batch)
+        return self.decoder(feats, pose, self.anchors)
