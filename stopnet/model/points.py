@@ -1,0 +1,187 @@
+"""The sparse whole-scene input: agent, road and traffic-light points with their features.
+
+Every agent box contributes ``points_per_side x points_per_side`` points uniformly inside it at every
+valid history step; road points and light points contribute one point each. Points outside the
+FOV are dropped and counted (never moved to a border pillar); padded entries never contribute.
+
+Per-point feature layout (``feature_layout``), in this order:
+
+    xy           2   point position / POSITION_SCALE                      (per point)
+    --- the rest depends only on the point's source (one agent step, road point, light step) ---
+    state       10   agent centre x, y, sin, cos heading, length, width, vx, vy, ax, ay (scaled)
+    agent_class  4   AgentType one-hot
+    time         H   history-step one-hot (agents and lights)
+    road_type    R   RoadType one-hot
+    light_state  L   LightState one-hot
+    kind         3   agent / road / light one-hot
+
+Because the first FC of the pillar encoder is linear, ``W @ [xy, source]`` = ``W_xy @ xy + W_src @
+source``: the source part can be computed once per agent step and shared by its points (the
+inference fast path in ``stopnet.model.inference`` does this); ``agent_source_features`` etc. are
+public for that reason.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from stopnet.batch import SceneBatch
+from stopnet.model.config import ModelConfig
+from stopnet.model.frames import rotate
+from stopnet.scene import AX, AY, HEADING, LENGTH, VX, VY, WIDTH, X, Y
+from stopnet.types import NUM_LIGHT_STATES, NUM_ROAD_TYPES, AgentType
+
+POSITION_SCALE = 20.0  # [m]
+EXTENT_SCALE = 5.0  # [m]
+VELOCITY_SCALE = 10.0  # [m/s]
+ACCELERATION_SCALE = 5.0  # [m/s^2]
+NUM_AGENT_TYPES = len(AgentType)
+_KIND_AGENT, _KIND_ROAD, _KIND_LIGHT = 0, 1, 2
+
+
+def feature_layout(cfg: ModelConfig) -> dict[str, slice]:
+    """Name -> slice of each feature group in a point's feature vector (see the module docstring)."""
+    sizes = {
+        "xy": 2,
+        "state": 10,
+        "agent_class": NUM_AGENT_TYPES,
+        "time": cfg.data.history_steps,
+        "road_type": NUM_ROAD_TYPES,
+        "light_state": NUM_LIGHT_STATES,
+        "kind": 3,
+    }
+    out, start = {}, 0
+    for name, n in sizes.items():
+        out[name] = slice(start, start + n)
+        start += n
+    return out
+
+
+def num_point_features(cfg: ModelConfig) -> int:
+    return feature_layout(cfg)["kind"].stop
+
+
+@dataclass
+class PointSet:
+    """The valid, in-FOV points of a batch, flattened over the batch.
+
+    Attributes:
+        xy: float32 [P, 2] scene-frame positions [m].
+        features: float32 [P, F] per-point features (``feature_layout``).
+        batch_index: int64 [P] scene of each point.
+        num_dropped: int64 [B] real points of each scene that fell outside the FOV.
+        batch_size: B.
+    """
+
+    xy: torch.Tensor
+    features: torch.Tensor
+    batch_index: torch.Tensor
+    num_dropped: torch.Tensor
+    batch_size: int
+
+
+def _source_block(cfg: ModelConfig, n: torch.Size, device: torch.device, kind: int) -> torch.Tensor:
+    """Zeros [*n, F - 2] with the kind one-hot set: the source part of a feature vector."""
+    lay = feature_layout(cfg)
+    out = torch.zeros(*n, num_point_features(cfg) - 2, device=device)
+    out[..., lay["kind"].start - 2 + kind] = 1.0
+    return out
+
+
+def _put(block: torch.Tensor, cfg: ModelConfig, name: str, values: torch.Tensor) -> None:
+    s = feature_layout(cfg)[name]
+    block[..., s.start - 2 : s.stop - 2] = values
+
+
+def agent_box_points(batch: SceneBatch, cfg: ModelConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """Interior points of every agent box at every history step.
+
+    Returns:
+        xy float32 [B, A, H, S, 2] (S = points_per_side^2) and valid bool [B, A, H, S] (observed, real agent).
+    """
+    n = cfg.points_per_side
+    hist = batch.agent_history  # [B, A, H, 9]
+    g = (torch.arange(n, device=hist.device, dtype=hist.dtype) + 0.5) / n - 0.5  # [n] in (-0.5, 0.5)
+    gu, gv = torch.meshgrid(g, g, indexing="ij")
+    unit = torch.stack([gu.reshape(-1), gv.reshape(-1)], -1)  # [S, 2] in box units
+    local = unit * hist[..., None, [LENGTH, WIDTH]]  # [B, A, H, S, 2] box frame [m]
+    h = hist[..., HEADING, None]  # [B, A, H, 1]
+    xy = rotate(local, torch.cos(h), torch.sin(h)) + hist[..., None, [X, Y]]  # [B, A, H, S, 2]
+    valid = (batch.agent_history_valid & batch.agent_mask[..., None])[..., None].expand(xy.shape[:-1])
+    return xy, valid
+
+
+def agent_source_features(batch: SceneBatch, cfg: ModelConfig) -> torch.Tensor:
+    """float32 [B, A, H, F - 2]: the source part of every agent-step's points."""
+    hist = batch.agent_history  # [B, A, H, 9]
+    B, A, H, _ = hist.shape
+    out = _source_block(cfg, hist.shape[:3], hist.device, _KIND_AGENT)
+    state = torch.stack(
+        [
+            hist[..., X] / POSITION_SCALE,
+            hist[..., Y] / POSITION_SCALE,
+            torch.sin(hist[..., HEADING]),
+            torch.cos(hist[..., HEADING]),
+            hist[..., LENGTH] / EXTENT_SCALE,
+            hist[..., WIDTH] / EXTENT_SCALE,
+            hist[..., VX] / VELOCITY_SCALE,
+            hist[..., VY] / VELOCITY_SCALE,
+            hist[..., AX] / ACCELERATION_SCALE,
+            hist[..., AY] / ACCELERATION_SCALE,
+        ],
+        -1,
+    )  # [B, A, H, 10]
+    _put(out, cfg, "state", state)
+    agent_class = F.one_hot(batch.agent_type.clamp(0, NUM_AGENT_TYPES - 1), NUM_AGENT_TYPES).float()  # [B, A, 4]
+    _put(out, cfg, "agent_class", agent_class[:, :, None].expand(B, A, H, -1))
+    _put(out, cfg, "time", torch.eye(H, device=hist.device).expand(B, A, H, H))
+    return out
+
+
+def road_source_features(batch: SceneBatch, cfg: ModelConfig) -> torch.Tensor:
+    """float32 [B, R, F - 2]: the source part of every road point."""
+    out = _source_block(cfg, batch.road_points.shape[:2], batch.road_points.device, _KIND_ROAD)
+    _put(out, cfg, "road_type", F.one_hot(batch.road_type.clamp(0, NUM_ROAD_TYPES - 1), NUM_ROAD_TYPES).float())
+    return out
+
+
+def light_source_features(batch: SceneBatch, cfg: ModelConfig) -> torch.Tensor:
+    """float32 [B, L, H, F - 2]: the source part of every light point at every history step."""
+    B, L, H, _ = batch.light_points.shape
+    out = _source_block(cfg, batch.light_points.shape[:3], batch.light_points.device, _KIND_LIGHT)
+    _put(out, cfg, "time", torch.eye(H, device=out.device).expand(B, L, H, H))
+    state = F.one_hot(batch.light_state.clamp(0, NUM_LIGHT_STATES - 1), NUM_LIGHT_STATES).float()  # [B, L, H, 4]
+    _put(out, cfg, "light_state", state)
+    return out
+
+
+def _flatten(xy: torch.Tensor, valid: torch.Tensor, source: torch.Tensor, cfg: ModelConfig) -> tuple:
+    """Keep valid in-FOV points of one kind: xy [B, ..., 2], valid [B, ...], source [B, ..., F-2] broadcastable
+    to valid's shape by trailing expansion -> (xy [P, 2], features [P, F], batch_index [P], dropped [B])."""
+    inside = cfg.data.pillar_grid.contains(xy)
+    keep = valid & inside
+    dropped = (valid & ~inside).flatten(1).sum(1)  # [B]
+    idx = keep.nonzero(as_tuple=True)  # one index tensor per dim of valid
+    src = source[idx[: source.dim() - 1]]  # [P, F-2] gathered from the source's own (coarser) shape
+    pxy = xy[idx]  # [P, 2]
+    return pxy, torch.cat([pxy / POSITION_SCALE, src], -1), idx[0], dropped
+
+
+def build_points(batch: SceneBatch, cfg: ModelConfig) -> PointSet:
+    """The whole-scene point set of a batch (agents at every valid step, road points, light points)."""
+    axy, avalid = agent_box_points(batch, cfg)  # [B, A, H, S, 2], [B, A, H, S]
+    parts = [
+        _flatten(axy, avalid, agent_source_features(batch, cfg), cfg),
+        _flatten(batch.road_points, batch.road_mask, road_source_features(batch, cfg), cfg),
+        _flatten(batch.light_points, batch.light_valid, light_source_features(batch, cfg), cfg),
+    ]
+    return PointSet(
+        xy=torch.cat([p[0] for p in parts]),
+        features=torch.cat([p[1] for p in parts]),
+        batch_index=torch.cat([p[2] for p in parts]),
+        num_dropped=sum(p[3] for p in parts),
+        batch_size=batch.batch_size,
+    )
