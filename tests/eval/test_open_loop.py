@@ -1,0 +1,72 @@
+"""eval.open_loop on hand-built scenes and tiny data folders with known numbers."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from eval.open_loop import evaluate, evaluation_mask, main
+from stopnet.config import data_preset
+from stopnet.prediction import make_predictor
+from stopnet.scene_io import save_scenes
+from stopnet.types import AgentType
+
+SMALL = data_preset("small")
+
+
+def _scene(scene_factory, shift_m: float):
+    """Ego + 2 vehicles + 1 pedestrian at constant velocity; the pedestrian's future shifted by shift_m in y."""
+    scene = scene_factory(
+        positions=[[0.0, 0.0], [10.0, 4.0], [-12.0, -4.0], [5.0, -8.0]],
+        velocities=[[5.0, 0.0], [3.0, 0.0], [0.0, 2.0], [1.0, 0.0]],
+        headings=[0.0, 0.0, np.pi / 2, 0.0],
+        types=[AgentType.VEHICLE, AgentType.VEHICLE, AgentType.VEHICLE, AgentType.PEDESTRIAN],
+        history_steps=SMALL.history_steps,
+        future_times=SMALL.future_times,
+    )
+    fut = scene.agent_future.copy()
+    fut[3, :, 1] += shift_m
+    return scene.replace(agent_future=fut)
+
+
+def test_evaluation_mask_excludes_the_ego_and_agents_without_future(scene_factory):
+    scene = _scene(scene_factory, 0.0)
+    fv = scene.agent_future_valid.copy()
+    fv[2] = False
+    assert evaluation_mask(scene.replace(agent_future_valid=fv), SMALL).tolist() == [False, True, False, True]
+
+
+def test_evaluate_known_numbers(scene_factory):
+    scenes = [_scene(scene_factory, 1.5), _scene(scene_factory, 0.0)]
+    cv = make_predictor("constant_velocity", data_config=SMALL)
+    r = evaluate(scenes, cv, SMALL, k=6, progress=False)
+    # 6 agents scored (3 per scene, ego excluded); only one is off, by 1.5 m at every step.
+    assert r["num_agents"] == 6 and r["num_scenes"] == 2
+    assert r["minADE"] == pytest.approx(1.5 / 6) and r["minFDE"] == pytest.approx(1.5 / 6)
+    assert r["MR@1m"] == pytest.approx(1 / 6) and r["MR@2m"] == 0.0
+    veh = r["occupancy"]["vehicle"]
+    # Vehicles move exactly at constant velocity: the rendered boxes are the ground truth.
+    assert veh["overall"]["AUC"] == pytest.approx(1.0) and veh["overall"]["SoftIoU"] == pytest.approx(1.0, abs=1e-6)
+    assert veh["3s"]["time_s"] == 3.0 and veh["6s"]["valid_steps"] == 2
+    ped = r["occupancy"]["pedestrian"]
+    assert ped["overall"]["SoftIoU"] < 1.0  # the shifted scene
+    oracle = evaluate(scenes, make_predictor("oracle", data_config=SMALL), SMALL, k=6, progress=False)
+    assert oracle["minADE"] == 0.0 and oracle["occupancy"]["pedestrian"]["overall"]["SoftIoU"] == 1.0
+
+
+def test_main_on_sim_shards_writes_json(scene_factory, tmp_path, capsys):
+    save_scenes(tmp_path / "shards" / "shard-00000.npz", [_scene(scene_factory, 1.5), _scene(scene_factory, 0.0)])
+    out = tmp_path / "res" / "cv.json"
+    rc = main(["--dataset", "sim", "--data-dir", str(tmp_path / "shards"), "--json", str(out), "--quiet"])
+    assert rc == 0
+    r = json.loads(out.read_text())
+    assert r["minADE"] == pytest.approx(0.25) and r["k"] == 6 and r["predictor"] == "constant_velocity"
+    assert {"minFDE", "MR@1m", "MR@2m", "num_agents", "dataset", "scene", "split", "model", "occupancy"} <= set(r)
+    assert "minADE" in capsys.readouterr().out
+
+
+def test_main_reports_bad_input_with_exit_code(tmp_path):
+    assert main(["--dataset", "sim", "--data-dir", str(tmp_path), "--quiet"]) == 2  # no shards
+    assert main(["--dataset", "eth_ucy", "--predictor", "no_such_predictor", "--data-dir", str(tmp_path)]) == 2
