@@ -1,0 +1,309 @@
+"""Train StopNet (or a baseline) on simulated crowds, ETH/UCY, WOMD or AV2 scenes.
+
+    python -m stopnet.train --preset small --variant TO --data sim:DIR --out RUN_DIR
+    torchrun --nproc_per_node 2 -m stopnet.train ...      # data-parallel (DDP, gloo on CPU)
+
+Adam (lr 4e-4), global batch 8, gradient-norm clip 0.1 (the paper's settings). Every
+``--ckpt-every`` steps ``RUN_DIR/last.safetensors`` (+ .json) is written atomically with the model,
+the optimizer state, the step and the RNG state; ``--resume`` continues from it exactly (batches are
+a pure function of seed and step). At the end the model is evaluated on the held-out split
+(minADE/minFDE@6 next to constant velocity, occupancy CE) and ``RUN_DIR/model.safetensors`` (+ .json,
+without optimizer state) records the metrics and how it was trained. ``--export NAME`` copies that
+into ``stopnet/models/NAME.*`` so ``make_predictor("stopnet", model=NAME)`` loads it.
+
+With P processes and ``--grad-accum G`` the global batch is split into P x G pieces, each with its
+own BatchNorm statistics; so DDP on 2 processes matches 1 process with ``--grad-accum 2``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import math
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+from tqdm import tqdm
+
+from stopnet.checkpoint import Checkpoint, json_path, load_checkpoint, save_checkpoint
+from stopnet.errors import ConfigError
+from stopnet.metrics import summarize_trajectory_errors, trajectory_errors
+from stopnet.model.anchors import agent_frame_futures, fit_anchors
+from stopnet.model.config import MODEL_PRESETS, VARIANTS, ModelConfig, model_preset
+from stopnet.model.losses import compute_losses, occupancy_loss, trajectory_agents
+from stopnet.model.registry import build_model
+from stopnet.scene import VX, VY, Scene, X, Y
+from stopnet.train_data import TrainData, load_dataset, make_batch, sample_indices
+
+log = logging.getLogger("stopnet.train")
+MODELS_DIR = Path(__file__).parent / "models"
+
+
+# ---------------------------------------------------------------------- evaluation
+@torch.no_grad()
+def evaluate(model: nn.Module, scenes: list[Scene], cfg: ModelConfig, k: int = 6, batch_size: int = 8) -> dict:
+    """Held-out metrics: model and constant-velocity minADE/minFDE@k (and MR), occupancy CE per cell.
+
+    Agents scored: those that get trajectory losses (occupancy class, valid at t = 0, a valid future).
+    """
+    model.eval()
+    T = cfg.data.future_times
+    ade, fde, cv_ade, cv_fde, occ_ce = [], [], [], [], []
+    for start in range(0, len(scenes), batch_size):
+        chunk = scenes[start : start + batch_size]
+        batch, target = make_batch(chunk, cfg.data, with_targets=cfg.predicts_occupancy)
+        out = model(batch)
+        if out.occupancy_logits is not None:
+            C, Tn = out.occupancy_logits.shape[1:3]
+            occ_ce.append(float(occupancy_loss(out.occupancy_logits, target)) / (C * Tn))
+        sel = trajectory_agents(batch, cfg).numpy()
+        for b, s in enumerate(chunk):
+            a = sel[b, : s.num_agents]
+            if not a.any():
+                continue
+            gt, gv = s.agent_future[a, :, :2], s.agent_future_valid[a]
+            cur = s.agent_history[a, -1]
+            cv = cur[:, None, [X, Y]] + cur[:, None, [VX, VY]] * np.asarray(T, np.float32)[None, :, None]
+            e = trajectory_errors(cv[:, None], np.ones((cv.shape[0], 1)), gt, gv, k)
+            cv_ade.append(e[0])
+            cv_fde.append(e[1])
+            if out.trajectories is not None:
+                prob = torch.softmax(out.anchor_logits[b, : s.num_agents], -1).numpy()[a]
+                e = trajectory_errors(out.trajectories[b, : s.num_agents].numpy()[a], prob, gt, gv, k)
+                ade.append(e[0])
+                fde.append(e[1])
+    result: dict = {"eval_scenes": len(scenes), "k": k}
+    if cv_ade:
+        result["constant_velocity"] = summarize_trajectory_errors(np.concatenate(cv_ade), np.concatenate(cv_fde))
+    if ade:
+        result["model"] = summarize_trajectory_errors(np.concatenate(ade), np.concatenate(fde))
+        cvm = result["constant_velocity"]
+        result["minADE_vs_cv"] = result["model"]["minADE"] / cvm["minADE"]
+        result["minFDE_vs_cv"] = result["model"]["minFDE"] / cvm["minFDE"]
+    if occ_ce:
+        result["occupancy_ce"] = float(np.mean(occ_ce))
+    return result
+
+
+# ---------------------------------------------------------------------- distributed
+def _dist_info() -> tuple[int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("gloo")
+    return (dist.get_rank(), world) if world > 1 else (0, 1)
+
+
+# ---------------------------------------------------------------------- training
+def fit_dataset_anchors(data: TrainData, cfg: ModelConfig, seed: int) -> torch.Tensor:
+    """k-means anchors [K, T, 2] over the training futures of agents in an occupancy class."""
+    types = set(cfg.data.occupancy_class_of())
+    futures = agent_frame_futures(data.train, types)
+    if futures.shape[0] < cfg.num_anchors:
+        raise ConfigError(f"only {futures.shape[0]} training futures, fewer than num_anchors={cfg.num_anchors}")
+    return torch.from_numpy(fit_anchors(futures, cfg.num_anchors, seed=seed))
+
+
+def _restore(path: Path, cfg: ModelConfig, model_type: str) -> Checkpoint:
+    ckpt = load_checkpoint(path, expected_config=cfg)
+    if ckpt.model_type != model_type:
+        raise ConfigError(f"{path}: a {ckpt.model_type!r} run, --model-type asks for {model_type!r}")
+    if ckpt.train_state is None or ckpt.optimizer_state is None:
+        raise ConfigError(f"{path}: has no training state to resume from")
+    return ckpt
+
+
+def train(args: argparse.Namespace) -> dict:
+    """Run training as configured by the CLI arguments; returns the final metrics (rank 0)."""
+    rank, world = _dist_info()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    if args.config:
+        base = ModelConfig.from_dict(json.loads(Path(args.config).read_text()))
+    else:
+        base = model_preset(args.preset)
+    cfg = base.replace(variant=args.variant, regression_loss=args.regression_loss)
+    out_dir = Path(args.out)
+    last = out_dir / "last.safetensors"
+    data = load_dataset(args.data, cfg.data, eval_fraction=args.eval_fraction)
+    pieces = world * args.grad_accum
+    if args.batch_size % pieces:
+        raise ConfigError(f"--batch-size {args.batch_size} must be divisible by processes x --grad-accum = {pieces}")
+
+    step, ckpt = 0, None
+    if args.resume and last.exists():
+        ckpt = _restore(last, cfg, args.model_type)
+        anchors, step = ckpt.anchors, int(ckpt.train_state["step"])
+    else:
+        anchors = fit_dataset_anchors(data, cfg, args.seed)
+    torch.manual_seed(args.seed)
+    model = build_model(args.model_type, cfg, anchors)
+    optimizer = torch.optim.Adam(model.parameters(), lr=args.lr)
+    if ckpt is not None:
+        model.load_state_dict(ckpt.state_dict)
+        optimizer.load_state_dict(ckpt.optimizer_state)
+        if ckpt.rng_state is not None:
+            torch.set_rng_state(ckpt.rng_state)
+        log.info("resumed %s at step %d", last, step)
+    net: nn.Module = nn.parallel.DistributedDataParallel(model) if world > 1 else model
+    anchors = model.anchors
+
+    writer = None
+    if rank == 0:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(out_dir / "tb"))
+    meta = {
+        "command": " ".join(sys.argv) if args.command is None else args.command,
+        "data": data.identity,
+        "preset": args.config or args.preset,
+        "variant": args.variant,
+        "seed": args.seed,
+        "lr": args.lr,
+        "batch_size": args.batch_size,
+        "clip": args.clip,
+        "world_size": world,
+        "grad_accum": args.grad_accum,
+    }
+
+    def checkpoint(path: Path, with_optimizer: bool, extra: dict | None = None) -> None:
+        state = {"step": step, "seed": args.seed} if with_optimizer else None
+        save_checkpoint(
+            path,
+            model,
+            cfg,
+            anchors,
+            {**meta, "steps": step, **(extra or {})},
+            model_type=args.model_type,
+            optimizer=optimizer if with_optimizer else None,
+            train_state=state,
+        )
+
+    n = len(data.train)
+    bar = tqdm(total=args.steps, initial=step, disable=rank != 0 or args.quiet, desc="train", dynamic_ncols=True)
+    t0 = time.time()
+    while step < args.steps:
+        net.train()
+        optimizer.zero_grad(set_to_none=True)
+        totals: dict[str, float] = {}
+        for m in range(args.grad_accum):
+            piece = rank * args.grad_accum + m
+            idx = sample_indices(n, args.batch_size, step, args.seed, piece, pieces)
+            rot = (args.seed, step, piece) if args.augment_rotation else None
+            batch, target = make_batch([data.train[i] for i in idx], cfg.data, cfg.predicts_occupancy, rot)
+            sync = contextlib.nullcontext() if (world == 1 or m == args.grad_accum - 1) else net.no_sync()
+            with sync:
+                losses = compute_losses(net(batch), batch, cfg, anchors, target)
+                (losses["total"] / args.grad_accum).backward()
+            for key, v in losses.items():
+                totals[key] = totals.get(key, 0.0) + float(v.detach()) / args.grad_accum
+        grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip))
+        if not math.isfinite(totals["total"]):
+            raise FloatingPointError(f"loss became {totals['total']} at step {step}")
+        optimizer.step()
+        step += 1
+        if rank == 0:
+            for key, v in totals.items():
+                writer.add_scalar(f"loss/{key}", v, step)
+            writer.add_scalar("train/grad_norm", grad_norm, step)
+            bar.set_postfix(loss=f"{totals['total']:.3g}", ade=f"{totals.get('ade', float('nan')):.2f}")
+            bar.update(1)
+            if step % args.ckpt_every == 0 or step == args.steps:
+                checkpoint(last, with_optimizer=True)
+        if args.stop_after is not None and step >= args.stop_after:
+            bar.close()
+            return {"stopped_at": step}
+    bar.close()
+    result: dict = {"steps": step, "train_seconds": round(time.time() - t0, 1)}
+    if rank == 0:
+        if data.eval and not args.no_eval:
+            result["eval"] = evaluate(model, data.eval, cfg)
+            for key, v in result["eval"].get("model", {}).items():
+                writer.add_scalar(f"eval/{key}", v, step)
+            log.info("held-out metrics: %s", result["eval"])
+        checkpoint(out_dir / "model.safetensors", with_optimizer=False, extra={"metrics": result.get("eval")})
+        writer.close()
+        if args.export:
+            export(out_dir / "model.safetensors", args.export)
+    if world > 1:
+        dist.barrier()
+    return result
+
+
+def export(checkpoint_path: str | Path, name: str, models_dir: Path = MODELS_DIR) -> Path:
+    """Copy a finished run's checkpoint pair to ``models_dir/NAME.safetensors`` + ``NAME.json``; returns the path."""
+    src = Path(checkpoint_path)
+    load_checkpoint(src)  # refuse to export a broken checkpoint
+    dst = models_dir / f"{name}.safetensors"
+    models_dir.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(src, dst)
+    shutil.copyfile(json_path(src), json_path(dst))
+    log.info("exported %s -> %s", src, dst)
+    return dst
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m stopnet.train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "--preset", default="small", choices=sorted(MODEL_PRESETS), help="model/data preset (default: small)"
+    )
+    p.add_argument(
+        "--config", metavar="JSON", help="a ModelConfig JSON file (ModelConfig.to_dict()) instead of --preset"
+    )
+    p.add_argument("--variant", default="TO", choices=VARIANTS, help="M_T, M_O or M_TO losses (default: TO)")
+    p.add_argument("--data", required=True, help="dataset: sim:DIR, eth_ucy:DATA_DIR:FOLD, womd:PATH or av2:PATH")
+    p.add_argument("--out", required=True, help="run directory (checkpoints, TensorBoard logs)")
+    p.add_argument(
+        "--model-type",
+        default="stopnet",
+        help="registered model: stopnet, raster, pointnet, vectornet (default: stopnet)",
+    )
+    p.add_argument("--steps", type=int, default=2000, help="optimizer steps (default: 2000)")
+    p.add_argument("--batch-size", type=int, default=8, help="global batch size (default: 8, the paper's)")
+    p.add_argument("--lr", type=float, default=4e-4, help="Adam learning rate (default: 4e-4)")
+    p.add_argument("--clip", type=float, default=0.1, help="gradient-norm clip (default: 0.1)")
+    p.add_argument(
+        "--regression-loss", default="l2", choices=["l2", "nll"], help="in-anchor regression loss (default: l2)"
+    )
+    p.add_argument("--grad-accum", type=int, default=1, help="micro-batches per step and process (default: 1)")
+    p.add_argument(
+        "--seed", type=int, default=0, help="seed of init, anchors, batch order and augmentation (default: 0)"
+    )
+    p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.safetensors if it exists")
+    p.add_argument("--ckpt-every", type=int, default=100, help="steps between training checkpoints (default: 100)")
+    p.add_argument(
+        "--eval-fraction", type=float, default=0.1, help="held-out share of sim/womd/av2 scenes (default: 0.1)"
+    )
+    p.add_argument("--augment-rotation", action="store_true", help="rotate each scene randomly about its origin")
+    p.add_argument("--no-eval", action="store_true", help="skip the held-out evaluation at the end")
+    p.add_argument("--export", metavar="NAME", help="copy the final checkpoint to stopnet/models/NAME.*")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)  # tests: stop as if killed
+    p.add_argument("--command", default=None, help=argparse.SUPPRESS)  # recorded command line override
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    args = build_parser().parse_args(argv)
+    result = train(args)
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(json.dumps(result, indent=1))
+    if dist.is_initialized():
+        dist.destroy_process_group()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,153 @@
+"""Training data: dataset specs -> scene lists, deterministic per-step batches, occupancy targets.
+
+Dataset specs (``load_dataset``):
+
+* ``sim:DIR`` — the env's shards (``DIR/manifest.json`` + ``shard-*.npz``, ``python -m envs.generate``);
+  the last ``eval_fraction`` of the scenes is held out.
+* ``eth_ucy:DATA_DIR:FOLD`` — ETH/UCY Social-GAN windows of one leave-one-out fold (``stopnet.data.eth_ucy``):
+  trains on the fold's train split, holds out its val split.
+* ``womd:PATH`` / ``av2:PATH`` — any file/folder ``stopnet.data.load_scenes`` reads (smoke tests);
+  the last ``eval_fraction`` is held out.
+
+Every scene is mapped to the scene frame (``to_scene_frame``) once. Batches are a pure function of
+(seed, step, rank): resuming at step s replays exactly the batches an uninterrupted run would see.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from stopnet.batch import SceneBatch, collate_scenes
+from stopnet.config import DataConfig
+from stopnet.errors import ConfigError, DataFormatError
+from stopnet.occupancy import future_occupancy
+from stopnet.scene import Scene, to_scene_frame, transform_scene
+from stopnet.scene_io import load_scenes
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class TrainData:
+    """Train and held-out scenes (scene frame) plus a JSON identity of where they came from."""
+
+    train: list[Scene]
+    eval: list[Scene]
+    identity: dict = field(default_factory=dict)
+
+
+def _check_steps(scenes: list[Scene], cfg: DataConfig, spec: str) -> None:
+    for s in scenes:
+        if s.history_steps != cfg.history_steps or s.future_steps != cfg.future_steps:
+            raise ConfigError(
+                f"dataset {spec!r}: scene {s.meta.scene_id!r} has H={s.history_steps}, T={s.future_steps}; "
+                f"the model's data config needs H={cfg.history_steps}, T={cfg.future_steps}"
+            )
+
+
+def _scene_frame(scenes: list[Scene]) -> list[Scene]:
+    return [s if s.meta.frame == "scene" else to_scene_frame(s) for s in scenes]
+
+
+def _load_sim(directory: str, cfg: DataConfig) -> tuple[list[Scene], dict]:
+    d = Path(directory)
+    mpath = d / "manifest.json"
+    try:
+        manifest = json.loads(mpath.read_text())
+    except FileNotFoundError:
+        raise DataFormatError(f"{mpath} not found: generate data with `python -m envs.generate --out {d}`") from None
+    except json.JSONDecodeError as e:
+        raise DataFormatError(f"{mpath}: invalid JSON ({e})") from e
+    stored = manifest.get("data_config")
+    if stored is not None and DataConfig.from_dict(stored) != cfg:
+        raise ConfigError(f"{mpath}: generated for data config {stored}, the model needs {cfg.to_dict()}")
+    scenes: list[Scene] = []
+    for shard in manifest.get("shards", []):
+        scenes.extend(load_scenes(d / shard["file"]))
+    if not scenes:
+        raise DataFormatError(f"{mpath}: lists no scenes")
+    digest = hashlib.sha256(mpath.read_bytes()).hexdigest()[:16]
+    return scenes, {
+        "manifest_sha256_16": digest,
+        "generator": manifest.get("generator"),
+        "config": manifest.get("config"),
+    }
+
+
+def _split(scenes: list[Scene], eval_fraction: float) -> tuple[list[Scene], list[Scene]]:
+    n_eval = int(round(len(scenes) * eval_fraction))
+    if eval_fraction > 0 and len(scenes) > 1:
+        n_eval = max(1, n_eval)
+    return scenes[: len(scenes) - n_eval], scenes[len(scenes) - n_eval :]
+
+
+def load_dataset(spec: str, cfg: DataConfig, eval_fraction: float = 0.1) -> TrainData:
+    """Parse a dataset spec (module docstring) into train / held-out scene lists in the scene frame."""
+    kind, _, rest = spec.partition(":")
+    if not rest:
+        raise ConfigError(f"dataset spec {spec!r} must look like sim:DIR, eth_ucy:DATA_DIR:FOLD, womd:PATH or av2:PATH")
+    if kind == "sim":
+        scenes, extra = _load_sim(rest, cfg)
+        train, held = _split(_scene_frame(scenes), eval_fraction)
+    elif kind == "eth_ucy":
+        from stopnet.data.eth_ucy import load_eth_ucy
+
+        data_dir, _, fold = rest.rpartition(":")
+        if not data_dir:
+            raise ConfigError(f"dataset spec {spec!r}: expected eth_ucy:DATA_DIR:FOLD")
+        train = _scene_frame(load_eth_ucy(data_dir, fold, "train", cfg))
+        held = _scene_frame(load_eth_ucy(data_dir, fold, "val", cfg))
+        extra = {"fold": fold, "train_split": "train", "eval_split": "val"}
+    elif kind in ("womd", "av2"):
+        from stopnet.data import load_scenes as load_source_scenes
+
+        train, held = _split(_scene_frame(load_source_scenes(rest, cfg)), eval_fraction)
+        extra = {}
+    else:
+        raise ConfigError(f"dataset spec {spec!r}: unknown kind {kind!r} (sim, eth_ucy, womd, av2)")
+    _check_steps(train + held, cfg, spec)
+    if not train:
+        raise DataFormatError(f"dataset {spec!r} has no training scenes")
+    identity = {"spec": spec, "train_scenes": len(train), "eval_scenes": len(held), **extra}
+    return TrainData(train=train, eval=held, identity=identity)
+
+
+def sample_indices(n: int, global_batch: int, step: int, seed: int, piece: int = 0, pieces: int = 1) -> list[int]:
+    """Scene indices of one piece of the global batch of ``step`` (pieces = processes x micro-batches).
+
+    The global batch takes positions step * B .. step * B + B - 1 of an endless stream of epochs,
+    each a permutation seeded by (seed, epoch); piece q takes the positions congruent to q mod pieces.
+    """
+    out = []
+    for i in range(piece, global_batch, pieces):
+        p = step * global_batch + i
+        epoch, pos = divmod(p, n)
+        perm = np.random.default_rng([seed, epoch]).permutation(n)
+        out.append(int(perm[pos]))
+    return out
+
+
+def rotate_scene(scene: Scene, angle: float) -> Scene:
+    """Rotate a whole scene-frame scene about its origin by ``angle`` [rad] (augmentation)."""
+    return transform_scene(scene, (0.0, 0.0), -angle)
+
+
+def make_batch(
+    scenes: list[Scene], cfg: DataConfig, with_targets: bool = True, rotation_seed: tuple[int, ...] | None = None
+) -> tuple[SceneBatch, torch.Tensor | None]:
+    """Collate scenes (optionally randomly rotated) -> (SceneBatch, occupancy target bool [B, C, T, H, W] or None)."""
+    if rotation_seed is not None:
+        rng = np.random.default_rng(list(rotation_seed))
+        scenes = [rotate_scene(s, float(rng.uniform(-np.pi, np.pi))) for s in scenes]
+    batch = collate_scenes(scenes)
+    target = None
+    if with_targets:
+        target = torch.from_numpy(np.stack([future_occupancy(s, cfg) for s in scenes]))
+    return batch, target
