@@ -1,0 +1,77 @@
+"""Occupancy-aware planner: candidates scored by the predicted occupancy under the ego footprint.
+
+At each check time the ego box (grown by safety margins) of every candidate is covered with
+points no farther apart than one occupancy cell; every point looks up, through
+``stopnet.grid.Grid``, the predicted occupancy of each class at the prediction step nearest in
+time. A candidate's risk at that time is the largest class-weighted occupancy under its
+footprint (pedestrians weigh more). The work is M candidates x S check times x P footprint
+points x C classes lookups: it reads only the grids, never the agents, so its cost does not
+depend on how many agents the scene holds.
+
+Predictions without occupancy (trajectory-only models) are first rendered into grids with
+``stopnet.occupancy.trajectories_to_occupancy`` (the ego's own modes left out); that step does
+scale with the agents and is timed separately as "convert".
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from planners.base import EgoState
+from planners.candidates import Candidates
+from planners.geometry import footprint_points, place_points
+from planners.scoring import CandidatePlanner
+from stopnet.errors import PredictionError
+from stopnet.occupancy import trajectories_to_occupancy
+from stopnet.prediction import Prediction
+from stopnet.scene import Scene
+
+
+def prediction_occupancy(scene: Scene, prediction: Prediction, data_config) -> np.ndarray:
+    """float32 [C, T, H, W]: the prediction's occupancy, rendered from its trajectories if it has none.
+
+    When rendering, the ego's own modes are left out (the ego must not avoid itself).
+    """
+    if prediction.occupancy is not None:
+        return prediction.occupancy
+    if prediction.trajectories is None:
+        raise PredictionError(f"prediction for scene {scene.meta.scene_id!r} has neither occupancy nor trajectories")
+    probs = prediction.probabilities.copy()
+    probs[scene.agent_is_ego] = 0.0
+    return trajectories_to_occupancy(scene, prediction.trajectories, probs, data_config, stddevs=prediction.stddevs)
+
+
+class OccupancyPlanner(CandidatePlanner):
+    """Scores candidates by the predicted occupancy under the ego footprint (see the module docstring)."""
+
+    name = "occupancy"
+
+    def collision_risk(
+        self, scene: Scene, prediction: Prediction | None, cands: Candidates, state: EgoState
+    ) -> tuple[np.ndarray, dict[str, float]]:
+        if prediction is None:
+            raise PredictionError(
+                f"the occupancy planner needs a prediction (scene {scene.meta.scene_id!r}); use no_prediction without one"
+            )
+        t0 = time.perf_counter()
+        occ = prediction_occupancy(scene, prediction, self.data_config)
+        t1 = time.perf_counter()
+        grid = self.data_config.occupancy_grid
+        C, T, H, W = occ.shape
+        if (H, W) != grid.shape or C != len(self.class_weights):
+            raise PredictionError(
+                f"occupancy of shape {occ.shape} does not match the planner's grid {grid.shape} and {len(self.class_weights)} classes"
+            )
+        w = self.scoring
+        pts = footprint_points(
+            state.length, state.width, grid.cell_m, w.front_margin, w.rear_margin, w.side_margin
+        )  # [P, 2]
+        xy = place_points(pts, cands.poses[:, self.check_index])  # [M, S, P, 2]
+        flat, inside = grid.flat_index(xy)  # [M, S, P]
+        step = self.prediction_step_of(scene.meta.future_times)  # [S]
+        vals = occ.reshape(C, T, H * W)[:, step[None, :, None], flat]  # [C, M, S, P]
+        weighted = np.tensordot(self.class_weights.astype(np.float32), vals, axes=(0, 0))  # [M, S, P]
+        risk = np.where(inside, weighted, 0.0).max(-1)  # [M, S]
+        return risk.astype(np.float64), {"convert": t1 - t0, "lookup": time.perf_counter() - t1}

@@ -1,0 +1,173 @@
+"""Sample-and-score planning shared by the occupancy- and trajectory-aware planners.
+
+Both planners generate the same candidates (``planners.candidates``) and add the same motion
+costs; they differ only in how they estimate the collision risk of a candidate at its check
+times, ``risk [M, S]`` (a class-weighted probability that something occupies the ego's
+footprint). The total cost of candidate m is
+
+    collision * sum_s gamma^t_s * risk[m, s] * dt_check      (risk-seconds, discounted)
+  - progress * progress_end / (max_speed * horizon)
+  + accel * mean((a / max_accel)^2) + jerk * mean((j / max_jerk)^2)
+  + lateral * mean((kappa v^2 / max_lateral_accel)^2)
+  + lane * mean((d / lane_width)^2) + switch * |d* - previous d*| / lane_width
+  + infeasible * [not feasible]
+
+Dimension letters: M candidates, N candidate steps, S check times, C occupancy classes.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from planners.base import EgoState, Plan, default_route, ego_state
+from planners.candidates import CandidateConfig, Candidates, RoutePath, generate_candidates
+from planners.control import ControllerConfig, TrackingController
+from stopnet.config import DataConfig
+from stopnet.errors import ConfigError
+from stopnet.prediction import Prediction
+from stopnet.scene import Scene
+
+
+@dataclass(frozen=True)
+class ScoringConfig:
+    """Cost weights and collision-check settings.
+
+    Attributes:
+        collision: weight of the discounted risk-seconds.
+        progress: weight of the normalised progress (a reward).
+        accel, jerk, lateral: comfort weights.
+        lane: weight of the mean squared offset from the route [in lane widths].
+        switch: weight of changing the lateral target from the previous plan.
+        infeasible: cost added to candidates beyond the steering / lateral-acceleration limits.
+        discount: gamma per second of the risk term (far predictions count less).
+        check_stride: check the footprint every this many candidate steps (2 x 0.1 s = 0.2 s).
+        lane_width: [m].
+        class_weights: risk weight per occupancy class name (others weigh ``default_class_weight``).
+        front_margin, rear_margin, side_margin: growth of the ego box for collision checks [m].
+    """
+
+    collision: float = 40.0
+    progress: float = 2.0
+    accel: float = 0.2
+    jerk: float = 0.05
+    lateral: float = 0.3
+    lane: float = 0.6
+    switch: float = 0.3
+    infeasible: float = 1000.0
+    discount: float = 0.8  # [1/s]
+    check_stride: int = 2
+    lane_width: float = 3.5  # [m]
+    class_weights: dict[str, float] = field(default_factory=lambda: {"vehicle": 1.0, "pedestrian": 3.0})
+    default_class_weight: float = 1.0
+    front_margin: float = 1.0  # [m]
+    rear_margin: float = 0.0  # [m]
+    side_margin: float = 0.4  # [m]
+
+    def __post_init__(self) -> None:
+        if self.check_stride < 1:
+            raise ConfigError(f"ScoringConfig.check_stride must be >= 1, got {self.check_stride}")
+        if not 0 < self.discount <= 1:
+            raise ConfigError(f"ScoringConfig.discount must be in (0, 1], got {self.discount}")
+
+    def class_weight_vector(self, data_config: DataConfig) -> np.ndarray:
+        """float64 [C] risk weight of each occupancy class of ``data_config``."""
+        return np.array(
+            [self.class_weights.get(n, self.default_class_weight) for n in data_config.occupancy_class_names]
+        )
+
+
+class CandidatePlanner:
+    """Base of the sampling planners: candidates -> risk (subclass) + motion costs -> best -> control."""
+
+    name = "candidate"
+
+    def __init__(
+        self,
+        data_config: DataConfig,
+        scoring: ScoringConfig | None = None,
+        candidates: CandidateConfig | None = None,
+        controller: ControllerConfig | None = None,
+    ) -> None:
+        self.data_config = data_config
+        self.scoring = scoring or ScoringConfig()
+        self.candidates = candidates or CandidateConfig()
+        self.controller = TrackingController(controller or ControllerConfig(wheelbase=self.candidates.wheelbase))
+        self.class_weights = self.scoring.class_weight_vector(data_config)
+        n = self.candidates.steps
+        self.check_index = np.arange(self.scoring.check_stride - 1, n, self.scoring.check_stride)  # [S]
+        self.check_times = self.candidates.times[self.check_index]  # [S]
+        self._last_lateral: float | None = None
+
+    def reset(self) -> None:
+        """Forget the previous plan (call at the start of an episode)."""
+        self._last_lateral = None
+
+    # -------------------------------------------------------------- subclass hook
+    def collision_risk(
+        self, scene: Scene, prediction: Prediction | None, cands: Candidates, state: EgoState
+    ) -> tuple[np.ndarray, dict[str, float]]:
+        """(risk [M, S] >= 0 at ``check_times``, extra timing [s]) for the candidates."""
+        raise NotImplementedError
+
+    # -------------------------------------------------------------- shared part
+    def motion_costs(self, cands: Candidates) -> dict[str, np.ndarray]:
+        """Cost terms [M] that do not depend on other agents."""
+        w, cc = self.scoring, self.candidates
+        terms = {
+            "progress": -w.progress * cands.progress[:, -1] / (cc.max_speed * cc.horizon),
+            "accel": w.accel * np.mean((cands.accels / cc.max_accel) ** 2, axis=1),
+            "jerk": w.jerk * np.mean((cands.jerks / cc.max_jerk) ** 2, axis=1),
+            "lateral": w.lateral * np.mean((cands.curvature * cands.speeds**2 / cc.max_lateral_accel) ** 2, axis=1),
+            "lane": w.lane * np.mean((cands.offsets / w.lane_width) ** 2, axis=1),
+            "infeasible": np.where(cands.feasible, 0.0, w.infeasible),
+        }
+        prev = self._last_lateral
+        terms["switch"] = (
+            np.zeros(cands.num) if prev is None else w.switch * np.abs(cands.lateral_target - prev) / w.lane_width
+        )
+        return terms
+
+    def plan(self, scene: Scene, prediction: Prediction | None, route: np.ndarray | None) -> Plan:
+        """Score every candidate and return the cheapest, with the control that starts it."""
+        t0 = time.perf_counter()
+        state = ego_state(scene)
+        path = RoutePath(default_route(state) if route is None else route)
+        cands = generate_candidates(state, path, self.candidates)
+        t1 = time.perf_counter()
+        risk, extra_timing = self.collision_risk(scene, prediction, cands, state)
+        t2 = time.perf_counter()
+        weight = self.scoring.discount**self.check_times * (self.scoring.check_stride * self.candidates.dt)  # [S]
+        terms = self.motion_costs(cands)
+        terms["collision"] = self.scoring.collision * (risk * weight).sum(1)
+        total = sum(terms.values())
+        best = int(np.argmin(total))
+        self._last_lateral = float(cands.lateral_target[best])
+        traj, speeds = cands.poses[best].astype(np.float32), cands.speeds[best].astype(np.float32)
+        control = self.controller.control(state, cands.poses[best], cands.speeds[best], cands.times)
+        t3 = time.perf_counter()
+        cost = {k: float(v[best]) for k, v in terms.items()}
+        cost["total"] = float(total[best])
+        return Plan(
+            trajectory=traj,
+            speeds=speeds,
+            times=cands.times.astype(np.float32),
+            control=control,
+            cost=cost,
+            timing={"candidates": t1 - t0, "risk": t2 - t1, "select": t3 - t2, "total": t3 - t0, **extra_timing},
+            info={
+                "candidate": best,
+                "lateral_target": float(cands.lateral_target[best]),
+                "speed_target": float(cands.speed_target[best]),
+                "feasible": int(cands.feasible.sum()),
+                "candidates": cands.num,
+                "max_risk": float(risk[best].max()) if risk.size else 0.0,
+            },
+        )
+
+    def prediction_step_of(self, future_times: tuple[float, ...]) -> np.ndarray:
+        """int [S]: for each check time, the prediction step nearest in time (the first before it starts)."""
+        ft = np.asarray(future_times, np.float64)
+        return np.abs(self.check_times[:, None] - ft[None, :]).argmin(1)

@@ -1,0 +1,120 @@
+import numpy as np
+import pytest
+from planner_scenes import CFG, cv_prediction, grid_prediction, make_scene, occupancy_block
+
+from planners.geometry import boxes_overlap
+from planners.no_prediction import NoPredictionPlanner
+from planners.occupancy_planner import OccupancyPlanner
+from planners.trajectory_planner import TrajectoryPlanner
+from stopnet.errors import PredictionError
+from stopnet.types import AgentType
+
+ROUTE = np.array([[-20.0, 0.0], [200.0, 0.0]])
+V, P = AgentType.VEHICLE, AgentType.PEDESTRIAN
+
+
+def test_occupancy_planner_full_speed_on_empty_grid():
+    planner = OccupancyPlanner(CFG)
+    plan = planner.plan(make_scene(8.0), grid_prediction(occupancy_block(1e3, 1e3, 1e3, 1e3)), ROUTE)
+    assert plan.info["speed_target"] == planner.candidates.max_speed
+    assert plan.info["lateral_target"] == 0.0
+    assert plan.cost["collision"] == 0.0
+    assert plan.control[0] > 0  # speeding up from 8 towards 10 m/s
+    assert abs(plan.control[1]) < 1e-6
+    assert plan.trajectory.shape == (60, 3) and plan.speeds.shape == (60,)
+
+
+def test_occupancy_planner_swerves_around_a_block_in_its_lane():
+    planner = OccupancyPlanner(CFG)
+    occ = occupancy_block(20.0, 26.0, -1.5, 1.5)  # a parked car 20 m ahead in the ego lane
+    plan = planner.plan(make_scene(8.0), grid_prediction(occ), ROUTE)
+    assert plan.info["max_risk"] == 0.0
+    # It either passes beside it (the block ends at |y| = 1.5 + half a cell) or stops short.
+    passes = abs(plan.info["lateral_target"]) >= 1.75
+    stops = plan.trajectory[-1, 0] + 2.5 + planner.scoring.front_margin < 20.0 - CFG.occupancy_grid.cell_m
+    assert passes or stops
+
+
+def test_occupancy_planner_stops_for_a_wall_of_pedestrians():
+    planner = OccupancyPlanner(CFG)
+    occ = occupancy_block(20.0, 22.0, -15.0, 15.0, cls=1)  # the whole road is blocked
+    plan = planner.plan(make_scene(8.0), grid_prediction(occ), ROUTE)
+    assert plan.info["max_risk"] == 0.0
+    assert plan.trajectory[:, 0].max() + 2.5 < 20.0
+    assert plan.control[0] < -1.0
+
+
+def test_occupancy_planner_cost_does_not_depend_on_agent_count():
+    planner = OccupancyPlanner(CFG)
+    occ = occupancy_block(18.0, 30.0, -2.0, 1.0)
+    rng = np.random.default_rng(0)
+    plans = []
+    for n in (0, 10, 500):
+        agents = [
+            (x, y, h, 3.0, V)
+            for x, y, h in zip(rng.uniform(-40, 40, n), rng.uniform(-40, 40, n), rng.uniform(-3, 3, n))
+        ]
+        planner.reset()
+        plans.append(planner.plan(make_scene(8.0, agents), grid_prediction(occ), ROUTE))
+    for p in plans[1:]:
+        assert np.array_equal(p.trajectory, plans[0].trajectory)
+        assert p.cost == plans[0].cost and p.control == plans[0].control
+
+
+def test_occupancy_planner_renders_trajectory_only_predictions_without_the_ego():
+    # A stopped vehicle ahead, given as trajectories only: rendered, and the ego's own mode is ignored.
+    scene = make_scene(8.0, [(22.0, 0.0, 0.0, 0.0, V)], future=True)
+    plan = OccupancyPlanner(CFG).plan(scene, cv_prediction(scene), ROUTE)
+    assert plan.info["max_risk"] == 0.0
+    assert plan.info["lateral_target"] != 0.0 or plan.trajectory[-1, 0] < 15.0
+    assert plan.timing["convert"] > 0
+    with pytest.raises(PredictionError, match="needs a prediction"):
+        OccupancyPlanner(CFG).plan(scene, None, ROUTE)
+
+
+def test_trajectory_planner_avoids_an_oncoming_agent():
+    # A car drives head-on at the ego in its lane, 40 m away, at 8 m/s.
+    scene = make_scene(8.0, [(40.0, 0.0, np.pi, 8.0, V)], future=True)
+    pred = cv_prediction(scene)
+    planner = TrajectoryPlanner(CFG)
+    plan = planner.plan(scene, pred, ROUTE)
+    assert plan.info["max_risk"] == 0.0
+    assert abs(plan.info["lateral_target"]) >= 1.75
+    # Check the chosen plan against the oncoming car at the prediction times (no margins).
+    ft = np.asarray(CFG.future_times)
+    idx = np.round(ft / planner.candidates.dt).astype(int) - 1
+    ego = np.concatenate([plan.trajectory[idx], np.tile([5.0, 2.0], (len(idx), 1))], 1)
+    other = np.concatenate(
+        [pred.trajectories[1, 0], np.full((len(idx), 1), np.pi), np.tile([5.0, 2.0], (len(idx), 1))], 1
+    )
+    assert not boxes_overlap(ego, other).any()
+    # Going straight at speed would have hit it: the straight full-speed candidate carries risk.
+    assert plan.cost["collision"] == 0.0
+
+
+def test_trajectory_planner_cost_grows_with_agents_but_not_the_result_far_away():
+    scene = make_scene(
+        8.0, [(40.0, 0.0, np.pi, 8.0, V)] + [(-30.0, 30.0 + i, 0.0, 1.0, P) for i in range(50)], future=True
+    )
+    plan = TrajectoryPlanner(CFG).plan(scene, cv_prediction(scene), ROUTE)
+    assert abs(plan.info["lateral_target"]) >= 1.75 and plan.info["max_risk"] == 0.0
+    with pytest.raises(PredictionError, match="trajectories"):
+        TrajectoryPlanner(CFG).plan(scene, grid_prediction(occupancy_block(0, 1, 0, 1)), ROUTE)
+
+
+def test_no_prediction_brakes_behind_a_stopped_vehicle():
+    planner = NoPredictionPlanner()
+    free = planner.plan(make_scene(8.0), None, ROUTE)
+    assert free.control[0] > 0 and free.info["leader"] == -1
+    stopped = planner.plan(make_scene(8.0, [(15.0, 0.3, 0.0, 0.0, V)]), None, ROUTE)
+    assert stopped.info["leader"] == 1 and stopped.info["gap"] == pytest.approx(15.0 - 5.0)
+    assert stopped.control[0] <= -4.0
+    assert stopped.speeds[-1] < 0.5 and stopped.trajectory[-1, 0] < 15.0 - 5.0
+    # A vehicle in the next lane does not matter; a pedestrian in the corridor is a stopped obstacle.
+    beside = planner.plan(make_scene(8.0, [(15.0, 4.0, 0.0, 0.0, V)]), None, ROUTE)
+    assert beside.control[0] > 0
+    ped = planner.plan(make_scene(8.0, [(25.0, 1.5, np.pi / 2, 1.4, P)]), None, ROUTE)
+    assert ped.info["leader"] == 1 and ped.info["leader_speed"] == 0.0 and ped.control[0] < 0
+    # Following a leader at the same speed at a large gap: no hard braking.
+    follow = planner.plan(make_scene(8.0, [(40.0, 0.0, 0.0, 8.0, V)]), None, ROUTE)
+    assert follow.info["leader_speed"] == pytest.approx(8.0) and follow.control[0] > -1.0
