@@ -4,3 +4,4 @@ Each module below registers one or more names with ``register_predictor``; add a
 """
 
 from stopnet.predictors import constant_velocity, oracle  # noqa: F401
+from stopnet.predictors import stopnet_model  # noqa: F401

@@ -1,0 +1,174 @@
+"""The StopNet predictor: a trained checkpoint behind the Predictor interface.
+
+    make_predictor("stopnet", model="crowd" | "eth_ucy" | PATH, device="cpu")
+
+``model`` names a bundled checkpoint in ``stopnet/models/`` or a path to a ``.safetensors``
+checkpoint (or a run directory holding ``model.safetensors``). ``predict(scene)`` takes one
+scene-frame Scene and returns occupancy probabilities (sigmoid of the logits), the top-K modes
+sorted by probability (renormalised to sum to 1), waypoint standard deviations exp(log_std), and
+wall times per stage: "points", "encode", "decode", "postprocess", "total" [s] (with ``fast=True``
+the network is one stage, "network"). Trajectory-only models (M_T) render their occupancy with
+``stopnet.occupancy.trajectories_to_occupancy``; occupancy-only models (M_O) return no trajectories.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from stopnet.batch import collate_scenes
+from stopnet.checkpoint import Checkpoint, load_model
+from stopnet.config import DataConfig
+from stopnet.errors import CheckpointError, SceneError
+from stopnet.model.points import build_points
+from stopnet.model.stopnet import StopNet
+from stopnet.occupancy import trajectories_to_occupancy
+from stopnet.prediction import Prediction, register_predictor
+from stopnet.scene import Scene
+
+MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
+RETRAIN = {
+    "crowd": "python -m envs.generate --agents 50:250 --scenes 400 --seed 1 --out runs/crowd-data && "
+    "python -m stopnet.train --preset tiny --variant TO --data sim:runs/crowd-data --out runs/crowd --export crowd",
+    "eth_ucy": "python -m stopnet.train --preset eth_ucy --variant TO --data eth_ucy:/work/shared/data/eth_ucy:zara1 "
+    "--augment-rotation --out runs/eth_ucy --export eth_ucy",
+}
+
+
+def resolve_model_path(model: str | Path) -> Path:
+    """A bundled model name or a checkpoint/run-directory path -> the ``.safetensors`` file."""
+    p = Path(model)
+    if p.is_dir():
+        p = p / "model.safetensors"
+    if p.suffix in (".safetensors", ".json"):
+        if not p.with_suffix(".safetensors").is_file():
+            raise CheckpointError(f"checkpoint {p} does not exist")
+        return p.with_suffix(".safetensors")
+    bundled = MODELS_DIR / f"{model}.safetensors"
+    if not bundled.is_file():
+        how = RETRAIN.get(str(model), "python -m stopnet.train ... --export NAME")
+        raise CheckpointError(
+            f"bundled StopNet model {str(model)!r} not found at {bundled} (available: "
+            f"{sorted(q.stem for q in MODELS_DIR.glob('*.safetensors'))}); retrain it with: {how}"
+        )
+    return bundled
+
+
+class StopNetPredictor:
+    """Runs a loaded StopNet-family model on one scene at a time."""
+
+    name = "stopnet"
+
+    def __init__(
+        self,
+        model: torch.nn.Module,
+        checkpoint: Checkpoint,
+        device: str | torch.device = "cpu",
+        k: int | None = None,
+        convolve_stddev: bool = False,
+        fast: bool = False,
+    ) -> None:
+        self.checkpoint = checkpoint
+        self.cfg = checkpoint.config
+        self.device = torch.device(device)
+        self.k = k
+        self.convolve_stddev = convolve_stddev
+        self.model = model
+        self.fast_model = None
+        if fast:
+            from stopnet.model.inference import optimize_for_inference
+
+            self.fast_model = optimize_for_inference(model)
+
+    @property
+    def data_config(self) -> DataConfig:
+        return self.cfg.data
+
+    def _check(self, scene: Scene) -> None:
+        d = self.cfg.data
+        if scene.meta.frame != "scene":
+            raise SceneError(
+                f"scene {scene.meta.scene_id!r} is in the {scene.meta.frame!r} frame; call to_scene_frame first"
+            )
+        if scene.history_steps != d.history_steps or scene.future_steps != d.future_steps:
+            raise SceneError(
+                f"scene {scene.meta.scene_id!r} has H={scene.history_steps}, T={scene.future_steps}; "
+                f"this StopNet model needs H={d.history_steps}, T={d.future_steps}"
+            )
+
+    @torch.inference_mode()
+    def predict(self, scene: Scene) -> Prediction:
+        self._check(scene)
+        t_start = time.perf_counter()
+        timing: dict[str, float] = {}
+        batch = collate_scenes([scene]).to(self.device)
+        if self.fast_model is not None:
+            out = self.fast_model(batch)
+            timing["network"] = time.perf_counter() - t_start
+        elif isinstance(self.model, StopNet):
+            t0 = time.perf_counter()
+            points = build_points(batch, self.cfg)
+            t1 = time.perf_counter()
+            features = self.model.decode_features(self.model.encoder(points), batch)
+            t2 = time.perf_counter()
+            out = self.model.heads(features, batch)
+            t3 = time.perf_counter()
+            timing.update(points=t1 - t0, encode=t2 - t1, decode=t3 - t2)
+        else:  # baselines: one stage
+            out = self.model(batch)
+            timing["network"] = time.perf_counter() - t_start
+        t4 = time.perf_counter()
+        A = scene.num_agents
+        traj = prob = std = None
+        if out.trajectories is not None:
+            p = torch.softmax(out.anchor_logits[0, :A].float(), -1)  # [A, K]
+            k = p.shape[-1] if self.k is None else min(self.k, p.shape[-1])
+            prob_k, order = p.topk(k, dim=-1)  # sorted, most likely first
+            idx = order[..., None, None].expand(-1, -1, *out.trajectories.shape[-2:])
+            traj = torch.gather(out.trajectories[0, :A].float(), 1, idx).cpu().numpy()  # [A, k, T, 2]
+            std = torch.gather(out.log_std[0, :A].float(), 1, idx).exp().cpu().numpy()
+            prob = (prob_k / prob_k.sum(-1, keepdim=True).clamp(min=1e-12)).cpu().numpy()
+        if out.occupancy_logits is not None:
+            occ = torch.sigmoid(out.occupancy_logits[0].float()).cpu().numpy()
+        else:
+            occ = trajectories_to_occupancy(
+                scene, traj, prob, self.cfg.data, stddevs=std if self.convolve_stddev else None
+            )
+        timing["postprocess"] = time.perf_counter() - t4
+        timing["total"] = time.perf_counter() - t_start
+        return Prediction(
+            occupancy=occ.astype(np.float32),
+            trajectories=None if traj is None else traj.astype(np.float32),
+            probabilities=None if prob is None else prob.astype(np.float32),
+            stddevs=None if std is None else std.astype(np.float32),
+            timing=timing,
+        )
+
+
+@register_predictor("stopnet")
+def make_stopnet_predictor(
+    model: str | Path = "crowd",
+    device: str = "cpu",
+    k: int | None = None,
+    convolve_stddev: bool = False,
+    fast: bool = False,
+    data_config: DataConfig | None = None,
+) -> StopNetPredictor:
+    """Load a StopNet checkpoint as a Predictor.
+
+    Args:
+        model: "crowd", "eth_ucy" (bundled) or a checkpoint path / run directory.
+        device: torch device.
+        k: keep the k most likely modes (default: all K anchors).
+        convolve_stddev: M_T models: convolve the rendered boxes with the waypoint Gaussians (paper Fig. 7).
+        fast: use ``stopnet.model.inference.optimize_for_inference`` (bf16 dense part, folded BN).
+        data_config: if given, must equal the checkpoint's data config (else CheckpointError).
+    """
+    path = resolve_model_path(model)
+    net, ckpt = load_model(path, device=device)
+    if data_config is not None and data_config != ckpt.config.data:
+        raise CheckpointError(f"{path}: trained for data config {ckpt.config.data}, the caller needs {data_config}")
+    return StopNetPredictor(net, ckpt, device=device, k=k, convolve_stddev=convolve_stddev, fast=fast)
