@@ -1,0 +1,157 @@
+"""ETH/UCY pedestrian crowds: the 4-column Social-GAN files and the Social-GAN window protocol.
+
+A file holds rows ``frame_id ped_id x y`` (tab or space separated, no header). One ``Log`` per
+file: its steps are the file's unique frame ids, sorted (consecutive *annotated* frames, as
+Social-GAN counts them, not frame_id + 10), 0.4 s apart; one track per pedestrian, type
+PEDESTRIAN, extent 0.6 x 0.6 m, velocity and acceleration by finite differences, heading the
+direction of the last displacement (kept while standing, 0 before the first move); no ego, no
+map. Positions are rounded to 4 decimals, as Social-GAN's loader does.
+
+``load_eth_ucy`` cuts the benchmark windows (see its docstring).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from stopnet.config import DataConfig, data_preset
+from stopnet.data.log import Log, build_states
+from stopnet.errors import ConfigError, DataFormatError
+from stopnet.scene import Scene
+from stopnet.types import AgentType
+
+ETH_UCY_DT = 0.4  # [s] one benchmark step (2.5 Hz)
+SPLITS = ("train", "val", "test")
+
+
+def read_4col(path: str | Path) -> np.ndarray:
+    """Rows float64 [N, 4] (frame_id, ped_id, x, y) of a 4-column file.
+
+    Raises:
+        DataFormatError: naming the file for an unreadable or empty file, a row without exactly 4
+            numeric fields, non-finite values, or a pedestrian listed twice in one frame.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise DataFormatError(f"{path}: cannot read as a text file ({e})") from None
+    lines = [(n, line.split()) for n, line in enumerate(text.splitlines(), 1) if line.strip()]
+    if not lines:
+        raise DataFormatError(f"{path}: the file is empty (expected rows 'frame_id ped_id x y')")
+    rows = np.empty((len(lines), 4), np.float64)
+    for i, (n, parts) in enumerate(lines):
+        if len(parts) != 4:
+            raise DataFormatError(f"{path}: line {n} has {len(parts)} columns, expected 4 (frame_id ped_id x y)")
+        try:
+            rows[i] = [float(p) for p in parts]
+        except ValueError:
+            raise DataFormatError(f"{path}: line {n} is not numeric: {' '.join(parts)[:60]!r}") from None
+    bad = ~np.isfinite(rows).all(1)
+    if bad.any():
+        raise DataFormatError(f"{path}: line {lines[int(np.flatnonzero(bad)[0])][0]} has a NaN/inf value")
+    if (rows[:, 1] != np.round(rows[:, 1])).any():
+        raise DataFormatError(f"{path}: ped_id values must be integers (e.g. 1.0)")
+    return rows
+
+
+def load_4col(path: str | Path) -> Log:
+    """One Log for a 4-column file (see the module docstring); current_index is step 7 (the
+    first benchmark window's t = 0) or the last step of a shorter file."""
+    path = Path(path)
+    rows = read_4col(path)
+    frames, step = np.unique(rows[:, 0], return_inverse=True)
+    peds, track = np.unique(rows[:, 1].astype(np.int64), return_inverse=True)
+    A, S = len(peds), len(frames)
+    flat = track * S + step
+    if len(np.unique(flat)) != len(flat):
+        u, c = np.unique(flat, return_counts=True)
+        a, s = divmod(int(u[c > 1][0]), S)
+        raise DataFormatError(f"{path}: pedestrian {peds[a]} appears twice in frame {frames[s]:g}")
+    xy = np.zeros((A, S, 2), np.float64)
+    xy[track, step] = np.round(rows[:, 2:4], 4)
+    valid = np.zeros((A, S), bool)
+    valid[track, step] = True
+    agent_type = np.full(A, AgentType.PEDESTRIAN, np.int8)
+    return Log(
+        times=np.arange(S, dtype=np.float64) * ETH_UCY_DT,
+        states=build_states(xy, valid, agent_type, ETH_UCY_DT),
+        valid=valid,
+        agent_type=agent_type,
+        agent_id=peds.astype(np.int64),
+        ego_index=None,
+        road_points=np.zeros((0, 2), np.float32),
+        road_type=np.zeros(0, np.int8),
+        road_polyline_id=np.zeros(0, np.int32),
+        light_points=np.zeros((0, 2), np.float32),
+        light_state=np.zeros((0, S), np.int8),
+        light_valid=np.zeros((0, S), bool),
+        source="eth_ucy",
+        scene_id=path.stem,
+        current_index=min(7, S - 1),
+        dt=ETH_UCY_DT,
+        extra={"path": str(path), "first_frame": float(frames[0])},
+    ).validate()
+
+
+def window_scenes(log: Log, config: DataConfig, min_peds: int = 2) -> list[Scene]:
+    """The Social-GAN windows of one log.
+
+    A window spans the frames from the first history step to the last future step of ``config``
+    (8 + 12 = 20 consecutive frames for the ``eth_ucy`` preset), and starts at every frame (stride
+    one). A pedestrian counts only if present at every frame of the window; windows with fewer
+    than ``min_peds`` such pedestrians are skipped. Each window is a world-frame Scene holding just
+    those pedestrians (scene id ``<file stem>@<step of t = 0>``).
+    """
+    hist_stride = log._stride(config.history_dt, "history_dt")
+    back = (config.history_steps - 1) * hist_stride
+    ahead = max(log._stride(t, "future time") for t in config.future_times)
+    length = back + ahead + 1  # frames per window
+    if log.num_steps < length:
+        return []
+    counts = np.concatenate([np.zeros((log.num_agents, 1), np.int64), np.cumsum(log.valid, axis=1)], axis=1)
+    full = (counts[:, length:] - counts[:, :-length]) == length  # [A, windows]: present at all frames
+    starts = np.flatnonzero(full.sum(0) >= min_peds)
+    return [log.scene_at(int(s) + back, config, agents=np.flatnonzero(full[:, s])) for s in starts]
+
+
+def load_eth_ucy(
+    data_dir: str | Path,
+    scene: str,
+    split: str,
+    config: DataConfig | None = None,
+    min_peds: int = 2,
+) -> list[Scene]:
+    """Social-GAN benchmark windows of ``<data_dir>/<scene>/<split>/*.txt`` (files in name order).
+
+    The protocol (Gupta et al. 2018, ``sgan/data/trajectories.py``): 8 observed + 12 predicted
+    steps at 0.4 s, windows of 20 consecutive annotated frames with stride 1, a pedestrian counts
+    only when present at all 20 frames, and a window needs at least 2 of them. Social-GAN writes
+    the last rule as ``num_peds_considered > min_ped`` with ``min_ped=1``, i.e. the same "at least
+    2"; ``min_peds`` here is that count.
+
+    Args:
+        data_dir: a folder laid out like ``shared/data/eth_ucy`` (scene/{train,val,test}/*.txt).
+        scene: the held-out scene folder ("eth", "hotel", "univ", "zara1", ...).
+        split: "train", "val" or "test".
+        config: window sizes; default the ``eth_ucy`` preset.
+        min_peds: fewest fully observed pedestrians a window needs.
+
+    Returns:
+        World-frame Scenes (meta.has_ego False), in file order then window order.
+
+    Raises:
+        ConfigError: unknown split; DataFormatError: a missing folder, no .txt files, or a bad file.
+    """
+    if split not in SPLITS:
+        raise ConfigError(f"ETH/UCY split must be one of {SPLITS}, got {split!r}")
+    config = data_preset("eth_ucy") if config is None else config
+    folder = Path(data_dir) / scene / split
+    if not folder.is_dir():
+        raise DataFormatError(f"{folder}: no such ETH/UCY split folder (expected <data_dir>/<scene>/<split>/*.txt)")
+    files = sorted(folder.glob("*.txt"))
+    if not files:
+        raise DataFormatError(f"{folder}: no 4-column .txt files")
+    return [s for f in files for s in window_scenes(load_4col(f), config, min_peds)]
