@@ -240,7 +240,7 @@ def trajectories_along(
     s0, d0 = float(s0), float(d0)
     v, a = np.asarray(speeds, np.float64), np.asarray(accels, np.float64)
     lat_t, spd_t = np.asarray(lateral_target, np.float64), np.asarray(speed_target, np.float64)
-    M, n, dt = v.shape[0], config.steps, config.dt
+    M, dt = v.shape[0], config.dt
     jerk = np.diff(np.concatenate([np.full((M, 1), state.accel), a], axis=1), axis=1) / dt
     ds = 0.5 * (np.concatenate([np.full((M, 1), max(state.speed, 0.0)), v[:, :-1]], axis=1) + v) * dt
     prog = np.cumsum(ds, axis=1)  # [M, N]

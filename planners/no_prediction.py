@@ -3,7 +3,8 @@
 The planner keeps to the route centre line and follows the nearest agent ahead inside the
 ego's corridor (|lateral offset| below half the two widths plus a margin, within the look-ahead),
 using the Intelligent Driver Model with that agent's current speed along the route.
-Pedestrians in the corridor (with a wider margin) are stopped obstacles. It ignores any
+Pedestrians in the corridor (with a wider margin) are stopped obstacles, and so is a red stop
+line on the route (``info["leader"] == -2``). It ignores any
 prediction it is given: what it sees now is all it uses.
 """
 
@@ -17,6 +18,7 @@ import numpy as np
 from planners.base import Plan, default_route, ego_state
 from planners.candidates import CandidateConfig, RoutePath, trajectories_along
 from planners.control import ControllerConfig, TrackingController
+from planners.rules import stop_line_gap
 from stopnet.prediction import Prediction
 from stopnet.scene import LENGTH, VX, VY, WIDTH, Scene, X, Y
 from stopnet.types import AgentType
@@ -37,6 +39,7 @@ class IDMConfig:
         lookahead: farthest leader considered [m].
         corridor_margin: lateral margin of the corridor for vehicles [m].
         pedestrian_margin: lateral margin for pedestrians [m].
+        respect_lights: stop at red (and stoppable yellow) lights on the route (``planners.rules``).
     """
 
     max_speed: float = 10.0  # [m/s]
@@ -49,6 +52,7 @@ class IDMConfig:
     lookahead: float = 60.0  # [m]
     corridor_margin: float = 0.5  # [m]
     pedestrian_margin: float = 1.0  # [m]
+    respect_lights: bool = True
 
 
 def idm_accel(v: np.ndarray, gap: np.ndarray, v_lead: np.ndarray, cfg: IDMConfig) -> np.ndarray:
@@ -111,6 +115,13 @@ class NoPredictionPlanner:
         path = RoutePath(default_route(state) if route is None else route)
         s_ego, _ = path.project(state.xy)
         gap, v_lead, lead = self.leader(scene, path, float(s_ego), state.length, state.width)
+        stop = (
+            stop_line_gap(scene, path, state, yellow_brake=self.config.comfort_brake)
+            if self.config.respect_lights
+            else np.inf
+        )
+        if stop < gap:  # a red stop line is the nearest "leader", standing still
+            gap, v_lead, lead = stop, 0.0, -2
         # Roll IDM forward against a leader moving on at constant speed.
         cc = self.candidates
         v, g = max(state.speed, 0.0), gap

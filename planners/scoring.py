@@ -10,7 +10,7 @@ footprint). The total cost of candidate m is
   + accel * mean((a / max_accel)^2) + jerk * mean((j / max_jerk)^2)
   + lateral * mean((kappa v^2 / max_lateral_accel)^2)
   + lane * mean((d / lane_width)^2) + switch * |d* - previous d*| / lane_width
-  + infeasible * [not feasible]
+  + infeasible * [not feasible] + red_light * [crosses a red stop line within the horizon]
 
 Dimension letters: M candidates, N candidate steps, S check times, C occupancy classes.
 """
@@ -25,6 +25,7 @@ import numpy as np
 from planners.base import EgoState, Plan, default_route, ego_state
 from planners.candidates import CandidateConfig, Candidates, RoutePath, generate_candidates
 from planners.control import ControllerConfig, TrackingController
+from planners.rules import stop_line_gap
 from stopnet.config import DataConfig
 from stopnet.errors import ConfigError
 from stopnet.prediction import Prediction
@@ -42,6 +43,8 @@ class ScoringConfig:
         lane: weight of the mean squared offset from the route [in lane widths].
         switch: weight of changing the lateral target from the previous plan.
         infeasible: cost added to candidates beyond the steering / lateral-acceleration limits.
+        red_light: cost added to candidates whose front bumper passes a stop line at red
+            (``planners.rules.stop_line_gap``); 0 disables the light rule.
         discount: gamma per second of the risk term (far predictions count less).
         check_stride: check the footprint every this many candidate steps (2 x 0.1 s = 0.2 s).
         lane_width: [m].
@@ -57,6 +60,7 @@ class ScoringConfig:
     lane: float = 0.6
     switch: float = 0.3
     infeasible: float = 1000.0
+    red_light: float = 100.0
     discount: float = 0.8  # [1/s]
     check_stride: int = 2
     lane_width: float = 3.5  # [m]
@@ -113,8 +117,8 @@ class CandidatePlanner:
         raise NotImplementedError
 
     # -------------------------------------------------------------- shared part
-    def motion_costs(self, cands: Candidates) -> dict[str, np.ndarray]:
-        """Cost terms [M] that do not depend on other agents."""
+    def motion_costs(self, cands: Candidates, stop_gap: float = np.inf) -> dict[str, np.ndarray]:
+        """Cost terms [M] that do not depend on other agents (``stop_gap``: metres to a red stop line)."""
         w, cc = self.scoring, self.candidates
         terms = {
             "progress": -w.progress * cands.progress[:, -1] / (cc.max_speed * cc.horizon),
@@ -123,6 +127,7 @@ class CandidatePlanner:
             "lateral": w.lateral * np.mean((cands.curvature * cands.speeds**2 / cc.max_lateral_accel) ** 2, axis=1),
             "lane": w.lane * np.mean((cands.offsets / w.lane_width) ** 2, axis=1),
             "infeasible": np.where(cands.feasible, 0.0, w.infeasible),
+            "red_light": np.where(cands.progress[:, -1] > stop_gap, w.red_light, 0.0),
         }
         prev = self._last_lateral
         terms["switch"] = (
@@ -140,7 +145,8 @@ class CandidatePlanner:
         risk, extra_timing = self.collision_risk(scene, prediction, cands, state)
         t2 = time.perf_counter()
         weight = self.scoring.discount**self.check_times * (self.scoring.check_stride * self.candidates.dt)  # [S]
-        terms = self.motion_costs(cands)
+        gap = stop_line_gap(scene, path, state, self.scoring.lane_width / 2) if self.scoring.red_light else np.inf
+        terms = self.motion_costs(cands, gap)
         terms["collision"] = self.scoring.collision * (risk * weight).sum(1)
         total = sum(terms.values())
         best = int(np.argmin(total))
@@ -164,6 +170,7 @@ class CandidatePlanner:
                 "feasible": int(cands.feasible.sum()),
                 "candidates": cands.num,
                 "max_risk": float(risk[best].max()) if risk.size else 0.0,
+                "stop_line_gap": gap,
             },
         )
 

@@ -12,10 +12,13 @@ from stopnet.types import AgentType
 CFG = data_preset("small")
 
 
-def make_scene(ego_speed: float = 8.0, agents: list[tuple] = (), future: bool = False) -> Scene:
+def make_scene(
+    ego_speed: float = 8.0, agents: list[tuple] = (), future: bool = False, lights: list[tuple] = ()
+) -> Scene:
     """A scene with the ego at the origin heading +x and ``agents`` = (x, y, heading, speed, type[, length, width]).
 
     Every agent moved at constant velocity over the history; with ``future`` its future continues so.
+    ``lights`` = (x, y, LightState) stop points, in that state over the whole history.
     """
     rows = [(0.0, 0.0, 0.0, ego_speed, AgentType.VEHICLE, 5.0, 2.0)]
     for a in agents:
@@ -40,7 +43,12 @@ def make_scene(ego_speed: float = 8.0, agents: list[tuple] = (), future: bool = 
         agent_type=np.array([r[4] for r in rows], np.int8),
         agent_is_ego=np.arange(A) == 0,
         agent_id=np.arange(A, dtype=np.int64),
-        **empty_map(H),
+        **{
+            **empty_map(H),
+            "light_points": np.array([[(x, y)] * H for x, y, _ in lights], np.float32).reshape(-1, H, 2),
+            "light_state": np.array([[s] * H for _, _, s in lights], np.int8).reshape(-1, H),
+            "light_valid": np.ones((len(lights), H), bool),
+        },
         meta=SceneMeta("test", "test", CFG.history_dt, CFG.future_times, frame="scene"),
     ).validate()
 

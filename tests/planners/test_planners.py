@@ -118,3 +118,19 @@ def test_no_prediction_brakes_behind_a_stopped_vehicle():
     # Following a leader at the same speed at a large gap: no hard braking.
     follow = planner.plan(make_scene(8.0, [(40.0, 0.0, 0.0, 8.0, V)]), None, ROUTE)
     assert follow.info["leader_speed"] == pytest.approx(8.0) and follow.control[0] > -1.0
+
+
+def test_every_planner_stops_at_a_red_light_on_its_route():
+    from stopnet.types import LightState
+
+    red = make_scene(8.0, lights=[(25.0, 0.0, LightState.RED), (25.0, 7.0, LightState.GREEN)])
+    green = make_scene(8.0, lights=[(25.0, 0.0, LightState.GREEN)])
+    empty = grid_prediction(occupancy_block(1e3, 1e3, 1e3, 1e3))
+    for planner in (OccupancyPlanner(CFG), NoPredictionPlanner()):
+        stop = planner.plan(red, empty, ROUTE)
+        assert stop.trajectory[:, 0].max() + 2.5 <= 25.0 + 1e-6 and stop.control[0] < 0
+        go = planner.plan(green, empty, ROUTE)
+        assert go.trajectory[-1, 0] > 40.0 and go.control[0] > 0
+    # A yellow light too close to stop for is passed.
+    yellow = make_scene(8.0, lights=[(4.0, 0.0, LightState.YELLOW)])
+    assert NoPredictionPlanner().plan(yellow, None, ROUTE).control[0] > 0
