@@ -23,7 +23,7 @@ import logging
 import math
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -39,7 +39,7 @@ from stopnet.metrics import (
     trajectory_errors,
 )
 from stopnet.occupancy import agent_occupancy_class, future_occupancy, trajectories_to_occupancy
-from stopnet.prediction import PREDICTORS, Predictor, make_predictor
+from stopnet.prediction import PREDICTORS, Prediction, Predictor, make_predictor
 from stopnet.scene import Scene, to_scene_frame
 from stopnet.scene_io import atomic_write_text
 
@@ -64,8 +64,9 @@ def evaluate(
     k: int,
     horizons: Sequence[float] = HORIZONS,
     progress: bool = True,
+    visit: Callable[[int, Scene, Prediction], None] | None = None,
 ) -> dict:
-    """Predict every scene and score it.
+    """Predict every scene and score it; ``visit(index, scene, prediction)`` sees each scene-frame scene.
 
     Returns:
         {"minADE", "minFDE", "MR@1m", "MR@2m", "num_agents", "num_agents_final", "num_scenes",
@@ -82,6 +83,8 @@ def evaluate(
         pred = predictor.predict(scene)
         latency.append(time.perf_counter() - t0)
         pred.validate(scene, name=predictor.name)
+        if visit is not None:
+            visit(len(latency) - 1, scene, pred)
         if future_times is None:
             future_times = scene.meta.future_times
         elif tuple(scene.meta.future_times) != tuple(future_times):
@@ -233,6 +236,22 @@ def format_table(result: dict) -> str:
     return "\n".join(lines)
 
 
+def plotter(folder: Path, count: int, config: DataConfig) -> Callable[[int, Scene, Prediction], None]:
+    """A ``visit`` callback saving ``<folder>/<scene id>.png`` (ground-truth vs predicted) for the first ``count`` scenes."""
+    from stopnet.viz import save_scene_png
+
+    def visit(index: int, scene: Scene, pred: Prediction) -> None:
+        if index < count:
+            gt = future_occupancy(scene, config) if scene.meta.has_ego else None
+            name = "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in scene.meta.scene_id)
+            path = save_scene_png(
+                folder / f"{scene.meta.source}_{name}.png", scene, prediction=pred, gt_occupancy=gt, config=config
+            )
+            log.info("wrote %s", path)
+
+    return visit
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m eval.open_loop", description=__doc__.split("\n\n")[0])
     p.add_argument("--dataset", choices=DATASETS, required=True, help="which data to evaluate on")
@@ -258,6 +277,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--agents", default="200", help="sim: agents per scene, N or LO:HI (default: 200)")
     p.add_argument("--limit", type=int, help="evaluate only the first N scenes")
     p.add_argument("--json", help="write the result JSON here (atomically)")
+    p.add_argument("--plot-dir", help="save Fig. 8-style PNGs (stopnet.viz) of the first --plot-scenes scenes here")
+    p.add_argument("--plot-scenes", type=int, default=4, help="how many scenes --plot-dir draws (default: 4)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -271,7 +292,8 @@ def main(argv: list[str] | None = None) -> int:
         scenes = load_dataset(args, config)
         if args.limit is not None:
             scenes = scenes[: args.limit]
-        result = evaluate(scenes, predictor, config, k, progress=not args.quiet)
+        visit = None if args.plot_dir is None else plotter(Path(args.plot_dir), args.plot_scenes, config)
+        result = evaluate(scenes, predictor, config, k, progress=not args.quiet, visit=visit)
     except StopNetError as e:
         log.error("%s", e)
         return 2

@@ -70,3 +70,46 @@ def test_main_on_sim_shards_writes_json(scene_factory, tmp_path, capsys):
 def test_main_reports_bad_input_with_exit_code(tmp_path):
     assert main(["--dataset", "sim", "--data-dir", str(tmp_path), "--quiet"]) == 2  # no shards
     assert main(["--dataset", "eth_ucy", "--predictor", "no_such_predictor", "--data-dir", str(tmp_path)]) == 2
+
+
+def _write_eth_ucy_folder(root):
+    """One 20-frame window, 2 pedestrians at 1 m/s: one keeps going, the other stops at the last observation."""
+    rows = []
+    for i in range(20):
+        rows.append((10 * i, 1.0, 0.4 * i, 0.0))
+        rows.append((10 * i, 2.0, 5.0, 0.4 * min(i, 7)))
+    folder = root / "toy" / "test"
+    folder.mkdir(parents=True)
+    (folder / "toy.txt").write_text("".join(f"{f:.1f}\t{p:.1f}\t{x:.4f}\t{y:.4f}\n" for f, p, x, y in rows))
+    return root
+
+
+def test_main_on_a_tiny_eth_ucy_folder(tmp_path):
+    pytest.importorskip("stopnet.data.eth_ucy")
+    root = _write_eth_ucy_folder(tmp_path / "eth_ucy")
+    out = tmp_path / "toy.json"
+    rc = main(["--dataset", "eth_ucy", "--data-dir", str(root), "--scene", "toy", "--json", str(out), "--quiet"])
+    assert rc == 0
+    r = json.loads(out.read_text())
+    # Pedestrian 1 is exact; pedestrian 2's CV error at step j is 0.4 (j + 1) m: ADE 2.6, FDE 4.8.
+    assert r["num_agents"] == 2 and r["num_scenes"] == 1 and r["k"] == 20
+    assert r["minADE"] == pytest.approx(1.3, abs=1e-5) and r["minFDE"] == pytest.approx(2.4, abs=1e-5)
+    assert r["MR@1m"] == 0.5 and r["MR@2m"] == 0.5
+    assert "occupancy" not in r  # no ego: trajectories only
+    assert (r["dataset"], r["scene"], r["split"], r["predictor"], r["model"]) == (
+        "eth_ucy",
+        "toy",
+        "test",
+        "constant_velocity",
+        None,
+    )
+
+
+def test_main_writes_plots(scene_factory, tmp_path):
+    save_scenes(tmp_path / "shards" / "shard-00000.npz", [_scene(scene_factory, 1.5)])
+    rc = main(
+        ["--dataset", "sim", "--data-dir", str(tmp_path / "shards"), "--plot-dir", str(tmp_path / "png"), "--quiet"]
+    )
+    assert rc == 0
+    pngs = list((tmp_path / "png").glob("*.png"))
+    assert len(pngs) == 1 and pngs[0].read_bytes()[:4] == b"\x89PNG"
