@@ -299,7 +299,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     result = {
         "dataset": args.dataset,
-        "scene": args.scene,
+        "scene": args.scene or (Path(args.data_dir).name if args.data_dir and args.dataset != "eth_ucy" else None),
         "split": args.split if args.dataset == "eth_ucy" else None,
         "predictor": args.predictor,
         "model": args.model,

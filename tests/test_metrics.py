@@ -282,3 +282,21 @@ def test_horizon_step_nearest():
     assert horizon_step((0.6, 1.2, 3.0, 6.0), 3.0) == 2
     assert horizon_step((0.4, 2.8, 3.2, 4.8), 6.0) == 3
     assert horizon_step((0.4, 2.8, 3.2, 4.8), 3.0) == 1  # tie -> the earlier step
+
+
+def test_permutation_and_padding_change_nothing():
+    rng = np.random.default_rng(7)
+    A, K, T = 10, 4, 6
+    pred, prob = rng.normal(0, 2, (A, K, T, 2)), rng.dirichlet(np.ones(K), A)
+    gt, valid = rng.normal(0, 2, (A, T, 2)), rng.random((A, T)) > 0.3
+    ref = trajectory_metrics(pred, prob, gt, valid)
+    perm = rng.permutation(A)
+    assert trajectory_metrics(pred[perm], prob[perm], gt[perm], valid[perm]) == pytest.approx(ref)
+    pad = 3  # padded agents: garbage predictions, no valid ground truth
+    padded = trajectory_metrics(
+        np.concatenate([pred, rng.normal(0, 50, (pad, K, T, 2))]),
+        np.concatenate([prob, np.full((pad, K), 1 / K)]),
+        np.concatenate([gt, np.full((pad, T, 2), np.nan)]),
+        np.concatenate([valid, np.zeros((pad, T), bool)]),
+    )
+    assert padded == pytest.approx(ref)
