@@ -3,5 +3,6 @@
 Each module below registers one or more names with ``register_predictor``; add a line per module.
 """
 
-from stopnet.predictors import constant_velocity, oracle  # noqa: F401
-from stopnet.predictors import stopnet_model  # noqa: F401
+import stopnet.predictors.constant_velocity  # noqa: F401
+import stopnet.predictors.oracle  # noqa: F401
+import stopnet.predictors.stopnet_model  # noqa: F401
