@@ -1,0 +1,134 @@
+"""The training CLI: a run, resume-after-kill equality, export, data-parallel equality (slow)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from conftest import tiny_config, write_sim_dir
+
+from stopnet import train
+from stopnet.checkpoint import load_checkpoint
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture
+def setup(tmp_path):
+    data = write_sim_dir(tmp_path / "data", 12)
+    cfg = tmp_path / "cfg.json"
+    cfg.write_text(json.dumps(tiny_config().to_dict()))
+    return data, cfg
+
+
+def _args(data, cfg, out, *extra):
+    return [
+        "--config",
+        str(cfg),
+        "--data",
+        f"sim:{data}",
+        "--out",
+        str(out),
+        "--batch-size",
+        "2",
+        "--quiet",
+        "--threads",
+        "1",
+        *extra,
+    ]
+
+
+def _assert_same_state(a: Path, b: Path):
+    ca, cb = load_checkpoint(a), load_checkpoint(b)
+    assert ca.train_state["step"] == cb.train_state["step"]
+    assert ca.state_dict.keys() == cb.state_dict.keys()
+    for k in ca.state_dict:
+        torch.testing.assert_close(ca.state_dict[k], cb.state_dict[k], rtol=0, atol=0, msg=k)
+    for pid, st in ca.optimizer_state["state"].items():
+        for name, v in st.items():
+            torch.testing.assert_close(
+                torch.as_tensor(v), torch.as_tensor(cb.optimizer_state["state"][pid][name]), rtol=0, atol=0
+            )
+
+
+def test_resume_after_stop_matches_uninterrupted_run(setup, tmp_path):
+    data, cfg = setup
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    assert train.main(_args(data, cfg, full, "--steps", "6", "--ckpt-every", "2", "--no-eval")) == 0
+    # Stop after step 5 with the last checkpoint at step 4, as if killed between checkpoints.
+    assert train.main(_args(data, cfg, cut, "--steps", "6", "--ckpt-every", "2", "--stop-after", "5")) == 0
+    assert load_checkpoint(cut / "last.safetensors").train_state["step"] == 4
+    assert train.main(_args(data, cfg, cut, "--steps", "6", "--ckpt-every", "2", "--resume", "--no-eval")) == 0
+    _assert_same_state(full / "last.safetensors", cut / "last.safetensors")
+
+
+def test_final_checkpoint_records_metrics_and_exports(setup, tmp_path):
+    data, cfg = setup
+    out = tmp_path / "run"
+    assert train.main(_args(data, cfg, out, "--steps", "3", "--ckpt-every", "10")) == 0
+    ckpt = load_checkpoint(out / "model.safetensors")
+    assert ckpt.optimizer_state is None and ckpt.meta["steps"] == 3
+    assert ckpt.meta["data"]["spec"] == f"sim:{data}" and ckpt.meta["data"]["eval_scenes"] >= 1
+    m = ckpt.meta["metrics"]
+    assert m["model"]["num_agents"] > 0 and "minADE" in m["constant_velocity"] and "occupancy_ce" in m
+    dst = train.export(out / "model.safetensors", "unit", models_dir=tmp_path / "models")
+    assert dst.is_file() and dst.with_suffix(".json").is_file()
+    assert (tmp_path / "runs").exists() is False
+
+
+def test_resume_refuses_other_config(setup, tmp_path):
+    data, cfg = setup
+    out = tmp_path / "run"
+    train.main(_args(data, cfg, out, "--steps", "2", "--ckpt-every", "1", "--no-eval"))
+    from stopnet.errors import CheckpointError
+
+    with pytest.raises(CheckpointError, match="different config"):
+        train.main(_args(data, cfg, out, "--steps", "3", "--resume", "--variant", "T"))
+
+
+@pytest.mark.slow
+def test_sigkill_then_resume_matches_uninterrupted_run(setup, tmp_path):
+    data, cfg = setup
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    steps = ["--steps", "30", "--ckpt-every", "3", "--no-eval"]
+    train.main(_args(data, cfg, full, *steps))
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen([sys.executable, "-m", "stopnet.train", *_args(data, cfg, cut, *steps)], env=env, cwd=REPO)
+    deadline = time.time() + 120
+    while not (cut / "last.json").exists() and time.time() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    killed_at = load_checkpoint(cut / "last.safetensors").train_state["step"]
+    assert 0 < killed_at < 30
+    assert train.main(_args(data, cfg, cut, *steps, "--resume")) == 0
+    _assert_same_state(full / "last.safetensors", cut / "last.safetensors")
+
+
+@pytest.mark.slow
+def test_ddp_two_processes_match_one_process_with_accumulation(setup, tmp_path):
+    data, cfg = setup
+    torchrun = shutil.which("torchrun", path=str(Path(sys.executable).parent))
+    if torchrun is None:
+        pytest.skip("torchrun not installed")
+    one, two = tmp_path / "one", tmp_path / "two"
+    common = ["--steps", "4", "--ckpt-every", "4", "--no-eval"]
+    train.main(_args(data, cfg, one, *common, "--grad-accum", "2"))
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    cmd = [torchrun, "--standalone", "--nproc_per_node", "2", "-m", "stopnet.train", *_args(data, cfg, two, *common)]
+    subprocess.run(cmd, env=env, cwd=REPO, check=True, timeout=300)
+    a, b = load_checkpoint(one / "last.safetensors"), load_checkpoint(two / "last.safetensors")
+    assert b.meta["world_size"] == 2
+    for k, v in a.state_dict.items():
+        if "running" in k or "num_batches" in k:
+            continue  # BatchNorm running statistics: rank 0's micro-batch only under DDP
+        torch.testing.assert_close(v, b.state_dict[k], rtol=1e-4, atol=1e-5, msg=k)
