@@ -173,7 +173,8 @@ def build_predictor(args: argparse.Namespace) -> tuple[Predictor, DataConfig]:
 
     A predictor that carries its own ``data_config`` (e.g. a trained model) decides the config;
     an explicit --config that disagrees with it is an error. Otherwise --config (default
-    "eth_ucy" for ETH/UCY, "small" elsewhere) is passed as ``data_config=`` to factories that take it.
+    "eth_ucy" for ETH/UCY, "small" elsewhere) is passed as ``data_config=`` to factories that take
+    it (to model-backed factories, those with a ``model`` parameter, only when given explicitly).
     """
     import stopnet.predictors  # noqa: F401  (registers the built-in predictors)
 
@@ -186,7 +187,8 @@ def build_predictor(args: argparse.Namespace) -> tuple[Predictor, DataConfig]:
         if factory is not None and "model" not in params:
             raise ConfigError(f"--model: predictor {args.predictor!r} takes no model")
         kwargs["model"] = args.model
-    elif "data_config" in params:
+    # A model-backed predictor brings its own config: pass ours only when the user asked for one.
+    if "data_config" in params and ("model" not in params or args.config is not None):
         kwargs["data_config"] = config
     predictor = make_predictor(args.predictor, **kwargs)
     own = getattr(predictor, "data_config", None)

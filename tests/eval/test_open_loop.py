@@ -113,3 +113,43 @@ def test_main_writes_plots(scene_factory, tmp_path):
     assert rc == 0
     pngs = list((tmp_path / "png").glob("*.png"))
     assert len(pngs) == 1 and pngs[0].read_bytes()[:4] == b"\x89PNG"
+
+
+def test_build_predictor_uses_a_model_backed_predictors_own_config():
+    import argparse
+
+    from eval.open_loop import build_predictor
+    from stopnet.config import DataConfig
+    from stopnet.errors import ConfigError
+    from stopnet.prediction import PREDICTORS, register_predictor
+
+    own = DataConfig(fov_m=30.0, num_pillars=10, occupancy_size=30)
+    seen = {}
+
+    class FakeModel:
+        name = "fake_model"
+        data_config = own
+
+        def predict(self, scene):
+            raise NotImplementedError
+
+    def factory(model: str = "default", data_config=None):
+        seen.update(model=model, data_config=data_config)
+        return FakeModel()
+
+    register_predictor("fake_model_for_test")(factory)
+    try:
+
+        def ns(**kw):
+            base = dict(dataset="sim", predictor="fake_model_for_test", model=None, config=None)
+            return argparse.Namespace(**{**base, **kw})
+
+        _, config = build_predictor(ns(model="ckpt"))
+        assert config == own and seen == {"model": "ckpt", "data_config": None}
+        with pytest.raises(ConfigError, match="differs"):
+            build_predictor(ns(config="small"))
+        assert seen["data_config"] == SMALL  # an explicit --config is handed to the factory
+        _, config = build_predictor(ns(predictor="constant_velocity", config="eth_ucy"))
+        assert config == data_preset("eth_ucy")
+    finally:
+        PREDICTORS.pop("fake_model_for_test")
