@@ -1,0 +1,57 @@
+"""make_predictor("stopnet", ...): a trained run behind the Predictor interface."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from conftest import make_scene, tiny_config, write_sim_dir
+
+from stopnet import train
+from stopnet.errors import CheckpointError, SceneError
+from stopnet.prediction import make_predictor
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pred")
+    data = write_sim_dir(root / "data", 10)
+    out = {}
+    for variant in ("TO", "T"):
+        cfg = root / f"cfg{variant}.json"
+        cfg.write_text(json.dumps(tiny_config(variant=variant).to_dict()))
+        run = root / variant
+        args = ["--config", str(cfg), "--variant", variant, "--data", f"sim:{data}", "--out", str(run)]
+        train.main([*args, "--steps", "2", "--batch-size", "2", "--quiet", "--no-eval", "--threads", "1"])
+        out[variant] = run
+    return out
+
+
+def test_predict_to_model(runs):
+    pred = make_predictor("stopnet", model=str(runs["TO"]), k=3)
+    cfg = pred.data_config
+    s = make_scene(7, num_agents=5)
+    p = pred.predict(s).validate(s, (2, cfg.future_steps, cfg.occupancy_size, cfg.occupancy_size), name="stopnet")
+    assert p.trajectories.shape == (5, 3, cfg.future_steps, 2)
+    assert np.all(np.diff(p.probabilities, axis=1) <= 1e-7)  # sorted, most likely first
+    assert {"points", "encode", "decode", "total"} <= set(p.timing)
+
+
+def test_trajectory_only_model_renders_occupancy(runs):
+    pred = make_predictor("stopnet", model=str(runs["T"] / "model.safetensors"))
+    s = make_scene(8)
+    p = pred.predict(s).validate(s, name="stopnet")
+    assert p.occupancy.shape[1] == s.future_steps and p.occupancy.max() > 0
+
+
+def test_clear_errors(runs):
+    with pytest.raises(CheckpointError, match="retrain it with: .*stopnet.train"):
+        make_predictor("stopnet", model="no-such-bundled-model")
+    pred = make_predictor("stopnet", model=str(runs["TO"]))
+    s = make_scene(9)
+    with pytest.raises(SceneError, match="frame"):
+        pred.predict(s.replace(meta=s.meta.__class__(**{**s.meta.__dict__, "frame": "world"})))
+    other = make_scene(9, cfg=tiny_config().data.__class__(history_steps=5, future_times=(1.0, 2.0, 3.0)))
+    with pytest.raises(SceneError, match="needs H=3"):
+        pred.predict(other)
