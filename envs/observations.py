@@ -1,0 +1,119 @@
+"""Observation builders: kinematics vectors and occupancy images, both in the scene frame.
+
+* ``kinematics``: float32 [(1 + N) * 11] (a flattened [1 + N, 11] table, as SB3's MlpPolicy wants), row 0 the ego, then the N nearest agents in the FOV;
+  features (presence, x, y, vx, vy, cos h, sin h, length, width, is_pedestrian, is_cyclist),
+  positions divided by fov/2, velocities by 30 m/s, sizes by 10 m, all clipped to [-1, 1].
+* ``occupancy``: uint8 [C + 1, H, W]: current occupancy per class, then the drivable area.
+* ``predicted_occupancy``: uint8 [C * T + C + 1, H, W]: predicted occupancy per class and future
+  step (class-major), current occupancy per class, drivable area. Values are 255 * probability.
+
+Image layout is channels-first [C, H, W] with row i along +y (``stopnet.grid``), as SB3's
+CnnPolicy takes it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from gymnasium import spaces
+
+from stopnet.config import DataConfig
+from stopnet.errors import ConfigError
+from stopnet.grid import Grid
+from stopnet.occupancy import current_occupancy, rasterize_boxes
+from stopnet.scene import HEADING, LENGTH, VX, VY, WIDTH, Scene, X, Y
+from stopnet.types import AgentType
+
+OBSERVATIONS = ("kinematics", "occupancy", "predicted_occupancy")
+KINEMATICS_FEATURES = 11
+
+
+def observation_space(mode: str, config: DataConfig, kinematics_agents: int) -> spaces.Space:
+    """The gymnasium space of an observation mode."""
+    S, C, T = config.occupancy_size, config.num_occupancy_classes, config.future_steps
+    if mode == "kinematics":
+        return spaces.Box(-1.0, 1.0, ((kinematics_agents + 1) * KINEMATICS_FEATURES,), np.float32)
+    if mode == "occupancy":
+        return spaces.Box(0, 255, (C + 1, S, S), np.uint8)
+    if mode == "predicted_occupancy":
+        return spaces.Box(0, 255, (C * T + C + 1, S, S), np.uint8)
+    raise ConfigError(f"unknown observation {mode!r}; choose one of {list(OBSERVATIONS)}")
+
+
+def kinematics(
+    ids: np.ndarray, kinds: np.ndarray, states: np.ndarray, ego_id: int, config: DataConfig, num: int
+) -> np.ndarray:
+    """float32 [(1 + num) * 11]: the ego row, then the ``num`` nearest agents inside the FOV (flattened).
+
+    Args:
+        ids, kinds, states: one snapshot's agents (world frame, ego included; see envs.scene_builder).
+    """
+    e = int(np.flatnonzero(ids == ego_id)[0])
+    ex, ey, eh = (float(v) for v in states[e, [X, Y, HEADING]])
+    c, s = np.cos(eh), np.sin(eh)
+    d = states[:, [X, Y]].astype(np.float64) - (ex, ey)
+    x, y = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+    vx = c * states[:, VX] + s * states[:, VY]
+    vy = -s * states[:, VX] + c * states[:, VY]
+    h = states[:, HEADING] - eh
+    half = config.fov_m / 2
+    inside = (np.abs(x) < half) & (np.abs(y) < half)
+    inside[e] = False
+    others = np.flatnonzero(inside)
+    rows = np.r_[e, others[np.argsort(np.hypot(x[others], y[others]), kind="stable")][:num]]
+    feats = np.stack(
+        [
+            np.ones(rows.size),
+            x[rows] / half,
+            y[rows] / half,
+            vx[rows] / 30.0,
+            vy[rows] / 30.0,
+            np.cos(h[rows]),
+            np.sin(h[rows]),
+            states[rows, LENGTH] / 10.0,
+            states[rows, WIDTH] / 10.0,
+            kinds[rows] == AgentType.PEDESTRIAN,
+            kinds[rows] == AgentType.CYCLIST,
+        ],
+        axis=1,
+    )
+    out = np.zeros((num + 1, KINEMATICS_FEATURES), np.float32)
+    out[: rows.size] = np.clip(feats, -1.0, 1.0)
+    return out.reshape(-1)
+
+
+class DrivableRaster:
+    """The drivable area rasterised once in the world frame, sampled at any ego pose.
+
+    Args:
+        boxes: float [n, 5] world-frame boxes whose union is the drivable area.
+        resolution_m: raster cell size [m].
+    """
+
+    def __init__(self, boxes: np.ndarray, resolution_m: float = 0.25) -> None:
+        lo = boxes[:, :2].min(0) - boxes[:, 3:5].max() if len(boxes) else np.zeros(2)
+        hi = boxes[:, :2].max(0) + boxes[:, 3:5].max() if len(boxes) else np.ones(2)
+        self.centre = (lo + hi) / 2
+        size = int(min(6000, np.ceil((hi - lo).max() / resolution_m) + 2))
+        self.grid = Grid(size, size * resolution_m)
+        shifted = boxes.copy()
+        shifted[:, :2] -= self.centre
+        self.raster = rasterize_boxes(shifted, np.zeros(len(boxes), np.int64), 1, self.grid)[0]
+
+    def sample(self, origin: np.ndarray, heading: float, grid: Grid) -> np.ndarray:
+        """bool [H, W]: drivable at the cell centres of ``grid`` in the frame (origin, heading)."""
+        cc = grid.cell_centers().astype(np.float64)  # [H, W, 2] scene frame
+        c, s = np.cos(heading), np.sin(heading)
+        world = np.stack([c * cc[..., 0] - s * cc[..., 1], s * cc[..., 0] + c * cc[..., 1]], -1) + origin - self.centre
+        i, j, inside = self.grid.cell_of(world)
+        return self.raster[i, j] & inside
+
+
+def occupancy_image(scene: Scene, config: DataConfig, road: np.ndarray, predicted: np.ndarray | None) -> np.ndarray:
+    """uint8 [(C * T) + C + 1, H, W] (the predicted block only when ``predicted`` [C, T, H, W] is given)."""
+    cur = current_occupancy(scene, config)
+    parts = []
+    if predicted is not None:
+        C, T, H, W = predicted.shape
+        parts.append(predicted.reshape(C * T, H, W))
+    parts += [cur.astype(np.float32), road[None].astype(np.float32)]
+    return np.round(np.concatenate(parts, 0) * 255).astype(np.uint8)
