@@ -247,7 +247,6 @@ class CrowdWorld:
     def _place_lane_agents(self, kind: int, n: int, keep_clear: EgoObstacle | None) -> None:
         if n <= 0:
             return
-        m = self.map
         cand = self._lane_candidates(kind)
         # Oversample positions along the candidate lanes; keep a spaced subset greedily per lane.
         placed = 0
@@ -384,7 +383,7 @@ class CrowdWorld:
         gaps, vleads = [], []
         # 1. The agent ahead in the same lane, or the last one entering the next segment.
         order = np.lexsort((s, seg))
-        seg_o, s_o = seg[order], s[order]
+        seg_o = seg[order]
         same = np.r_[seg_o[1:] == seg_o[:-1], False]
         lead_o = np.where(same, np.r_[order[1:], 0], -1)
         lead = np.empty(n, np.int64)
