@@ -24,7 +24,7 @@ from pathlib import Path
 
 from stopnet.config import DataConfig
 from stopnet.data.log import Log
-from stopnet.errors import DataFormatError
+from stopnet.errors import DataFormatError, SceneError
 from stopnet.scene import Scene
 
 __all__ = ["Log", "detect_format", "load_logs", "load_scenes", "supported_files"]
@@ -109,5 +109,19 @@ def load_logs(path: str | Path) -> list[Log]:
 
 
 def load_scenes(path: str | Path, config: DataConfig) -> list[Scene]:
-    """World-frame Scenes, one per log, each cut at the log's own current index."""
-    return [log.scene_at(log.current_index, config) for log in load_logs(path)]
+    """World-frame Scenes, one per log, each cut at the log's own current index.
+
+    Raises:
+        DataFormatError: as ``load_logs``, and when a log's own current index gives no valid Scene
+            (e.g. its ego is not observed then), naming the file.
+        ConfigError: the config's strides are not whole multiples of a log's time step.
+    """
+    scenes = []
+    for log in load_logs(path):
+        try:
+            scenes.append(log.scene_at(log.current_index, config))
+        except SceneError as e:
+            raise DataFormatError(
+                f"{log.where}: no valid scene at its current index {log.current_index}: {e}"
+            ) from None
+    return scenes

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -60,6 +61,8 @@ def _table(rows: list[dict], errors: list[dict]) -> str:
 
 def summarize(path: Path) -> tuple[list[dict], list[dict]]:
     """(scene summaries, per-file errors) of a file or folder."""
+    if not path.exists():
+        raise DataFormatError(f"{path}: no such file or folder")
     is_scenario_dir = path.is_dir() and any(path.glob("scenario_*.parquet"))
     inputs = supported_files(path) if path.is_dir() and not is_scenario_dir else [path]
     if not inputs:
@@ -88,7 +91,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rows, errors = summarize(args.path)
     except DataFormatError as e:
-        parser.exit(1, f"error: {e}\n")
+        print(f"error: {e}", file=sys.stderr)
+        return 1
     print(_table(rows, errors))
     if args.json is not None:
         atomic_write_text(args.json, json.dumps({"path": str(args.path), "scenes": rows, "errors": errors}, indent=2))

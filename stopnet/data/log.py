@@ -269,20 +269,21 @@ def build_states(
         the velocities; every invalid entry is 0.
     """
     A, S = valid.shape
-    states = np.zeros((A, S, NUM_STATE), np.float64)
-    states[..., [X, Y]] = xy
-    fd_vel, _ = finite_differences(xy, valid, dt)
-    vel = fd_vel if velocity is None else np.asarray(velocity, np.float64)
-    states[..., [VX, VY]] = vel
-    states[..., [AX, AY]] = finite_differences(vel, valid, dt)[0]
-    states[..., HEADING] = heading_from_motion(fd_vel * dt, valid) if heading is None else heading
-    states[..., HEADING] = wrap_angle(states[..., HEADING])
-    default = np.array([DEFAULT_EXTENTS[int(t)] for t in range(len(AgentType))], np.float64)[np.asarray(agent_type)]
-    ext = np.broadcast_to(default[:, None], (A, S, 2)) if extent is None else np.asarray(extent, np.float64)
-    with np.errstate(invalid="ignore"):
+    # Overflowing or NaN source values (corrupt files) are caught by Log.validate, not warned about here.
+    with np.errstate(over="ignore", invalid="ignore"):
+        states = np.zeros((A, S, NUM_STATE), np.float64)
+        states[..., [X, Y]] = xy
+        fd_vel, _ = finite_differences(xy, valid, dt)
+        vel = fd_vel if velocity is None else np.asarray(velocity, np.float64)
+        states[..., [VX, VY]] = vel
+        states[..., [AX, AY]] = finite_differences(vel, valid, dt)[0]
+        states[..., HEADING] = heading_from_motion(fd_vel * dt, valid) if heading is None else heading
+        states[..., HEADING] = wrap_angle(states[..., HEADING])
+        default = np.array([DEFAULT_EXTENTS[int(t)] for t in range(len(AgentType))], np.float64)[np.asarray(agent_type)]
+        ext = np.broadcast_to(default[:, None], (A, S, 2)) if extent is None else np.asarray(extent, np.float64)
         use_default = ~(np.isfinite(ext) & (ext > 0)).all(-1)
-    states[..., [LENGTH, WIDTH]] = np.where(use_default[..., None], default[:, None], ext)
-    return np.where(valid[..., None], states, 0.0).astype(np.float32)
+        states[..., [LENGTH, WIDTH]] = np.where(use_default[..., None], default[:, None], ext)
+        return np.where(valid[..., None], states, 0.0).astype(np.float32)
 
 
 def heading_from_motion(displacement: np.ndarray, valid: np.ndarray, min_step: float = 1e-3) -> np.ndarray:

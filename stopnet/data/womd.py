@@ -137,8 +137,9 @@ def scenario_to_log(payload: bytes, where: str, path: Path | None = None) -> Log
         extent=np.stack([col["length"], col["width"]], -1),
         velocity=np.stack([col["vx"], col["vy"]], -1),
     )
-    road_points, road_type, road_polyline_id = _road_points(view, where)
-    light_points, light_state, light_valid = _lights(scen, S, where)
+    with np.errstate(over="ignore", invalid="ignore"):  # corrupt values become inf; Log.validate refuses them
+        road_points, road_type, road_polyline_id = _road_points(view, where)
+        light_points, light_state, light_valid = _lights(scen, S, where)
     extra = {"path": str(path)} if path is not None else {}
     sdc = scen.sdc_track_index if scen.HasField("sdc_track_index") else None
     return Log(

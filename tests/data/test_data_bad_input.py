@@ -1,0 +1,185 @@
+"""Every loader on truncated, bit-flipped and empty files: a DataFormatError naming the file, or
+(for flips that keep the file parseable, e.g. inside a float) scenes that pass Scene.validate."""
+
+from __future__ import annotations
+
+import tempfile
+import warnings
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from stopnet.config import data_preset
+from stopnet.data import detect_format, load_logs, load_scenes
+from stopnet.data.tfrecord import encode_record, read_records
+from stopnet.errors import DataFormatError
+
+SETTINGS = settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+AV2_ID = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
+
+
+def flip(raw: bytes, bit: int) -> bytes:
+    b = bytearray(raw)
+    b[bit // 8] ^= 1 << (bit % 8)
+    return bytes(b)
+
+
+def check_outcome(path: Path, name_in_error: str, config_name: str = "paper") -> str:
+    """Load ``path``: a DataFormatError naming the file, or valid scenes; never anything else."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # no stray numpy warnings either
+            scenes = load_scenes(path, data_preset(config_name))
+    except DataFormatError as e:
+        assert name_in_error in str(e), str(e)
+        return "error"
+    assert scenes
+    for s in scenes:
+        s.validate()
+    return "scenes"
+
+
+@pytest.fixture
+def womd_raw(shared_data) -> bytes:
+    return (shared_data / "womd_sample" / "motion_data_one_scenario.tfrecord").read_bytes()
+
+
+@SETTINGS
+@given(data=st.data())
+def test_womd_file_truncated_or_flipped_fails_the_crc(womd_raw, data):
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "s.tfrecord"
+        path.write_bytes(womd_raw[: data.draw(st.integers(0, len(womd_raw) - 1), label="cut")])
+        assert check_outcome(path, "s.tfrecord") == "error"
+        path.write_bytes(flip(womd_raw, data.draw(st.integers(0, 8 * len(womd_raw) - 1), label="bit")))
+        with pytest.raises(DataFormatError, match=r"s\.tfrecord.*(CRC mismatch|truncated)"):
+            load_logs(path)
+
+
+@SETTINGS
+@given(data=st.data())
+def test_womd_payload_corruption_behind_valid_crcs(womd_raw, data):
+    """Flip bits *inside* the payload and re-frame it with valid CRCs: the Scenario decoder itself
+    must then refuse it or produce valid scenes."""
+    payload = next(read_records_bytes(womd_raw))
+    bits = data.draw(st.lists(st.integers(0, 8 * len(payload) - 1), min_size=1, max_size=8), label="bits")
+    for bit in bits:
+        payload = flip(payload, bit)
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "p.tfrecord"
+        path.write_bytes(encode_record(payload))
+        check_outcome(path, "p.tfrecord")
+
+
+def read_records_bytes(raw: bytes):
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "x.tfrecord"
+        path.write_bytes(raw)
+        yield from read_records(path)
+
+
+@pytest.fixture
+def av2_raw(shared_data) -> tuple[bytes, bytes]:
+    folder = shared_data / "av2_sample" / "motion_forecasting" / AV2_ID
+    return (folder / f"scenario_{AV2_ID}.parquet").read_bytes(), (
+        folder / f"log_map_archive_{AV2_ID}.json"
+    ).read_bytes()
+
+
+@SETTINGS
+@given(data=st.data(), which=st.sampled_from(["parquet", "json"]), how=st.sampled_from(["truncate", "flip"]))
+def test_av2_truncated_or_flipped(av2_raw, data, which, how):
+    parquet, js = av2_raw
+    raw = parquet if which == "parquet" else js
+    bad = (
+        raw[: data.draw(st.integers(0, len(raw) - 1))]
+        if how == "truncate"
+        else flip(raw, data.draw(st.integers(0, 8 * len(raw) - 1)))
+    )
+    with tempfile.TemporaryDirectory() as d:
+        folder = Path(d) / AV2_ID
+        folder.mkdir()
+        (folder / f"scenario_{AV2_ID}.parquet").write_bytes(bad if which == "parquet" else parquet)
+        (folder / f"log_map_archive_{AV2_ID}.json").write_bytes(bad if which == "json" else js)
+        outcome = check_outcome(folder, f"{which}")
+        if how == "truncate":
+            assert outcome == "error"
+
+
+def test_av2_json_missing_keys(av2_raw, tmp_path):
+    parquet, _ = av2_raw
+    folder = tmp_path / AV2_ID
+    folder.mkdir()
+    (folder / f"scenario_{AV2_ID}.parquet").write_bytes(parquet)
+    (folder / f"log_map_archive_{AV2_ID}.json").write_text('{"lane_segments": {}}')
+    with pytest.raises(
+        DataFormatError, match=r"log_map_archive_.*missing keys \['drivable_areas', 'pedestrian_crossings'\]"
+    ):
+        load_logs(folder)
+    (folder / f"log_map_archive_{AV2_ID}.json").write_text(
+        '{"lane_segments": {"1": {"centerline": [{"x": 1}]}}, "drivable_areas": {}, "pedestrian_crossings": {}}'
+    )
+    with pytest.raises(DataFormatError, match="log_map_archive_.*not {'x': .., 'y': ..}"):
+        load_logs(folder)
+
+
+@pytest.fixture
+def eth_raw(shared_data) -> bytes:
+    return (shared_data / "eth_ucy" / "all_data" / "crowds_zara01.txt").read_bytes()[:20_000]
+
+
+@SETTINGS
+@given(data=st.data(), how=st.sampled_from(["truncate", "flip"]))
+def test_eth_ucy_truncated_or_flipped(eth_raw, data, how):
+    raw = (
+        eth_raw[: data.draw(st.integers(0, len(eth_raw) - 1))]
+        if how == "truncate"
+        else flip(eth_raw, data.draw(st.integers(0, 8 * len(eth_raw) - 1)))
+    )
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "zara.txt"
+        path.write_bytes(raw)
+        check_outcome(path, "zara.txt", "eth_ucy")
+
+
+@pytest.mark.parametrize("name", ["a.tfrecord", "b.parquet", "c.txt", "d.bin", "e.json"])
+def test_empty_files(tmp_path, name):
+    path = tmp_path / name
+    path.write_bytes(b"")
+    with pytest.raises(DataFormatError, match=f"{name}: the file is empty"):
+        load_logs(path)
+
+
+def test_wrong_formats(tmp_path, shared_data):
+    junk = tmp_path / "junk.bin"
+    junk.write_bytes(b"\x00\x01garbage" * 10)
+    with pytest.raises(DataFormatError, match="junk.bin: unknown data format"):
+        load_logs(junk)
+    txt_as_tfrecord = tmp_path / "t.tfrecord"
+    txt_as_tfrecord.write_text("0\t1.0\t1.0\t1.0\n" * 5)
+    with pytest.raises(DataFormatError, match="t.tfrecord: corrupt TFRecord at byte offset 0: length CRC mismatch"):
+        load_logs(txt_as_tfrecord)
+    tfrecord_as_txt = tmp_path / "w.txt"
+    tfrecord_as_txt.write_bytes((shared_data / "womd_sample" / "womd_scenario_input.tfrecord").read_bytes())
+    assert detect_format(tfrecord_as_txt) == "womd"  # content wins over the extension
+    parquet_as_txt = tmp_path / "p.txt"
+    parquet_as_txt.write_bytes(b"PAR1" + b"\x00" * 40)
+    with pytest.raises(DataFormatError, match="p.txt: not a readable parquet file"):
+        load_logs(parquet_as_txt)
+    with pytest.raises(DataFormatError, match="nope: no such file or folder"):
+        load_logs(tmp_path / "nope")
+    empty_dir = tmp_path / "empty_dir"
+    empty_dir.mkdir()
+    with pytest.raises(DataFormatError, match="empty_dir: no supported data files"):
+        load_logs(empty_dir)
+    other = tmp_path / "x.parquet"
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    pq.write_table(pa.table({"a": [1, 2]}), other)
+    with pytest.raises(
+        DataFormatError, match=r"x.parquet: not an AV2 motion-forecasting scenario, missing columns \['track_id'"
+    ):
+        load_logs(other)

@@ -1,0 +1,67 @@
+"""``python -m stopnet.data summarize``: table + JSON per scene, on the real samples."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+from stopnet.data.__main__ import main
+
+KEYS = {
+    "scene_id",
+    "source",
+    "file",
+    "agents",
+    "agents_by_type",
+    "road_points",
+    "light_points",
+    "history_steps",
+    "future_steps",
+}
+
+
+def test_womd_file(shared_data, tmp_path, capsys):
+    out = tmp_path / "s.json"
+    assert (
+        main(["summarize", str(shared_data / "womd_sample" / "motion_data_one_scenario.tfrecord"), "--json", str(out)])
+        == 0
+    )
+    (row,) = json.loads(out.read_text())["scenes"]
+    assert set(row) == KEYS
+    assert row["scene_id"] == "637f20cafde22ff8" and row["source"] == "womd"
+    assert row["agents"] == 83 and row["agents_by_type"] == {"vehicle": 70, "pedestrian": 10, "cyclist": 3}
+    assert (row["history_steps"], row["future_steps"]) == (11, 80)
+    assert row["light_points"] == 12 and row["road_points"] > 0
+    assert "637f20cafde22ff8" in capsys.readouterr().out
+
+
+def test_womd_folder_reports_the_tf_example(shared_data, tmp_path, capsys):
+    out = tmp_path / "s.json"
+    assert main(["summarize", str(shared_data / "womd_sample"), "--json", str(out)]) == 1
+    result = json.loads(out.read_text())
+    assert [r["agents"] for r in result["scenes"]] == [83, 257]
+    assert result["scenes"][1]["agents_by_type"] == {"vehicle": 189, "pedestrian": 68, "cyclist": 0}
+    (err,) = result["errors"]
+    assert err["file"].endswith("motion_data_one_example.tfrecord") and "tf.train.Example" in err["error"]
+    assert "ERROR" in capsys.readouterr().out
+
+
+def test_av2_and_eth(shared_data, tmp_path):
+    out = tmp_path / "a.json"
+    assert main(["summarize", str(shared_data / "av2_sample" / "motion_forecasting"), "--json", str(out)]) == 0
+    (row,) = json.loads(out.read_text())["scenes"]
+    assert row["agents"] == 58 and (row["history_steps"], row["future_steps"]) == (50, 60)
+    assert row["agents_by_type"] == {"vehicle": 32, "pedestrian": 12, "cyclist": 4, "unknown": 10}
+    assert row["light_points"] == 0
+    assert main(["summarize", str(shared_data / "eth_ucy" / "eth" / "test" / "biwi_eth.txt"), "--json", str(out)]) == 0
+    (row,) = json.loads(out.read_text())["scenes"]
+    assert row["agents_by_type"] == {"vehicle": 0, "pedestrian": 360, "cyclist": 0}
+    assert (row["history_steps"], row["future_steps"], row["road_points"]) == (8, 868, 0)
+
+
+def test_bad_path_and_module_entry(tmp_path, capsys):
+    assert main(["summarize", str(tmp_path / "missing")]) == 1
+    assert "no such file or folder" in capsys.readouterr().err
+    r = subprocess.run([sys.executable, "-m", "stopnet.data", "summarize", "--help"], capture_output=True, text=True)
+    assert r.returncode == 0 and "--json" in r.stdout
