@@ -1,0 +1,535 @@
+"""Scaling benchmark: latency vs number of agents, FLOPs and parameters per encoder (the paper's Figs. 5, 6).
+
+    python -m eval.scaling --agents 10,50,100,200,500,1000 --json eval/results/scaling.json
+
+Measured side by side in one process (every timed round calls every model once, so load changes
+hit all models alike), batch 1, after warm-up: the end-to-end latency from a Scene to a ModelOutput
+(collation, point building or rendering, encoder, backbone, heads) of
+
+* ``stopnet`` / ``stopnet_small``: StopNet at the ``paper`` / ``small`` presets, the inference fast
+  path (``stopnet.model.inference.optimize_for_inference``); rows ``*_reference`` are the plain fp32
+  model;
+* ``agent_centric_pointnet`` / ``agent_centric_vectornet``: the agent-centric baselines (same
+  decoder, bf16 autocast for fairness);
+* ``raster``: the raster baseline, rendering included, with the same fast-path treatment as StopNet.
+
+Baselines use the ``paper`` preset (same FOV and grids as ``stopnet``). FLOPs come from
+``torch.utils.flop_counter.FlopCounterMode`` on the fp32 reference models; ``flops`` / ``params`` are
+the encoder's (StopNet: pillar encoder + ResNet backbone; raster: stem + the same backbone;
+agent-centric: the per-agent scene encoder + state embedding), ``total_flops`` the whole forward.
+The run also measures this machine's fp32 and bf16 GEMM peak and the fraction the backbone reaches.
+Scenes come from the simulator (``envs.sim_dataset.generate_scenes``) at each preset's FOV.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import platform
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from torch.utils.flop_counter import FlopCounterMode
+from tqdm import tqdm
+
+from stopnet.batch import SceneBatch, collate_scenes
+from stopnet.config import DataConfig
+from stopnet.errors import ConfigError
+from stopnet.model.config import ModelConfig, model_preset
+from stopnet.model.inference import optimize_for_inference, tune_malloc
+from stopnet.model.points import build_points
+from stopnet.model.registry import build_model
+from stopnet.scene import Scene, SceneMeta
+from stopnet.scene_io import atomic_write_bytes, atomic_write_text
+from stopnet.types import AgentType
+
+log = logging.getLogger("eval.scaling")
+
+MODELS = ("stopnet", "stopnet_small", "agent_centric_pointnet", "agent_centric_vectornet", "raster")
+DEFAULT_AGENTS = (10, 50, 100, 200, 500, 1000)
+QUICK_AGENTS = (10, 50)
+
+
+@dataclass
+class Bench:
+    """One benchmarked model: how to build its input and run it."""
+
+    name: str  # row name in the JSON
+    kind: str  # registry name of the underlying model
+    cfg: ModelConfig
+    reference: nn.Module  # fp32 eval model (FLOPs, parameters)
+    run: Callable[[SceneBatch], object]  # the timed forward
+    path: str  # "optimized" or "reference"
+
+
+# ---------------------------------------------------------------------- scenes
+def synthetic_scenes(seed: int, num_scenes: int, agents: int, config: DataConfig) -> list[Scene]:
+    """Scene-frame test scenes without the simulator: a lane grid, vehicles on lanes, pedestrians beside them.
+
+    Only for tests and for developing without ``envs``; the benchmark's default is the simulator.
+    """
+    rng = np.random.default_rng(seed)
+    H, T, half = config.history_steps, config.future_steps, config.fov_m / 2
+    lanes = np.arange(-half + 5.0, half - 5.0, 10.0)  # [m] lane offsets, both axes
+    s = np.arange(-half, half, 2.0)  # [m] points every 2 m along each lane
+    road, road_id, road_type = [], [], []
+    for k, c in enumerate(lanes):
+        road += [np.stack([s, np.full_like(s, c)], -1), np.stack([np.full_like(s, c), s], -1)]
+        road_id += [np.full(s.size, 2 * k), np.full(s.size, 2 * k + 1)]
+        road_type += [np.zeros(s.size), np.zeros(s.size)]
+    road_pts = np.concatenate(road).astype(np.float32)
+    out = []
+    for n in range(num_scenes):
+        A = agents
+        ped = rng.random(A) < 0.4
+        ped[0] = False
+        horizontal = rng.random(A) < 0.5
+        lane = rng.choice(lanes, A) + np.where(ped, rng.choice([-2.5, 2.5], A), 0.0)
+        along = rng.uniform(-half * 0.9, half * 0.9, A)
+        along[0], lane[0], horizontal[0] = 0.0, lanes[np.argmin(np.abs(lanes))], True
+        direction = rng.choice([-1.0, 1.0], A)
+        direction[0] = 1.0
+        speed = np.where(ped, rng.uniform(0.5, 1.8, A), rng.uniform(2.0, 12.0, A)) * direction
+        heading = np.where(
+            horizontal, np.where(direction > 0, 0.0, np.pi), np.where(direction > 0, np.pi / 2, -np.pi / 2)
+        )
+        pos = np.where(horizontal[:, None], np.stack([along, lane], -1), np.stack([lane, along], -1))
+        pos = pos - pos[0]  # the ego at the origin
+        vel = np.stack([np.cos(heading), np.sin(heading)], -1) * np.abs(speed)[:, None]
+        t_hist = (np.arange(H) - (H - 1)) * config.history_dt
+        hist = np.zeros((A, H, 9), np.float32)
+        hist[..., :2] = pos[:, None] + vel[:, None] * t_hist[None, :, None]
+        hist[..., 2] = heading[:, None]
+        hist[..., 3] = np.where(ped, 0.7, 4.6)[:, None]
+        hist[..., 4] = np.where(ped, 0.7, 1.9)[:, None]
+        hist[..., 5:7] = vel[:, None]
+        fut = np.zeros((A, T, 3), np.float32)
+        fut[..., :2] = pos[:, None] + vel[:, None] * np.asarray(config.future_times)[None, :, None]
+        fut[..., 2] = heading[:, None]
+        ego = np.zeros(A, bool)
+        ego[0] = True
+        out.append(
+            Scene(
+                agent_history=hist,
+                agent_history_valid=np.ones((A, H), bool),
+                agent_future=fut,
+                agent_future_valid=np.ones((A, T), bool),
+                agent_type=np.where(ped, AgentType.PEDESTRIAN, AgentType.VEHICLE).astype(np.int8),
+                agent_is_ego=ego,
+                agent_id=np.arange(A, dtype=np.int64),
+                road_points=road_pts,
+                road_type=np.concatenate(road_type).astype(np.int8),
+                road_polyline_id=np.concatenate(road_id).astype(np.int32),
+                light_points=np.zeros((0, H, 2), np.float32),
+                light_state=np.zeros((0, H), np.int8),
+                light_valid=np.zeros((0, H), bool),
+                meta=SceneMeta(
+                    f"synthetic-{seed}-{n}", "synthetic", config.history_dt, config.future_times, frame="scene"
+                ),
+            ).validate()
+        )
+    return out
+
+
+def make_scenes(source: str, seed: int, num_scenes: int, agents: int, config: DataConfig) -> list[Scene]:
+    """Benchmark scenes from the simulator ("env") or ``synthetic_scenes`` ("synthetic")."""
+    if source == "synthetic":
+        return synthetic_scenes(seed, num_scenes, agents, config)
+    try:
+        from envs.sim_dataset import generate_scenes
+    except ImportError as e:
+        raise ConfigError(f"--scenes env needs envs.sim_dataset.generate_scenes ({e}); use --scenes synthetic") from e
+    return generate_scenes(seed, num_scenes, agents, config)
+
+
+# ---------------------------------------------------------------------- models
+class AutocastModel(nn.Module):
+    """Eval-mode wrapper running a model under inference mode and (optionally) CPU bf16 autocast."""
+
+    def __init__(self, model: nn.Module, dtype: torch.dtype | None) -> None:
+        super().__init__()
+        self.model, self.dtype = model.eval(), dtype
+
+    @torch.inference_mode()
+    def forward(self, batch: SceneBatch):
+        with torch.autocast("cpu", dtype=self.dtype or torch.bfloat16, enabled=self.dtype is not None):
+            return self.model(batch)
+
+
+def random_init(model: nn.Module, seed: int) -> nn.Module:
+    """Give BatchNorm layers non-trivial statistics (as after training) so folding is exercised; eval mode."""
+    g = torch.Generator().manual_seed(seed)
+    for m in model.modules():
+        if isinstance(m, nn.BatchNorm1d | nn.BatchNorm2d):
+            m.running_mean.copy_(torch.rand(m.running_mean.shape, generator=g) - 0.5)
+            m.running_var.copy_(torch.rand(m.running_var.shape, generator=g) + 0.5)
+    return model.eval()
+
+
+def build_benches(
+    stopnet_presets: dict[str, str],
+    baseline_preset: str,
+    models: list[str],
+    dtype: torch.dtype | None,
+    reference: bool,
+    compile: bool,
+) -> list[Bench]:
+    """The benchmarked models (random weights: latency and FLOPs do not depend on the values)."""
+    benches = []
+    for i, name in enumerate(models):
+        if name in stopnet_presets:
+            cfg = model_preset(stopnet_presets[name])
+            ref = random_init(build_model("stopnet", cfg), i)
+            benches.append(
+                Bench(name, "stopnet", cfg, ref, optimize_for_inference(ref, dtype=dtype, compile=compile), "optimized")
+            )
+            if reference:
+                benches.append(Bench(f"{name}_reference", "stopnet", cfg, ref, AutocastModel(ref, None), "reference"))
+        elif name == "raster":
+            cfg = model_preset(baseline_preset)
+            ref = random_init(build_model("raster", cfg), i)
+            benches.append(
+                Bench(name, "raster", cfg, ref, optimize_for_inference(ref, dtype=dtype, compile=compile), "optimized")
+            )
+        elif name.startswith("agent_centric_"):
+            kind = name.removeprefix("agent_centric_")
+            cfg = model_preset(baseline_preset)
+            ref = random_init(build_model(kind, cfg), i)
+            benches.append(Bench(name, kind, cfg, ref, AutocastModel(ref, dtype), "optimized"))
+        else:
+            raise ConfigError(f"unknown benchmark model {name!r}; choose from {MODELS}")
+    return benches
+
+
+def _params(*modules: nn.Module) -> int:
+    return int(sum(p.numel() for m in modules for p in m.parameters()))
+
+
+def count_flops(fn: Callable, *args) -> int:
+    """FLOPs of one call (FlopCounterMode: matmuls and convolutions, 2 per multiply-add)."""
+    with torch.no_grad(), FlopCounterMode(display=False) as counter:
+        fn(*args)
+    return int(counter.get_total_flops())
+
+
+def encoder_cost(bench: Bench, batch: SceneBatch) -> dict[str, int]:
+    """FLOPs and parameters of the encoder (and backbone) and of the whole model, fp32 reference."""
+    m = bench.reference
+    with torch.no_grad():
+        if bench.kind == "stopnet":
+            points = build_points(batch, bench.cfg)
+            enc_flops = count_flops(m.encoder, points)
+            bb_flops = count_flops(m.backbone, m.encoder(points))
+            enc_params, bb_params = _params(m.encoder), _params(m.backbone)
+        elif bench.kind == "raster":
+            image = m.render(batch)
+            enc_flops = count_flops(m.encoder, image)
+            bb_flops = count_flops(m.backbone, m.encoder(image))
+            enc_params, bb_params = _params(m.encoder), _params(m.backbone)
+        else:
+            enc_flops, bb_flops = count_flops(m.encode, batch), 0
+            enc_params, bb_params = _params(m.encoder, m.state), 0
+        total = count_flops(m, batch)
+    return {
+        "flops": enc_flops + bb_flops,
+        "params": enc_params + bb_params,
+        "encoder_flops": enc_flops,
+        "backbone_flops": bb_flops,
+        "encoder_params": enc_params,
+        "backbone_params": bb_params,
+        "total_flops": total,
+        "total_params": _params(m),
+    }
+
+
+# ---------------------------------------------------------------------- measurement
+def gemm_peak(dtype: torch.dtype, n: int = 2048, repeats: int = 5) -> float:
+    """Best GFLOP/s of an n x n x n matmul in ``dtype``."""
+    a, b = torch.randn(n, n).to(dtype), torch.randn(n, n).to(dtype)
+    torch.mm(a, b)
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        torch.mm(a, b)
+        best = min(best, time.perf_counter() - t0)
+    return 2 * n**3 / best / 1e9
+
+
+def backbone_throughput(bench: Bench, batch: SceneBatch, repeats: int) -> dict[str, float]:
+    """Median time and GFLOP/s of the optimized backbone alone (bf16 autocast, channels_last, BN folded)."""
+    fast = bench.run
+    model = fast.model
+    x = fast.encode_input(batch)
+    with torch.inference_mode():
+        if fast.fast_encoder is None:
+            x = model.encoder(x)
+        x = x.contiguous(memory_format=torch.channels_last)
+    flops = count_flops(bench.reference.backbone, x.float().contiguous())
+    times = []
+    with (
+        torch.inference_mode(),
+        torch.autocast("cpu", dtype=fast.dtype or torch.bfloat16, enabled=fast.dtype is not None),
+    ):
+        model.backbone(x)
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            model.backbone(x)
+            times.append(time.perf_counter() - t0)
+    t = float(np.median(times))
+    return {"backbone_ms": 1000 * t, "backbone_gflops_per_s": flops / t / 1e9, "backbone_flops": flops}
+
+
+def loadavg() -> list[float] | None:
+    try:
+        return [float(v) for v in Path("/proc/loadavg").read_text().split()[:3]]
+    except OSError:
+        return None
+
+
+def measure(
+    benches: list[Bench], scenes: dict[DataConfig, list[Scene]], warmup: int, repeats: int
+) -> dict[str, list[float]]:
+    """Interleaved timing: each round calls every model once on the next scene. -> name: times [s]."""
+    times: dict[str, list[float]] = {b.name: [] for b in benches}
+    for r in range(warmup + repeats):
+        for b in benches:
+            pool = scenes[b.cfg.data]
+            scene = pool[r % len(pool)]
+            t0 = time.perf_counter()
+            b.run(collate_scenes([scene]))
+            dt = time.perf_counter() - t0
+            if r >= warmup:
+                times[b.name].append(dt)
+    return times
+
+
+# ---------------------------------------------------------------------- plots
+def plot(rows: list[dict], out_dir: Path) -> list[Path]:
+    """Fig. 5 (encoder FLOPs and parameters, log scale) and Fig. 6 (latency vs agents) PNGs."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    names = list(dict.fromkeys(r["model"] for r in rows))
+    paths = []
+    fig, (ax_f, ax_p) = plt.subplots(1, 2, figsize=(11, 4))
+    for name in names:
+        rs = sorted((r for r in rows if r["model"] == name), key=lambda r: r["agents"])
+        if name.endswith("_reference"):
+            continue
+        ax_f.plot([r["agents"] for r in rs], [r["flops"] for r in rs], marker="o", label=name)
+    ax_f.set(xscale="log", yscale="log", xlabel="agents", ylabel="encoder FLOPs", title="(a) encoder FLOPs")
+    ax_f.grid(True, which="both", alpha=0.3)
+    ax_f.legend(fontsize=8)
+    enc = [n for n in names if not n.endswith("_reference")]
+    params = [next(r["params"] for r in rows if r["model"] == n) for n in enc]
+    ax_p.bar(range(len(enc)), params, color="tab:blue")
+    ax_p.set_xticks(range(len(enc)), enc, rotation=30, ha="right", fontsize=8)
+    ax_p.set(yscale="log", ylabel="encoder parameters", title="(b) encoder parameters")
+    fig.tight_layout()
+    paths.append(out_dir / "scaling_flops_params.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    for name in names:
+        rs = sorted((r for r in rows if r["model"] == name), key=lambda r: r["agents"])
+        x = [r["agents"] for r in rs]
+        style = "--" if name.endswith("_reference") else "-"
+        line = ax.plot(x, [r["latency_ms_p50"] for r in rs], style, marker="o", label=name)[0]
+        ax.fill_between(
+            x, [r["latency_ms_p50"] for r in rs], [r["latency_ms_p99"] for r in rs], color=line.get_color(), alpha=0.15
+        )
+    ax.set(
+        xscale="log",
+        yscale="log",
+        xlabel="agents in the scene",
+        ylabel="latency [ms] (p50, band to p99)",
+        title="End-to-end latency vs agents (batch 1, CPU)",
+    )
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    paths.append(out_dir / "scaling_latency.png")
+    fig.savefig(paths[-1], dpi=120)
+    plt.close(fig)
+    return paths
+
+
+# ---------------------------------------------------------------------- summary
+def ratio(rows: list[dict], model: str, key: str, a_hi: int, a_lo: int) -> float | None:
+    by = {r["agents"]: r[key] for r in rows if r["model"] == model}
+    if a_hi in by and a_lo in by and by[a_lo]:
+        return by[a_hi] / by[a_lo]
+    return None
+
+
+def summarize(rows: list[dict], agents: list[int]) -> dict:
+    """The issue's goal quantities, measured side by side."""
+    lo, hi = min(agents), max(a for a in agents if a <= 500) if any(a <= 500 for a in agents) else max(agents)
+    out: dict = {"range": [lo, hi]}
+    for name in sorted({r["model"] for r in rows}):
+        out[f"{name}_latency_ratio_{hi}_vs_{lo}"] = ratio(rows, name, "latency_ms_p50", hi, lo)
+        out[f"{name}_flops_ratio_{hi}_vs_{lo}"] = ratio(rows, name, "flops", hi, lo)
+    st = {r["agents"]: r for r in rows if r["model"] == "stopnet"}
+    ra = {r["agents"]: r for r in rows if r["model"] == "raster"}
+    common = sorted(set(st) & set(ra))
+    if common:
+        a = common[0]
+        out["raster_over_stopnet_encoder_flops"] = ra[a]["flops"] / st[a]["flops"]
+    if 200 in st:
+        out["stopnet_latency_ms_p50_at_200"] = st[200]["latency_ms_p50"]
+    return out
+
+
+def format_table(rows: list[dict]) -> str:
+    lines = [
+        "| model | agents | p50 [ms] | p99 [ms] | encoder GFLOP | encoder params |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['model']} | {r['agents']} | {r['latency_ms_p50']:.1f} | {r['latency_ms_p99']:.1f} | "
+            f"{r['flops'] / 1e9:.3f} | {r['params']:,} |"
+        )
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------- CLI
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m eval.scaling", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "--agents",
+        default=",".join(map(str, DEFAULT_AGENTS)),
+        help="comma-separated agent counts (default %(default)s)",
+    )
+    p.add_argument(
+        "--json", type=Path, default=Path("eval/results/scaling.json"), help="output JSON (default %(default)s)"
+    )
+    p.add_argument("--plot-dir", type=Path, default=None, help="folder for the PNGs (default: the JSON's folder)")
+    p.add_argument("--models", default=",".join(MODELS), help="comma-separated subset of %(default)s")
+    p.add_argument("--stopnet-preset", default="paper", help="model preset of the 'stopnet' row (default %(default)s)")
+    p.add_argument(
+        "--small-preset", default="small", help="model preset of the 'stopnet_small' row (default %(default)s)"
+    )
+    p.add_argument("--baseline-preset", default="paper", help="model preset of the baselines (default %(default)s)")
+    p.add_argument("--scenes", choices=("env", "synthetic"), default="env", help="scene source (default %(default)s)")
+    p.add_argument("--num-scenes", type=int, default=3, help="scenes per agent count, cycled (default %(default)s)")
+    p.add_argument("--warmup", type=int, default=3, help="untimed rounds per agent count (default %(default)s)")
+    p.add_argument("--repeats", type=int, default=20, help="timed rounds per agent count (default %(default)s)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch.get_num_threads())")
+    p.add_argument(
+        "--dtype",
+        choices=("bf16", "fp32"),
+        default="bf16",
+        help="dense-part dtype of the fast path (default %(default)s)",
+    )
+    p.add_argument("--no-reference", action="store_true", help="skip the fp32 reference rows of StopNet")
+    p.add_argument("--compile", action="store_true", help="torch.compile the dense part (slow first call)")
+    p.add_argument("--seed", type=int, default=0, help="scene seed (default %(default)s)")
+    p.add_argument(
+        "--quick", action="store_true", help=f"short run: agents {QUICK_AGENTS}, 1 warm-up, 3 repeats, 1 scene"
+    )
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    tune_malloc()
+    agents = [int(a) for a in args.agents.split(",") if a.strip()]
+    if args.quick:
+        agents = [a for a in agents if a <= max(QUICK_AGENTS)] or list(QUICK_AGENTS)
+        args.warmup, args.repeats, args.num_scenes = 1, 3, 1
+    if not agents or min(agents) < 1:
+        raise ConfigError(f"--agents needs positive counts, got {args.agents!r}")
+    models = [m.strip() for m in args.models.split(",") if m.strip()]
+    threads = args.threads or torch.get_num_threads()
+    torch.set_num_threads(threads)
+    dtype = torch.bfloat16 if args.dtype == "bf16" else None
+    load_before = loadavg()
+
+    presets = {"stopnet": args.stopnet_preset, "stopnet_small": args.small_preset}
+    benches = build_benches(presets, args.baseline_preset, models, dtype, not args.no_reference, args.compile)
+    configs = {b.cfg.data for b in benches}
+    peaks = {"fp32_gflops_per_s": gemm_peak(torch.float32), "bf16_gflops_per_s": gemm_peak(torch.bfloat16)}
+    log.info("GEMM peak: %s", peaks)
+
+    rows: list[dict] = []
+    backbone: dict = {}
+    for A in tqdm(agents, desc="agent counts"):
+        scenes = {c: make_scenes(args.scenes, args.seed + A, args.num_scenes, A, c) for c in configs}
+        times = measure(benches, scenes, args.warmup, args.repeats)
+        for b in benches:
+            scene = scenes[b.cfg.data][0]
+            batch = collate_scenes([scene])
+            t = np.asarray(times[b.name]) * 1000
+            row = {
+                "model": b.name,
+                "agents": A,
+                "agents_in_scene": int(scene.num_agents),
+                "latency_ms_p50": float(np.percentile(t, 50)),
+                "latency_ms_p99": float(np.percentile(t, 99)),
+                "latency_ms_mean": float(t.mean()),
+                "repeats": int(t.size),
+                "path": b.path,
+                "preset": next(
+                    (p for p in ("paper", "small", "tiny", "eth_ucy") if model_preset(p) == b.cfg), "custom"
+                ),
+            }
+            row.update(encoder_cost(b, batch))
+            rows.append(row)
+        if not backbone and A == min(agents):
+            for b in benches:
+                if b.name == "stopnet" and b.path == "optimized":
+                    scene = scenes[b.cfg.data][0]
+                    backbone = backbone_throughput(b, collate_scenes([scene]), max(3, args.repeats // 2))
+                    if dtype is not None:
+                        backbone["fraction_of_bf16_peak"] = (
+                            backbone["backbone_gflops_per_s"] / peaks["bf16_gflops_per_s"]
+                        )
+                    backbone["fraction_of_fp32_peak"] = backbone["backbone_gflops_per_s"] / peaks["fp32_gflops_per_s"]
+    result = {
+        "command": "python -m eval.scaling " + " ".join(argv if argv is not None else sys.argv[1:]),
+        "threads": threads,
+        "dtype": args.dtype,
+        "scenes": args.scenes,
+        "loadavg_before": load_before,
+        "loadavg_after": loadavg(),
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor(),
+            "cpu_count": os.cpu_count(),
+            "torch": torch.__version__,
+        },
+        "gemm_peak": peaks,
+        "backbone": backbone,
+        "rows": rows,
+        "summary": summarize(rows, agents),
+    }
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(args.json, json.dumps(result, indent=2))
+    plot_dir = args.plot_dir or args.json.parent
+    pngs = plot(rows, plot_dir)
+    table = format_table(rows)
+    atomic_write_bytes(args.json.with_suffix(".md"), (table + "\n").encode())
+    print(table)
+    print(json.dumps(result["summary"], indent=2))
+    log.info("wrote %s, %s", args.json, ", ".join(map(str, pngs)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
