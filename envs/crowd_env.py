@@ -20,7 +20,7 @@ import numpy as np
 from gymnasium import spaces
 from highway_env import utils as hw_utils
 from highway_env.envs.common.action import ContinuousAction
-from highway_env.road.road import Road, RoadNetwork
+from highway_env.road.road import Road
 from highway_env.vehicle.kinematics import Vehicle
 
 from envs.collision import boxes_overlap
@@ -287,8 +287,7 @@ class StopNetCrowdEnv(gym.Env):
             self.route = self.world.ego_route()
             self.route_stops = np.zeros((0, 2))
             self.ego_id = int(self.log.agent_id[self.log.ego_index])
-            road = Road(network=RoadNetwork(), np_random=rng)
-            self.ego = EgoVehicle(road, xy, heading, speed)
+            self.ego = EgoVehicle(None, xy, heading, speed)  # no highway-env lanes: the log's map is points
             self.ego.LENGTH, self.ego.WIDTH = max(length, 1.0), max(width, 0.5)
             self.goal = float(_arc_length(self.route)[-1]) if len(self.route) > 1 else 0.0
         else:

@@ -49,9 +49,10 @@ class SocialForceConfig:
 
     tau: float = 0.5  # [s] relaxation time
     radius: float = 0.3  # [m] body radius
-    ped_strength: float = 2.0  # [m/s^2]
+    ped_strength: float = 3.0  # [m/s^2]
     ped_range: float = 0.3  # [m]
-    sidestep: float = 0.6  # share of the repulsion turned into a step to the right when facing someone
+    sidestep: float = 1.0  # [m/s^2] step to the right when someone is ahead (anticipation)
+    sidestep_range: float = 1.0  # [m] decay of the sidestep with distance
     vehicle_strength: float = 8.0  # [m/s^2]
     vehicle_range: float = 0.5  # [m]
     neighbours: int = 8
@@ -542,7 +543,8 @@ class CrowdWorld:
             ahead = (-(nij * e_dir[:, None]).sum(-1)) > 0.3
             right = np.stack([e_dir[:, 1], -e_dir[:, 0]], -1)
             force += (mag[..., None] * nij).sum(1)
-            force += sf.sidestep * (np.where(ahead, mag, 0.0).sum(1))[:, None] * right
+            side = np.where(found & ahead, sf.sidestep * np.exp((2 * sf.radius - dd) / sf.sidestep_range), 0.0)
+            force += side.sum(1)[:, None] * right
         # Repulsion from the nearest vehicle boxes and the ego (closest point of each box).
         lane = np.flatnonzero(self.alive & (self.kind != PED))
         boxes = self.boxes()[lane]
