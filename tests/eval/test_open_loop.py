@@ -153,3 +153,16 @@ def test_build_predictor_uses_a_model_backed_predictors_own_config():
         assert config == data_preset("eth_ucy")
     finally:
         PREDICTORS.pop("fake_model_for_test")
+
+
+def test_main_on_generated_sim_scenes(tmp_path):
+    pytest.importorskip("envs.sim_dataset")
+    out = tmp_path / "sim.json"
+    argv = ["--dataset", "sim", "--scenes", "1", "--agents", "20", "--seed", "3", "--predictor", "oracle"]
+    assert main([*argv, "--json", str(out), "--quiet"]) == 0
+    r = json.loads(out.read_text())
+    assert r["num_scenes"] == 1 and r["dataset"] == "sim" and set(r["occupancy"]) == {"vehicle", "pedestrian"}
+    # The oracle reproduces the generator's own future exactly.
+    assert r["num_agents"] > 0 and r["minADE"] == 0.0 and r["minFDE"] == 0.0
+    for m in r["occupancy"].values():
+        assert m["overall"]["valid_steps"] == 0 or m["overall"]["SoftIoU"] == pytest.approx(1.0)
