@@ -59,13 +59,21 @@ def generate(
     if scenes < 1 or scenes_per_shard < 1:
         raise ConfigError(f"--scenes and --scenes-per-shard must be >= 1, got {scenes}, {scenes_per_shard}")
     out.mkdir(parents=True, exist_ok=True)
-    config = {"agents": list(agents), "scenes": scenes, "seed": seed, "scenes_per_shard": scenes_per_shard, "generator_config": dataclasses.asdict(gen)}
+    config = {
+        "agents": list(agents),
+        "scenes": scenes,
+        "seed": seed,
+        "scenes_per_shard": scenes_per_shard,
+        "generator_config": dataclasses.asdict(gen),
+    }
     manifest_path = out / "manifest.json"
     if manifest_path.exists():
         old = json.loads(manifest_path.read_text())
         same = json.loads(json.dumps({"config": config, "data_config": data_config.to_dict()}))
         if old.get("config") != same["config"] or old.get("data_config") != same["data_config"]:
-            raise ConfigError(f"{out} holds a dataset generated with other settings ({old.get('config')}); use another --out")
+            raise ConfigError(
+                f"{out} holds a dataset generated with other settings ({old.get('config')}); use another --out"
+            )
     n_shards = -(-scenes // scenes_per_shard)
     shards = []
     todo = []
@@ -75,7 +83,13 @@ def generate(
         shards.append(entry)
         if not (out / entry["file"]).exists():
             todo.append(entry)
-    manifest = {"config": config, "data_config": data_config.to_dict(), "shards": shards, "generator": GENERATOR, "complete": False}
+    manifest = {
+        "config": config,
+        "data_config": data_config.to_dict(),
+        "shards": shards,
+        "generator": GENERATOR,
+        "complete": False,
+    }
     atomic_write_text(manifest_path, json.dumps(manifest, indent=2))
     log.info("%d of %d shards to generate in %s", len(todo), n_shards, out)
     for entry in tqdm(todo, desc="shards", unit="shard", disable=not progress):
@@ -87,22 +101,54 @@ def generate(
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m envs.generate", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--agents", default="50:400", help="background agents per rollout: N or LOW:HIGH drawn per rollout (default 50:400)")
+    p = argparse.ArgumentParser(
+        prog="python -m envs.generate", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "--agents",
+        default="50:400",
+        help="background agents per rollout: N or LOW:HIGH drawn per rollout (default 50:400)",
+    )
     p.add_argument("--scenes", type=int, required=True, help="total number of scenes")
     p.add_argument("--seed", type=int, default=0, help="base seed; shard k uses a seed derived from it (default 0)")
     p.add_argument("--out", type=Path, required=True, help="output folder (shards + manifest.json)")
     p.add_argument("--scenes-per-shard", type=int, default=32, help="scenes per .npz shard (default 32)")
     p.add_argument("--data-config", default="small", help="DataConfig preset: small | paper | eth_ucy (default small)")
-    p.add_argument("--stride", type=float, default=GeneratorConfig.stride_s, help="seconds between scene cuts of one rollout (default 2.0)")
-    p.add_argument("--scenes-per-rollout", type=int, default=GeneratorConfig.scenes_per_rollout, help="scenes cut from one rollout (default 8)")
-    p.add_argument("--pedestrian-share", type=float, default=GeneratorConfig.pedestrian_share, help="share of pedestrians (default 0.4)")
+    p.add_argument(
+        "--stride",
+        type=float,
+        default=GeneratorConfig.stride_s,
+        help="seconds between scene cuts of one rollout (default 2.0)",
+    )
+    p.add_argument(
+        "--scenes-per-rollout",
+        type=int,
+        default=GeneratorConfig.scenes_per_rollout,
+        help="scenes cut from one rollout (default 8)",
+    )
+    p.add_argument(
+        "--pedestrian-share",
+        type=float,
+        default=GeneratorConfig.pedestrian_share,
+        help="share of pedestrians (default 0.4)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     try:
-        gen = GeneratorConfig(stride_s=args.stride, scenes_per_rollout=args.scenes_per_rollout, pedestrian_share=args.pedestrian_share)
-        manifest = generate(args.out, args.scenes, args.seed, parse_agents_arg(args.agents), data_preset(args.data_config), args.scenes_per_shard, gen, not args.quiet)
+        gen = GeneratorConfig(
+            stride_s=args.stride, scenes_per_rollout=args.scenes_per_rollout, pedestrian_share=args.pedestrian_share
+        )
+        manifest = generate(
+            args.out,
+            args.scenes,
+            args.seed,
+            parse_agents_arg(args.agents),
+            data_preset(args.data_config),
+            args.scenes_per_shard,
+            gen,
+            not args.quiet,
+        )
     except StopNetError as e:
         p.error(str(e))
     print(json.dumps({"out": str(args.out), "shards": len(manifest["shards"]), "scenes": args.scenes}))

@@ -95,7 +95,9 @@ def generate_scenes(
             maps[grid] = build_map(MapConfig(grid=grid))
         umap = maps[grid]
         static = StaticMap(umap.road_points, umap.road_type, umap.road_polyline_id, umap.light_xy.astype(np.float32))
-        world = CrowdWorld(umap, WorldConfig(agents=n_agents, pedestrian_share=gen.pedestrian_share), int(rng.integers(2**31)))
+        world = CrowdWorld(
+            umap, WorldConfig(agents=n_agents, pedestrian_share=gen.pedestrian_share), int(rng.integers(2**31))
+        )
         world.populate()
         for _ in range(int(round(gen.warmup_s / SIM_DT))):
             world.step(SIM_DT)

@@ -51,7 +51,7 @@ class SocialForceConfig:
     radius: float = 0.3  # [m] body radius
     ped_strength: float = 3.0  # [m/s^2]
     ped_range: float = 0.3  # [m]
-    sidestep: float = 1.0  # [m/s^2] step to the right when someone is ahead (anticipation)
+    sidestep: float = 1.5  # [m/s^2] step to the right when someone is ahead (anticipation)
     sidestep_range: float = 1.0  # [m] decay of the sidestep with distance
     vehicle_strength: float = 8.0  # [m/s^2]
     vehicle_range: float = 0.5  # [m]

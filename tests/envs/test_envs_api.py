@@ -1,0 +1,179 @@
+"""StopNetCrowd-v0: API checkers, determinism, scenes, bad input, rendering."""
+
+from __future__ import annotations
+
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+import envs
+from envs.crowd_env import ActionError
+from envs.scene_builder import FOV_MARGIN_M
+from stopnet.errors import ConfigError, PredictionError
+from stopnet.prediction import Prediction
+from stopnet.scene import X, Y
+from stopnet.types import AgentType
+
+MODES = [("kinematics", None), ("occupancy", None), ("predicted_occupancy", "constant_velocity")]
+
+
+def make(**kw):
+    kw.setdefault("agents", 30)
+    return gym.make("StopNetCrowd-v0", **kw)
+
+
+def test_registration_is_idempotent_and_module_prefix_works():
+    envs.register_envs()
+    envs.register_envs()
+    assert "StopNetCrowd-v0" in gym.registry
+    env = gym.make("envs:StopNetCrowd-v0", agents=5)
+    assert env.unwrapped.world_config.agents == 5
+
+
+@pytest.mark.parametrize("mode,predictor", MODES)
+def test_gymnasium_and_sb3_checkers_pass_without_warnings(mode, predictor):
+    env = make(agents=20, observation=mode, predictor=predictor, render_mode="rgb_array", timing_in_info=False)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped, skip_render_check=False)
+        sb3_check_env(env.unwrapped)
+    assert [str(w.message) for w in caught] == []
+    obs, _ = env.reset(seed=1)
+    assert env.observation_space.contains(obs)
+    if mode != "kinematics":
+        assert obs.dtype == np.uint8 and obs.ndim == 3 and obs[-1].any()  # drivable area channel
+
+
+def rollout(seed: int, steps: int = 8, mode: str = "kinematics"):
+    env = make(observation=mode)
+    obs, _ = env.reset(seed=seed)
+    out = [obs]
+    a = env.unwrapped.control_to_action(1.0, 0.02)
+    for _ in range(steps):
+        obs, r, *_ = env.step(a)
+        out.append(obs)
+    return np.stack(out), env
+
+
+def test_same_seed_same_episode_different_seed_differs():
+    a, env_a = rollout(3)
+    b, env_b = rollout(3)
+    c, _ = rollout(4)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+    sa, sb = env_a.unwrapped.current_scene(), env_b.unwrapped.current_scene()
+    np.testing.assert_array_equal(sa.agent_history, sb.agent_history)
+
+
+def test_scene_validates_is_ego_centred_and_within_fov():
+    _, env = rollout(0, steps=12)
+    u = env.unwrapped
+    scene = u.current_scene()
+    scene.validate()
+    cfg = u.data_config
+    assert scene.meta.frame == "scene" and scene.history_steps == cfg.history_steps
+    assert scene.agent_history_valid.all(axis=1)[scene.agent_is_ego].all()
+    ego = scene.agent_history[scene.ego_index, -1]
+    np.testing.assert_allclose(ego[[X, Y]], 0.0, atol=1e-4)
+    cur = scene.current_state[scene.current_valid]
+    assert (np.abs(cur[:, [X, Y]]) <= cfg.fov_m / 2 + FOV_MARGIN_M).all()
+    assert not scene.agent_future_valid.any()
+    kinds = set(np.unique(scene.road_type).tolist())
+    assert {0, 2, 3, 4, 5} <= kinds  # lane centres, edges, crosswalks, stop lines, sidewalks
+    assert scene.light_points.shape[0] > 0
+    oracle = u.oracle_scene()
+    assert oracle.agent_future_valid.any() and oracle.num_agents == scene.num_agents
+    # The ego continues at constant velocity in the oracle future.
+    v = ego[5:7]
+    np.testing.assert_allclose(oracle.agent_future[0, -1, :2], v * cfg.future_times[-1], atol=1e-3)
+    route = u.ego_route()
+    assert route.ndim == 2 and route.shape[1] == 2 and np.linalg.norm(route, axis=1).min() < 2.0
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(agents=-1),
+        dict(agents=2.5),
+        dict(simulation_frequency=0),
+        dict(simulation_frequency=1000),
+        dict(policy_frequency=3),
+        dict(policy_frequency=50),
+        dict(observation="lidar"),
+        dict(pedestrian_share=1.5),
+        dict(pedestrian_share=0.8, cyclist_share=0.5),
+        dict(duration=-1),
+        dict(observation="predicted_occupancy"),
+        dict(predictor="no_such_predictor", observation="predicted_occupancy"),
+        dict(render_size=(10, 10)),
+        dict(data_config="no_such_preset"),
+        dict(simulation_frequency=15),  # 0.1 s history is not a whole number of 1/15 s steps
+    ],
+)
+def test_bad_kwargs_raise_config_error(kwargs):
+    with pytest.raises(ConfigError):
+        make(**kwargs)
+
+
+def test_bad_actions_raise_clear_errors():
+    env = make()
+    env.reset(seed=0)
+    for bad in ([np.nan, 0.0], [0.0, 1.5], [0.0], [[0.0, 0.0]]):
+        with pytest.raises(ActionError):
+            env.unwrapped.step(np.array(bad, np.float32))
+    a = env.unwrapped.control_to_action(2.5, -np.pi / 8)
+    np.testing.assert_allclose(a, [0.5, -0.5], atol=1e-6)
+
+
+class NaNPredictor:
+    name = "nan_predictor"
+
+    def predict(self, scene):
+        return Prediction(np.full((2, 10, 100, 100), np.nan, np.float32), None, None, None)
+
+
+def test_predictor_returning_nan_is_caught_by_name():
+    env = make(observation="predicted_occupancy", predictor=NaNPredictor())
+    with pytest.raises(PredictionError, match="nan_predictor"):
+        env.reset(seed=0)
+
+
+def test_collision_with_a_pedestrian_is_reported():
+    env = make(agents=10, pedestrian_share=1.0, cyclist_share=0.0)
+    env.reset(seed=0)
+    u = env.unwrapped
+    w = u.world
+    k = int(np.flatnonzero(w.alive)[0])
+    ahead = u.ego.position + 3.0 * np.array([np.cos(u.ego.heading), np.sin(u.ego.heading)])
+    w.pos[k] = ahead
+    w.vel[k] = 0.0
+    w.waiting[k] = True  # stands still
+    hit = None
+    for _ in range(10):
+        _, r, terminated, _, info = env.step(u.control_to_action(3.0, 0.0))
+        if terminated:
+            hit = info
+            break
+    assert hit is not None and hit["collision"]
+    assert hit["collision_with"] == {"class": "pedestrian", "id": int(w.aid[k])}
+    assert hit["rewards"]["collision"] < 0
+
+
+def test_render_shows_agents_lights_and_overlay():
+    env = make(agents=120, observation="predicted_occupancy", predictor="constant_velocity", render_mode="rgb_array")
+    env.reset(seed=2)
+    for _ in range(3):
+        env.step(env.unwrapped.control_to_action(1.0, 0.0))
+    frame = env.render()
+    assert frame.shape == (600, 600, 3) and frame.dtype == np.uint8
+    colours = {tuple(c) for c in frame.reshape(-1, 3)[::7]}
+    assert frame.std() > 10  # not a blank/black frame
+    assert (70, 130, 230) in colours  # a background vehicle
+    kinds = env.unwrapped.current_scene().agent_type
+    if (kinds == AgentType.PEDESTRIAN).any():
+        assert any(c[0] == 255 and 120 < c[1] < 160 and c[2] == 0 for c in {tuple(c) for c in frame.reshape(-1, 3)})
+    assert env.unwrapped._overlay is not None

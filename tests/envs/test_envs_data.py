@@ -1,0 +1,91 @@
+"""Simulated scenes, the generate CLI (resumable, deterministic) and WOMD log replay."""
+
+from __future__ import annotations
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import envs  # noqa: F401  (registers the env)
+from envs import generate as gen_mod
+from envs.sim_dataset import generate_scenes
+from stopnet.config import data_preset
+from stopnet.errors import ConfigError
+from stopnet.scene_io import load_scenes
+
+WOMD = "womd_sample/womd_scenario_input.tfrecord"
+
+
+def test_generate_scenes_is_deterministic_and_has_future():
+    cfg = data_preset("small")
+    a = generate_scenes(5, 3, (30, 60), cfg)
+    b = generate_scenes(5, 3, (30, 60), cfg)
+    assert len(a) == 3
+    for s, t in zip(a, b):
+        s.validate()
+        assert s.meta.frame == "scene" and s.meta.source == "sim"
+        np.testing.assert_array_equal(s.agent_history, t.agent_history)
+        np.testing.assert_array_equal(s.agent_future, t.agent_future)
+        assert s.agent_future_valid[s.ego_index].all()
+    assert not np.array_equal(generate_scenes(6, 1, (30, 60), cfg)[0].agent_history, a[0].agent_history)
+    with pytest.raises(ConfigError):
+        generate_scenes(0, 1, 0, cfg)
+
+
+def test_generate_cli_writes_manifest_and_resumes(tmp_path, monkeypatch):
+    out = tmp_path / "sim"
+    args = [
+        "--agents",
+        "20:40",
+        "--scenes",
+        "5",
+        "--scenes-per-shard",
+        "2",
+        "--seed",
+        "7",
+        "--out",
+        str(out),
+        "--quiet",
+    ]
+    assert gen_mod.main(args) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["complete"] and [s["scenes"] for s in manifest["shards"]] == [2, 2, 1]
+    assert manifest["data_config"] == json.loads(json.dumps(data_preset("small").to_dict()))
+    first = load_scenes(out / "shard-00000.npz")
+    assert len(first) == 2
+    # A re-run generates nothing; a missing shard is regenerated identically.
+    calls = []
+    real = gen_mod.generate_scenes
+    monkeypatch.setattr(gen_mod, "generate_scenes", lambda *a, **k: calls.append(a) or real(*a, **k))
+    assert gen_mod.main(args) == 0
+    assert calls == []
+    (out / "shard-00000.npz").unlink()
+    assert gen_mod.main(args) == 0
+    assert len(calls) == 1
+    again = load_scenes(out / "shard-00000.npz")
+    np.testing.assert_array_equal(again[1].agent_future, first[1].agent_future)
+    with pytest.raises(SystemExit):  # other settings into the same folder
+        gen_mod.main(["--agents", "20:40", "--scenes", "6", "--seed", "7", "--out", str(out), "--quiet"])
+
+
+def test_womd_replay_runs_through_the_real_scene(shared_data):
+    path = shared_data / WOMD
+    if not path.exists():
+        pytest.skip(f"{path} missing")
+    env = gym.make("StopNetCrowd-v0", scenario=str(path), observation="occupancy")
+    obs, info = env.reset(seed=0)
+    u = env.unwrapped
+    assert u.log.num_agents == 257
+    scene = u.current_scene()
+    scene.validate()
+    assert scene.agent_history_valid[scene.ego_index].all()
+    assert scene.num_agents > 20 and scene.road_points.shape[0] > 100
+    for _ in range(20):
+        obs, r, terminated, truncated, info = env.step(u.control_to_action(0.0, 0.0))
+        assert env.observation_space.contains(obs)
+        if terminated or truncated:
+            break
+    oracle = u.oracle_scene()
+    assert oracle.agent_future_valid.any()

@@ -1,0 +1,89 @@
+"""The vectorised crowd: IDM at a red light, pedestrians avoiding each other, density."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from envs.lights import LightConfig, group_states
+from envs.urban_map import SEG_ROAD, MapConfig, build_map
+from envs.world import PED, VEH, CrowdWorld, WorldConfig
+from stopnet.types import LightState
+
+
+@pytest.fixture(scope="module")
+def umap():
+    return build_map(MapConfig(grid=(3, 3)))
+
+
+def test_map_segments_chain_and_lights(umap):
+    # Every non-exit segment's successors start where it ends.
+    for sid in range(len(umap.seg_lanes)):
+        end = umap.seg_xy[sid, umap.seg_npts[sid] - 1]
+        for nxt in umap.seg_succ[sid]:
+            if nxt >= 0:
+                assert np.linalg.norm(umap.seg_xy[nxt, 0] - end) < 1e-6
+    assert len(umap.light_xy) == int((umap.seg_light >= 0).sum())
+    # Exactly one axis can be green at a time at every intersection.
+    cfg = LightConfig()
+    for t in np.arange(0, cfg.cycle_s, 0.5):
+        st = group_states(cfg, t, np.zeros(len(umap.centers))).reshape(-1, 2)
+        assert not ((st == LightState.GREEN).all(1)).any()
+
+
+def test_idm_stops_at_red_light(umap):
+    w = CrowdWorld(umap, WorldConfig(agents=1, pedestrian_share=0.0, cyclist_share=0.0), seed=0)
+    seg = int(np.flatnonzero((umap.seg_kind == SEG_ROAD) & (umap.seg_light >= 0) & ~umap.seg_is_entry)[0])
+    stop = umap.seg_stop_s[seg]
+    w._spawn_lane(VEH, np.array([seg]), np.array([stop - 60.0]), speed_frac=np.array([1.0]))
+    # Hold this approach's light red: shift its intersection's cycle into the other axis' green.
+    x, axis = divmod(int(umap.seg_light[seg]), 2)
+    cfg = w.config.lights
+    w.light_offsets[:] = 0.0
+    w.light_offsets[x] = (cfg.green_s + cfg.yellow_s + cfg.walk_s) * (1 - axis) + 0.1
+    for _ in range(120):  # 12 s, within the red phase
+        w.step(0.1, spawn=False)
+        assert group_states(cfg, w.time, w.light_offsets)[umap.seg_light[seg]] != LightState.GREEN
+    k = int(np.flatnonzero(w.alive)[0])
+    assert w.seg[k] == seg
+    front = w.s[k] + w.length[k] / 2
+    assert stop - 4.0 < front <= stop + 0.01
+    assert w.speed[k] < 0.05
+
+
+def test_pedestrians_walking_head_on_pass_without_overlap(umap):
+    w = CrowdWorld(umap, WorldConfig(agents=2, pedestrian_share=1.0, cyclist_share=0.0), seed=0)
+    e = 0
+    p, q = umap.block_edges[e]
+    a, b = umap.node_xy[p], umap.node_xy[q]
+    w._place_pedestrians(2, None)
+    k = np.flatnonzero(w.alive)
+    assert k.size == 2
+    mid = (a + b) / 2
+    d = (b - a) / np.linalg.norm(b - a)
+    w.pos[k[0]], w.pos[k[1]] = mid - 6 * d, mid + 6 * d
+    w.prev_node[k], w.tgt_node[k] = [p, q], [q, p]
+    w.vel[k[0]], w.vel[k[1]] = 1.2 * d, -1.2 * d
+    w.jaywalker[k] = False
+    w.budget[k] = 100
+    min_dist = np.inf
+    for _ in range(150):
+        w.step(0.1, spawn=False)
+        min_dist = min(min_dist, np.linalg.norm(w.pos[k[0]] - w.pos[k[1]]))
+    # Never closer than their body diameters (0.5 m boxes, 2 x 0.3 m radius), and they got past each other.
+    assert min_dist > 0.5, min_dist
+    assert np.dot(w.pos[k[0]] - w.pos[k[1]], d) > 2.0
+
+
+def test_count_stays_near_target(umap):
+    w = CrowdWorld(umap, WorldConfig(agents=120), seed=1)
+    w.populate()
+    counts = []
+    for _ in range(300):  # 30 s
+        w.step(0.1)
+        counts.append(int(w.alive.sum()))
+    assert w.despawned > 0  # agents did leave
+    assert min(counts[100:]) >= 0.85 * 120
+    assert max(counts) <= 120
+    c = w.counts()
+    assert abs(c[PED] - 48) <= 8
