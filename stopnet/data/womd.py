@@ -23,8 +23,8 @@ What becomes what:
   | FLASHING_CAUTION (8): proceed with caution     | YELLOW     |
 
 The TFRecord framing and both CRCs are checked (``stopnet.data.tfrecord``); track states and map
-points are decoded in bulk (``stopnet.data.wire``). The WOMD ``tf.Example`` layout is recognised
-and refused with a DataFormatError (it is not a Scenario).
+points are decoded in bulk (``stopnet.data.wire``). Records in the WOMD ``tf.Example`` layout
+are recognised and read by ``stopnet.data.womd_tf_example``.
 """
 
 from __future__ import annotations
@@ -39,11 +39,12 @@ from stopnet.data.log import Log, build_states
 from stopnet.data.proto_schema import messages
 from stopnet.data.tfrecord import read_records
 from stopnet.data.wire import decode_flat
+from stopnet.data.womd_tf_example import example_to_log, features
 from stopnet.errors import DataFormatError
 from stopnet.types import AgentType, LightState, RoadType
 
 _OBJECT_TYPES = {1: AgentType.VEHICLE, 2: AgentType.PEDESTRIAN, 3: AgentType.CYCLIST}
-_LIGHT_STATES = np.array(
+LIGHT_STATES = np.array(
     [LightState.UNKNOWN]
     + [LightState.RED, LightState.YELLOW, LightState.GREEN] * 2
     + [LightState.RED, LightState.YELLOW],
@@ -73,49 +74,47 @@ _DEFAULT_DT = 0.1  # [s] WOMD's 10 Hz, used only when a scenario has a single ti
 
 
 def load_womd(path: str | Path) -> list[Log]:
-    """Read every Scenario record of a WOMD TFRecord file.
+    """Read every record (Scenario, or WOMD tf.Example) of a WOMD TFRecord file.
 
     Raises:
         DataFormatError: naming the file (and record) when it is truncated, fails a CRC, holds no
-            records, is a tf.Example file, or a Scenario is inconsistent.
+            records, holds something else, or a record is inconsistent.
     """
     path = Path(path)
-    logs = [scenario_to_log(payload, f"{path} (record {i})", path) for i, payload in enumerate(read_records(path))]
+    logs = [record_to_log(payload, f"{path} (record {i})", path) for i, payload in enumerate(read_records(path))]
     if not logs:
         raise DataFormatError(f"{path}: the TFRecord file holds no records (empty file?)")
     return logs
 
 
-def _tf_example_keys(payload: bytes) -> list[str]:
-    """Feature keys when the payload parses as a tf.train.Example with features, else []."""
+def _tf_example_features(payload: bytes) -> dict | None:
+    """The features when the payload is a tf.train.Example in the WOMD tf_example layout, else None."""
     try:
-        ex = messages()["Example"].FromString(payload)
+        feats = features(messages()["Example"].FromString(payload))
     except DecodeError:
-        return []
-    return [e.key for e in ex.features.feature]
+        return None
+    return feats if "state/id" in feats and "state/current/x" in feats else None
 
 
-def _not_a_scenario(payload: bytes, where: str, why: str) -> DataFormatError:
-    keys = _tf_example_keys(payload)
-    if keys:
-        layout = " (the WOMD tf_example layout)" if any(k.startswith("state/") for k in keys) else ""
-        return DataFormatError(
-            f"{where}: the record is a tf.train.Example{layout} with {len(keys)} features, not a "
-            f"waymo.open_dataset.Scenario; stopnet reads Scenario TFRecords only (e.g. keys {sorted(keys)[:3]})"
-        )
-    return DataFormatError(f"{where}: not a waymo.open_dataset.Scenario: {why}")
-
-
-def scenario_to_log(payload: bytes, where: str, path: Path | None = None) -> Log:
-    """Convert one serialized Scenario into a Log (see the module docstring for the mapping)."""
+def record_to_log(payload: bytes, where: str, path: Path | None = None) -> Log:
+    """Convert one record, a Scenario or a WOMD tf.Example, into a Log."""
     msgs = messages()
     try:
         scen = msgs["Scenario"].FromString(payload)
         view = msgs["ScenarioView"].FromString(payload)
+        why = "it has no tracks or no timestamps" if not scen.tracks or not scen.timestamps_seconds else ""
     except DecodeError as e:
-        raise _not_a_scenario(payload, where, f"protobuf decoding failed ({e})") from None
-    if not scen.tracks or not scen.timestamps_seconds:
-        raise _not_a_scenario(payload, where, "it has no tracks or no timestamps")
+        why = f"protobuf decoding failed ({e})"
+    if why:
+        feats = _tf_example_features(payload)
+        if feats is None:
+            raise DataFormatError(f"{where}: neither a waymo.open_dataset.Scenario nor a WOMD tf.Example: {why}")
+        return example_to_log(feats, where, LIGHT_STATES, path)
+    return _scenario_to_log(scen, view, where, path)
+
+
+def _scenario_to_log(scen, view, where: str, path: Path | None) -> Log:
+    """Convert one parsed Scenario (and its bulk view) into a Log (see the module docstring)."""
     times = np.asarray(scen.timestamps_seconds, np.float64)
     A, S = len(view.tracks), len(times)
     counts = np.fromiter((len(t.states) for t in view.tracks), np.int64, A)
@@ -212,6 +211,6 @@ def _lights(scen, S: int, where: str) -> tuple[np.ndarray, np.ndarray, np.ndarra
     lanes, first, light = np.unique(table[:, 1].astype(np.int64), return_index=True, return_inverse=True)
     light_state = np.zeros((len(lanes), S), np.int8)
     light_valid = np.zeros((len(lanes), S), bool)
-    light_state[light, step] = _LIGHT_STATES[np.clip(state, 0, len(_LIGHT_STATES) - 1)]
+    light_state[light, step] = LIGHT_STATES[np.clip(state, 0, len(LIGHT_STATES) - 1)]
     light_valid[light, step] = True
     return table[first, 3:5].astype(np.float32), light_state, light_valid

@@ -58,12 +58,13 @@ def test_womd_file_truncated_or_flipped_fails_the_crc(womd_raw, data):
             load_logs(path)
 
 
-@SETTINGS
+@pytest.mark.parametrize("name", ["motion_data_one_scenario", "motion_data_one_example"])
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data())
-def test_womd_payload_corruption_behind_valid_crcs(womd_raw, data):
-    """Flip bits *inside* the payload and re-frame it with valid CRCs: the Scenario decoder itself
-    must then refuse it or produce valid scenes."""
-    payload = next(read_records_bytes(womd_raw))
+def test_womd_payload_corruption_behind_valid_crcs(shared_data, name, data):
+    """Flip bits *inside* the payload (a Scenario, a tf.Example) and re-frame it with valid CRCs:
+    the decoder itself must then refuse it or produce valid scenes."""
+    payload = next(read_records(shared_data / "womd_sample" / f"{name}.tfrecord"))
     bits = data.draw(st.lists(st.integers(0, 8 * len(payload) - 1), min_size=1, max_size=8), label="bits")
     for bit in bits:
         payload = flip(payload, bit)
@@ -71,13 +72,6 @@ def test_womd_payload_corruption_behind_valid_crcs(womd_raw, data):
         path = Path(d) / "p.tfrecord"
         path.write_bytes(encode_record(payload))
         check_outcome(path, "p.tfrecord")
-
-
-def read_records_bytes(raw: bytes):
-    with tempfile.TemporaryDirectory() as d:
-        path = Path(d) / "x.tfrecord"
-        path.write_bytes(raw)
-        yield from read_records(path)
 
 
 @pytest.fixture

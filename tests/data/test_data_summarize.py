@@ -36,14 +36,20 @@ def test_womd_file(shared_data, tmp_path, capsys):
     assert "637f20cafde22ff8" in capsys.readouterr().out
 
 
-def test_womd_folder_reports_the_tf_example(shared_data, tmp_path, capsys):
+def test_womd_folder_and_a_bad_file(shared_data, tmp_path, capsys):
+    folder = tmp_path / "womd"
+    folder.mkdir()
+    for f in (shared_data / "womd_sample").glob("*.tfrecord"):
+        (folder / f.name).write_bytes(f.read_bytes())
     out = tmp_path / "s.json"
-    assert main(["summarize", str(shared_data / "womd_sample"), "--json", str(out)]) == 1
+    assert main(["summarize", str(folder), "--json", str(out)]) == 0
     result = json.loads(out.read_text())
-    assert [r["agents"] for r in result["scenes"]] == [83, 257]
-    assert result["scenes"][1]["agents_by_type"] == {"vehicle": 189, "pedestrian": 68, "cyclist": 0}
-    (err,) = result["errors"]
-    assert err["file"].endswith("motion_data_one_example.tfrecord") and "tf.train.Example" in err["error"]
+    assert [r["agents"] for r in result["scenes"]] == [128, 83, 257] and result["errors"] == []
+    assert result["scenes"][2]["agents_by_type"] == {"vehicle": 189, "pedestrian": 68, "cyclist": 0}
+    (folder / "broken.tfrecord").write_bytes(b"\x01" * 20)
+    assert main(["summarize", str(folder), "--json", str(out)]) == 1
+    (err,) = json.loads(out.read_text())["errors"]
+    assert err["file"].endswith("broken.tfrecord") and "length CRC mismatch" in err["error"]
     assert "ERROR" in capsys.readouterr().out
 
 

@@ -14,8 +14,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from stopnet.config import data_preset
-from stopnet.data import proto_schema
-from stopnet.data.tfrecord import read_records
+from stopnet.data import proto_schema, womd_tf_example
+from stopnet.data.tfrecord import encode_record, read_records
 from stopnet.data.wire import decode_flat
 from stopnet.data.womd import load_womd
 from stopnet.errors import DataFormatError
@@ -103,10 +103,40 @@ def test_scenes_validate_and_load_fast(shared_data):
         assert scene.history_steps == 11 and scene.future_steps == 10
 
 
-def test_tf_example_file_is_refused_clearly(shared_data):
+def test_tf_example_layout(shared_data):
+    """The third sample (README: 128 agent slots, 1 is_sdc, 20,000 roadgraph samples, 16 light slots)."""
     path = _path(shared_data, "motion_data_one_example")
-    with pytest.raises(DataFormatError, match=r"motion_data_one_example.tfrecord.*tf\.train\.Example.*not a waymo"):
-        load_womd(path)
+    (log,) = load_womd(path)
+    assert log.scene_id == "a3bb37c25ce56418" and log.extra["layout"] == "tf_example"
+    assert log.num_agents == 128 and log.num_steps == 91 and log.current_index == 10
+    assert Counter(log.agent_type.tolist()) == {AgentType.VEHICLE: 119, AgentType.PEDESTRIAN: 8, AgentType.CYCLIST: 1}
+    assert log.road_points.shape == (20000, 2) and len(log.light_points) == 21  # 21 lane ids over 91 steps
+    assert log.times[10] == pytest.approx(0.99921) and log.dt == pytest.approx(0.1)
+    feats = womd_tf_example.features(proto_schema.messages()["Example"].FromString(next(read_records(path))))
+    sdc = int(np.flatnonzero(feats["state/is_sdc"] == 1)[0])
+    assert log.ego_index == sdc and log.agent_id[sdc] == int(feats["state/id"][sdc])
+    assert log.states[sdc, 10, X] == feats["state/current/x"][sdc]
+    assert log.states[sdc, 11, X] == feats["state/future/x"][sdc * 80]
+    scene = log.scene_at(10, data_preset("paper")).validate()
+    assert (
+        scene.ego_index is not None
+        and scene.light_valid[:, -1].sum() == (feats["traffic_light_state/current/valid"] == 1).sum()
+    )
+
+
+def test_other_records_are_refused(tmp_path):
+    ex = proto_schema.messages()["Example"]()
+    entry = ex.features.feature.add()
+    entry.key = "image/encoded"
+    entry.value.bytes_list.value.append(b"jpeg")
+    for name, payload in (("generic_example", ex.SerializeToString()), ("garbage", b"\x0b\xff\xff")):
+        path = tmp_path / f"{name}.tfrecord"
+        path.write_bytes(encode_record(payload))
+        with pytest.raises(
+            DataFormatError,
+            match=rf"{name}.tfrecord \(record 0\): neither a waymo.open_dataset.Scenario nor a WOMD tf.Example",
+        ):
+            load_womd(path)
 
 
 def test_runtime_descriptors_equal_protoc():
