@@ -440,6 +440,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--compile", action="store_true", help="torch.compile the dense part (slow first call)")
     p.add_argument("--seed", type=int, default=0, help="scene seed (default %(default)s)")
     p.add_argument(
+        "--gemm-size", type=int, default=2048, help="n of the n x n x n GEMM peak probe (default %(default)s)"
+    )
+    p.add_argument(
         "--quick", action="store_true", help=f"short run: agents {QUICK_AGENTS}, 1 warm-up, 3 repeats, 1 scene"
     )
     return p
@@ -452,7 +455,7 @@ def main(argv: list[str] | None = None) -> int:
     agents = [int(a) for a in args.agents.split(",") if a.strip()]
     if args.quick:
         agents = [a for a in agents if a <= max(QUICK_AGENTS)] or list(QUICK_AGENTS)
-        args.warmup, args.repeats, args.num_scenes = 1, 3, 1
+        args.warmup, args.repeats, args.num_scenes, args.gemm_size = 1, 2, 1, 1024
     if not agents or min(agents) < 1:
         raise ConfigError(f"--agents needs positive counts, got {args.agents!r}")
     models = [m.strip() for m in args.models.split(",") if m.strip()]
@@ -464,7 +467,10 @@ def main(argv: list[str] | None = None) -> int:
     presets = {"stopnet": args.stopnet_preset, "stopnet_small": args.small_preset}
     benches = build_benches(presets, args.baseline_preset, models, dtype, not args.no_reference, args.compile)
     configs = {b.cfg.data for b in benches}
-    peaks = {"fp32_gflops_per_s": gemm_peak(torch.float32), "bf16_gflops_per_s": gemm_peak(torch.bfloat16)}
+    peaks = {
+        "fp32_gflops_per_s": gemm_peak(torch.float32, args.gemm_size),
+        "bf16_gflops_per_s": gemm_peak(torch.bfloat16, args.gemm_size),
+    }
     log.info("GEMM peak: %s", peaks)
 
     rows: list[dict] = []

@@ -1,0 +1,54 @@
+"""eval.scaling: the quick run writes the JSON rows and plots; the synthetic scenes are valid."""
+
+from __future__ import annotations
+
+import json
+
+from eval.scaling import MODELS, main, synthetic_scenes
+from stopnet.config import data_preset
+
+
+def test_synthetic_scenes_valid():
+    cfg = data_preset("small")
+    scenes = synthetic_scenes(0, 2, 30, cfg)
+    assert len(scenes) == 2 and all(s.num_agents == 30 for s in scenes)
+    assert abs(scenes[0].agent_history[0, -1, :2]).max() < 1e-6  # ego at the origin
+
+
+def test_quick_run_writes_json(tmp_path):
+    out = tmp_path / "scaling.json"
+    rc = main(
+        [
+            "--quick",
+            "--scenes",
+            "synthetic",
+            "--agents",
+            "4,12",
+            "--stopnet-preset",
+            "tiny",
+            "--small-preset",
+            "tiny",
+            "--baseline-preset",
+            "tiny",
+            "--no-reference",
+            "--json",
+            str(out),
+        ]
+    )
+    assert rc == 0
+    result = json.loads(out.read_text())
+    assert result["threads"] >= 1 and len(result["loadavg_before"]) == 3
+    assert result["gemm_peak"]["fp32_gflops_per_s"] > 0 and result["gemm_peak"]["bf16_gflops_per_s"] > 0
+    rows = result["rows"]
+    assert {r["model"] for r in rows} >= set(MODELS)
+    for r in rows:
+        for key in ("model", "agents", "latency_ms_p50", "latency_ms_p99", "flops", "params"):
+            assert key in r
+        assert r["latency_ms_p99"] >= r["latency_ms_p50"] > 0 and r["flops"] > 0 and r["params"] > 0
+    by = {(r["model"], r["agents"]): r for r in rows}
+    # Agent-centric encoder FLOPs grow with the agent count, the raster encoder's do not.
+    assert by[("agent_centric_pointnet", 12)]["flops"] > 2 * by[("agent_centric_pointnet", 4)]["flops"]
+    assert by[("raster", 12)]["flops"] == by[("raster", 4)]["flops"]
+    assert result["backbone"]["backbone_gflops_per_s"] > 0
+    assert (tmp_path / "scaling_latency.png").stat().st_size > 0
+    assert (tmp_path / "scaling_flops_params.png").stat().st_size > 0
