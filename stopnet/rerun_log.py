@@ -14,6 +14,7 @@ Coordinates: rerun's 2D views point +y down, so every position is logged as (x, 
 the recording then reads like the matplotlib plots (+y up, scene frame). Occupancy images are
 flipped to match and placed by a static transform on ``world/occupancy`` (one pixel = one cell).
 ``set_time`` is the only place rerun's time API is called (its names change across releases).
+Every function takes ``recording=`` (an ``rr.RecordingStream``; None logs to rerun's global one).
 """
 
 from __future__ import annotations
@@ -52,6 +53,11 @@ def _view(xy: np.ndarray) -> np.ndarray:
     return out
 
 
+def _log(recording: rr.RecordingStream | None, path: str, entity, static: bool = False) -> None:
+    """rr.log on ``recording`` (None: the global recording)."""
+    rr.log(path, entity, static=static, recording=recording)
+
+
 def open_recording(path: str | Path, application_id: str = "stopnet") -> rr.RecordingStream:
     """A new recording streaming to the ``.rrd`` file at ``path`` (no viewer is spawned)."""
     path = Path(path)
@@ -67,20 +73,25 @@ def close_recording(recording: rr.RecordingStream) -> None:
     recording.disconnect()
 
 
-def set_time(seconds: float, recording: rr.RecordingStream) -> None:
+def set_time(seconds: float, recording: rr.RecordingStream | None = None) -> None:
     """Set the recording's current time on the ``time`` timeline [s]."""
-    recording.set_time(TIMELINE, duration=float(seconds))
+    rr.set_time(TIMELINE, duration=float(seconds), recording=recording)
 
 
-def log_map(scene: Scene, recording: rr.RecordingStream) -> None:
-    """Road points as static Points2D, one entity per road type (log once per recording)."""
+def log_map(scene: Scene, recording: rr.RecordingStream | None = None, static: bool = True) -> None:
+    """Road points as Points2D, one entity per road type.
+
+    ``static`` (default) logs them once for the whole recording, right when the scene frame stays
+    put (logged data); pass False when the frame moves with the ego (closed loop) to log them at
+    the current time instead.
+    """
     for t in np.unique(scene.road_type):
         pts = scene.road_points[scene.road_type == t]
         name = RoadType(int(t)).name.lower()
-        recording.log(f"world/map/{name}", rr.Points2D(_view(pts), radii=0.15, colors=(160, 160, 160)), static=True)
+        _log(recording, f"world/map/{name}", rr.Points2D(_view(pts), radii=0.15, colors=(160, 160, 160)), static=static)
 
 
-def log_scene(scene: Scene, recording: rr.RecordingStream) -> None:
+def log_scene(scene: Scene, recording: rr.RecordingStream | None = None) -> None:
     """Current agent boxes and history trails per agent class, the ego, and the current lights."""
     cur = scene.current_valid
     for type_id, name in AGENT_TYPE_NAMES.items():
@@ -88,29 +99,33 @@ def log_scene(scene: Scene, recording: rr.RecordingStream) -> None:
         _log_boxes(f"world/agents/{name}", scene, sel, CLASS_COLOURS[name], recording)
         trails = [_view(scene.agent_history[a, scene.agent_history_valid[a], :2]) for a in np.flatnonzero(sel)]
         trails = [t for t in trails if len(t) > 1]
-        recording.log(f"world/agents/{name}/history", rr.LineStrips2D(trails, radii=0.05, colors=CLASS_COLOURS[name]))
+        _log(recording, f"world/agents/{name}/history", rr.LineStrips2D(trails, radii=0.05, colors=CLASS_COLOURS[name]))
     _log_boxes("world/ego", scene, cur & scene.agent_is_ego, (0, 0, 0), recording)
     lv = scene.light_valid[:, -1]
     colours = [LIGHT_COLOURS[LightState(int(s))] for s in scene.light_state[lv, -1]]
-    recording.log("world/lights", rr.Points2D(_view(scene.light_points[lv, -1]), radii=0.6, colors=colours))
+    _log(recording, "world/lights", rr.Points2D(_view(scene.light_points[lv, -1]), radii=0.6, colors=colours))
 
 
 def _log_boxes(
-    path: str, scene: Scene, sel: np.ndarray, colour: tuple[int, int, int], recording: rr.RecordingStream
+    path: str, scene: Scene, sel: np.ndarray, colour: tuple[int, int, int], recording: rr.RecordingStream | None
 ) -> None:
     boxes = scene.current_state[sel][:, [X, Y, HEADING, LENGTH, WIDTH]]
     corners = box_corners(boxes)  # [N, 4, 2]
     closed = np.concatenate([corners, corners[:, :1]], axis=1)  # [N, 5, 2]
     ids = [str(i) for i in scene.agent_id[sel]]
-    recording.log(path, rr.LineStrips2D(list(_view(closed)), radii=0.1, colors=colour, labels=ids, show_labels=False))
+    _log(recording, path, rr.LineStrips2D(list(_view(closed)), radii=0.1, colors=colour, labels=ids, show_labels=False))
 
 
 def log_occupancy(
-    occupancy: np.ndarray, config: DataConfig, future_times: tuple[float, ...], recording: rr.RecordingStream
+    occupancy: np.ndarray,
+    config: DataConfig,
+    future_times: tuple[float, ...],
+    recording: rr.RecordingStream | None = None,
 ) -> None:
     """[C, T, H, W] occupancy as RGBA images (alpha = probability) at world/occupancy/<class>/t=<time>s."""
     grid = config.occupancy_grid
-    recording.log(
+    _log(
+        recording,
         "world/occupancy",
         rr.Transform3D(translation=[-grid.half_m, -grid.half_m, 0.0], scale=[grid.cell_m, grid.cell_m, 1.0]),
         static=True,
@@ -124,8 +139,10 @@ def log_occupancy(
             img = np.empty(alpha.shape + (4,), np.uint8)
             img[..., :3] = rgb
             img[..., 3] = alpha
-            recording.log(
-                f"world/occupancy/{name}/t={_time_label(future_times[t])}s", rr.Image(img, color_model="RGBA")
+            _log(
+                recording,
+                f"world/occupancy/{name}/t={_time_label(future_times[t])}s",
+                rr.Image(img, color_model="RGBA"),
             )
 
 
@@ -134,7 +151,9 @@ def _time_label(t: float) -> str:
     return f"{t:.1f}" if round(t, 1) == t else f"{t:g}"
 
 
-def log_prediction(prediction: Prediction, scene: Scene, config: DataConfig, recording: rr.RecordingStream) -> None:
+def log_prediction(
+    prediction: Prediction, scene: Scene, config: DataConfig, recording: rr.RecordingStream | None = None
+) -> None:
     """Predicted trajectories (line strips from each agent's current position) and occupancy."""
     if prediction.trajectories is not None:
         tr, pr = prediction.trajectories, prediction.probabilities
@@ -145,15 +164,19 @@ def log_prediction(prediction: Prediction, scene: Scene, config: DataConfig, rec
                 strips.append(_view(np.vstack([scene.current_state[a, [X, Y]], tr[a, m]])))
                 radii.append(0.03 + 0.2 * float(pr[a, m]))
                 colours.append(CLASS_COLOURS[name])
-        recording.log("world/prediction/trajectories", rr.LineStrips2D(strips, radii=radii, colors=colours))
+        _log(recording, "world/prediction/trajectories", rr.LineStrips2D(strips, radii=radii, colors=colours))
     if prediction.occupancy is not None:
-        log_occupancy(prediction.occupancy, config, scene.meta.future_times, recording)
+        log_occupancy(prediction.occupancy, config, scene.meta.future_times, recording=recording)
 
 
-def log_plan(best: np.ndarray, recording: rr.RecordingStream, candidates: np.ndarray | None = None) -> None:
+def log_plan(
+    best: np.ndarray, recording: rr.RecordingStream | None = None, candidates: np.ndarray | None = None
+) -> None:
     """The ego's chosen trajectory [N, >=2] (x, y, ...) and optional candidates [M, N, >=2]."""
-    recording.log("world/plan/best", rr.LineStrips2D([_view(best)], radii=0.25, colors=(220, 30, 30)))
+    _log(recording, "world/plan/best", rr.LineStrips2D([_view(best)], radii=0.25, colors=(220, 30, 30)))
     if candidates is not None:
-        recording.log(
-            "world/plan/candidates", rr.LineStrips2D(list(_view(candidates)), radii=0.05, colors=(220, 120, 120))
+        _log(
+            recording,
+            "world/plan/candidates",
+            rr.LineStrips2D(list(_view(candidates)), radii=0.05, colors=(220, 120, 120)),
         )

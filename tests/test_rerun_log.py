@@ -36,11 +36,11 @@ def test_recording_is_written_and_reads_back(scene_factory, tmp_path):
     pred = make_predictor("constant_velocity", data_config=CFG).predict(scene)
     path = tmp_path / "rec" / "demo.rrd"
     rec = rerun_log.open_recording(path)
-    rerun_log.log_map(scene, rec)
+    rerun_log.log_map(scene, recording=rec)
     for step in range(2):
-        rerun_log.set_time(0.1 * step, rec)
-        rerun_log.log_scene(scene, rec)
-        rerun_log.log_prediction(pred, scene, CFG, rec)
+        rerun_log.set_time(0.1 * step, recording=rec)
+        rerun_log.log_scene(scene, recording=rec)
+        rerun_log.log_prediction(pred, scene, CFG, recording=rec)
         rerun_log.log_plan(np.array([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0]]), rec, candidates=np.zeros((3, 2, 2)))
     rerun_log.close_recording(rec)
     assert path.is_file() and path.stat().st_size > 0
