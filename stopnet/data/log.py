@@ -270,7 +270,7 @@ def build_states(
     """
     A, S = valid.shape
     # Overflowing or NaN source values (corrupt files) are caught by Log.validate, not warned about here.
-    with np.errstate(over="ignore", invalid="ignore"):
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
         states = np.zeros((A, S, NUM_STATE), np.float64)
         states[..., [X, Y]] = xy
         fd_vel, _ = finite_differences(xy, valid, dt)
