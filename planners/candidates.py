@@ -55,7 +55,7 @@ class CandidateConfig:
     speed_gain: float = 1.5  # [1/s]
     lane_change_time: float = 3.0  # [s]
     min_lane_change_m: float = 8.0  # [m]
-    wheelbase: float = 5.0  # [m]
+    wheelbase: float = 4.8  # [m] (StopNetCrowd-v0 ego length)
     max_steer: float = np.pi / 4  # [rad]
     max_lateral_accel: float = 4.0  # [m/s^2]
 
@@ -88,12 +88,13 @@ class CandidateConfig:
 class RoutePath:
     """A route polyline [P, 2] as a path frame: arc length s and signed offset d (+ left).
 
-    Corners are rounded by ``smoothing`` rounds of Chaikin corner cutting (end points kept), so
-    a coarse polyline still gives candidates within the steering limit; beyond either end the
-    path continues straight along the end segment.
+    Coarse polylines (median segment longer than ``smooth_above_m``) get their corners rounded
+    by ``smoothing`` rounds of Chaikin corner cutting (end points kept), so they still give
+    candidates within the steering limit; beyond either end the path continues straight along
+    the end segment.
     """
 
-    def __init__(self, points: np.ndarray, smoothing: int = 3) -> None:
+    def __init__(self, points: np.ndarray, smoothing: int = 3, smooth_above_m: float = 2.0) -> None:
         pts = np.asarray(points, np.float64)
         if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] < 2:
             raise SceneError(f"route must be a [P, 2] polyline with P >= 2, got shape {pts.shape}")
@@ -104,7 +105,8 @@ class RoutePath:
         pts = pts[keep]
         if pts.shape[0] < 2:
             raise SceneError("route has fewer than two distinct points")
-        for _ in range(smoothing if pts.shape[0] > 2 else 0):
+        coarse = pts.shape[0] > 2 and np.median(np.linalg.norm(np.diff(pts, axis=0), axis=1)) > smooth_above_m
+        for _ in range(smoothing if coarse else 0):
             q, r = 0.75 * pts[:-1] + 0.25 * pts[1:], 0.25 * pts[:-1] + 0.75 * pts[1:]
             pts = np.concatenate([pts[:1], np.stack([q, r], 1).reshape(-1, 2)[1:-1], pts[-1:]])
         seg = np.diff(pts, axis=0)
@@ -147,6 +149,21 @@ class RoutePath:
         mids = 0.5 * (self.s[:-1] + self.s[1:])
         heading = np.interp(s, mids, self.seg_heading) if len(mids) > 1 else np.full_like(s, self.seg_heading[0])
         return xy, heading
+
+
+def local_route(route: np.ndarray, xy: np.ndarray, behind_m: float = 10.0, ahead_m: float = 120.0) -> np.ndarray:
+    """The part [P', 2] of a route polyline [P, 2] from ``behind_m`` before to ``ahead_m`` after its point nearest ``xy``.
+
+    Keeps planning cost independent of how long the whole route is.
+    """
+    pts = np.asarray(route, np.float64)
+    if pts.ndim != 2 or pts.shape[0] < 2:
+        return pts
+    k = int(np.argmin(((pts - np.asarray(xy)) ** 2).sum(-1)))
+    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    lo = max(0, int(np.searchsorted(cum, cum[k] - behind_m)) - 1)
+    hi = min(pts.shape[0], int(np.searchsorted(cum, cum[k] + ahead_m)) + 1)
+    return pts[lo:hi] if hi - lo >= 2 else pts[max(0, hi - 2) : hi]
 
 
 @dataclass(frozen=True, eq=False)
@@ -197,11 +214,12 @@ def speed_profiles(v0: float, a0: float, targets: np.ndarray, config: CandidateC
     v = np.full(targets.shape, max(v0, 0.0))
     a = np.full(targets.shape, float(np.clip(a0, -config.hard_brake, config.max_accel)))
     vs, as_ = np.empty((targets.size, n)), np.empty((targets.size, n))
-    for i in range(n):  # N small steps, vectorised over candidates
-        want = np.clip(config.speed_gain * (vt - v), -brake, config.max_accel)
-        want = np.where(hard, -config.hard_brake, want)
-        a = np.clip(want, a - dj, a + dj)
-        v_new = np.clip(v + a * dt, 0.0, config.max_speed)
+    for i in range(n):  # N small steps, vectorised over candidates (min/max: cheaper than clip here)
+        want = np.where(
+            hard, -config.hard_brake, np.minimum(np.maximum(config.speed_gain * (vt - v), -brake), config.max_accel)
+        )
+        a = np.minimum(np.maximum(want, a - dj), a + dj)
+        v_new = np.minimum(np.maximum(v + a * dt, 0.0), config.max_speed)
         a = (v_new - v) / dt
         v = v_new
         vs[:, i], as_[:, i] = v, a

@@ -20,7 +20,7 @@ class ControllerConfig:
     """Gains and limits of the tracking controller.
 
     Attributes:
-        wheelbase: ego wheelbase [m] (highway-env: the vehicle length, 5 m).
+        wheelbase: ego wheelbase [m]; None uses the ego's length (highway-env's bicycle).
         speed_time: the plan's speed at this time ahead is the speed target [s]; the P gain is 1 / speed_time.
         lookahead_min: shortest pure-pursuit look-ahead distance [m].
         lookahead_time: look-ahead distance per unit speed [s].
@@ -29,7 +29,7 @@ class ControllerConfig:
         max_steer: steering limit [rad].
     """
 
-    wheelbase: float = 5.0  # [m]
+    wheelbase: float | None = None  # [m]
     speed_time: float = 0.3  # [s]
     lookahead_min: float = 4.0  # [m]
     lookahead_time: float = 0.8  # [s]
@@ -101,5 +101,6 @@ class TrackingController:
             return accel, 0.0
         ld2 = float(target @ target)
         curvature = 2.0 * target[1] / ld2  # 2 sin(alpha) / Ld
-        steer = float(steer_for_curvature(curvature, cfg.wheelbase, cfg.max_steer))
+        wheelbase = state.length if cfg.wheelbase is None else cfg.wheelbase
+        steer = float(steer_for_curvature(curvature, wheelbase, cfg.max_steer))
         return accel, steer

@@ -56,3 +56,28 @@ def point_box_distance(points: np.ndarray, box: np.ndarray) -> np.ndarray:
     lx = np.abs(c * rel[..., 0] + s * rel[..., 1]) - box[3] / 2
     ly = np.abs(-s * rel[..., 0] + c * rel[..., 1]) - box[4] / 2
     return np.hypot(np.maximum(lx, 0.0), np.maximum(ly, 0.0))
+
+
+def box_corners(boxes: np.ndarray) -> np.ndarray:
+    """Boxes [..., 5] -> corners [..., 4, 2] (counter-clockwise from front-left)."""
+    c, s = np.cos(boxes[..., 2])[..., None], np.sin(boxes[..., 2])[..., None]
+    lx = np.array([0.5, -0.5, -0.5, 0.5]) * boxes[..., 3:4]
+    ly = np.array([0.5, 0.5, -0.5, -0.5]) * boxes[..., 4:5]
+    return np.stack([boxes[..., 0:1] + c * lx - s * ly, boxes[..., 1:2] + s * lx + c * ly], -1)
+
+
+def box_distance(box: np.ndarray, others: np.ndarray) -> np.ndarray:
+    """Distance [A] between one box [5] and A boxes [A, 5]; 0 where they overlap.
+
+    Exact: the closest points of two separated convex polygons include a vertex of one of them,
+    so the minimum over both boxes' corners against the other box is the distance.
+    """
+    others = np.asarray(others, np.float64).reshape(-1, 5)
+    d1 = point_box_distance(box_corners(others), box).min(-1)  # others' corners to the box [A]
+    corners = box_corners(np.asarray(box, np.float64))  # [4, 2]
+    c, s = np.cos(others[:, 2])[:, None], np.sin(others[:, 2])[:, None]
+    rel = corners[None] - others[:, None, :2]  # [A, 4, 2]
+    lx = np.abs(c * rel[..., 0] + s * rel[..., 1]) - others[:, None, 3] / 2
+    ly = np.abs(-s * rel[..., 0] + c * rel[..., 1]) - others[:, None, 4] / 2
+    d2 = np.hypot(np.maximum(lx, 0.0), np.maximum(ly, 0.0)).min(-1)
+    return np.where(boxes_overlap(np.broadcast_to(box, others.shape), others), 0.0, np.minimum(d1, d2))

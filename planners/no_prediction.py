@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from planners.base import Plan, default_route, ego_state
-from planners.candidates import CandidateConfig, RoutePath, trajectories_along
+from planners.candidates import CandidateConfig, RoutePath, local_route, trajectories_along
 from planners.control import ControllerConfig, TrackingController
 from planners.rules import stop_line_gap
 from stopnet.prediction import Prediction
@@ -79,7 +79,7 @@ class NoPredictionPlanner:
     ) -> None:
         self.config = config or IDMConfig()
         self.candidates = candidates or CandidateConfig(max_speed=self.config.max_speed)
-        self.controller = TrackingController(controller or ControllerConfig(wheelbase=self.candidates.wheelbase))
+        self.controller = TrackingController(controller or ControllerConfig())
 
     def reset(self) -> None:
         """Stateless; present so the harness can reset every planner alike."""
@@ -112,7 +112,7 @@ class NoPredictionPlanner:
         """Follow the route centre line at the IDM speed (``prediction`` is ignored)."""
         t0 = time.perf_counter()
         state = ego_state(scene)
-        path = RoutePath(default_route(state) if route is None else route)
+        path = RoutePath(default_route(state) if route is None else local_route(route, state.xy))
         s_ego, _ = path.project(state.xy)
         gap, v_lead, lead = self.leader(scene, path, float(s_ego), state.length, state.width)
         stop = (

@@ -68,10 +68,13 @@ class OccupancyPlanner(CandidatePlanner):
         pts = footprint_points(
             state.length, state.width, grid.cell_m, w.front_margin, w.rear_margin, w.side_margin
         )  # [P, 2]
-        xy = place_points(pts, cands.poses[:, self.check_index])  # [M, S, P, 2]
+        xy = place_points(pts.astype(np.float32), cands.poses[:, self.check_index].astype(np.float32))  # [M, S, P, 2]
         flat, inside = grid.flat_index(xy)  # [M, S, P]
         step = self.prediction_step_of(scene.meta.future_times)  # [S]
-        vals = occ.reshape(C, T, H * W)[:, step[None, :, None], flat]  # [C, M, S, P]
-        weighted = np.tensordot(self.class_weights.astype(np.float32), vals, axes=(0, 0))  # [M, S, P]
+        idx = step[None, :, None] * (H * W) + flat  # [M, S, P] into one class's [T * H * W]
+        flat_occ = occ.reshape(C, T * H * W)
+        weighted = np.zeros(idx.shape, np.float32)
+        for c in range(C):  # C is 2 or 3: one gather per class
+            weighted += np.float32(self.class_weights[c]) * np.take(flat_occ[c], idx)
         risk = np.where(inside, weighted, 0.0).max(-1)  # [M, S]
         return risk.astype(np.float64), {"convert": t1 - t0, "lookup": time.perf_counter() - t1}

@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from planners.base import EgoState, Plan, default_route, ego_state
-from planners.candidates import CandidateConfig, Candidates, RoutePath, generate_candidates
+from planners.candidates import CandidateConfig, Candidates, RoutePath, generate_candidates, local_route
 from planners.control import ControllerConfig, TrackingController
 from planners.rules import stop_line_gap
 from stopnet.config import DataConfig
@@ -98,7 +98,7 @@ class CandidatePlanner:
         self.data_config = data_config
         self.scoring = scoring or ScoringConfig()
         self.candidates = candidates or CandidateConfig()
-        self.controller = TrackingController(controller or ControllerConfig(wheelbase=self.candidates.wheelbase))
+        self.controller = TrackingController(controller or ControllerConfig())
         self.class_weights = self.scoring.class_weight_vector(data_config)
         n = self.candidates.steps
         self.check_index = np.arange(self.scoring.check_stride - 1, n, self.scoring.check_stride)  # [S]
@@ -139,7 +139,7 @@ class CandidatePlanner:
         """Score every candidate and return the cheapest, with the control that starts it."""
         t0 = time.perf_counter()
         state = ego_state(scene)
-        path = RoutePath(default_route(state) if route is None else route)
+        path = RoutePath(default_route(state) if route is None else local_route(route, state.xy))
         cands = generate_candidates(state, path, self.candidates)
         t1 = time.perf_counter()
         risk, extra_timing = self.collision_risk(scene, prediction, cands, state)

@@ -1,0 +1,392 @@
+"""The main job: drive the ego through the crowd with each planner + predictor and compare.
+
+    python -m eval.closed_loop --agents 200
+
+runs, on the bundled ``crowd`` StopNet model, the main configuration occupancy+stopnet and the
+baselines no_prediction, occupancy+constant_velocity and occupancy+oracle (the ground-truth
+future: an upper bound), each for ``--episodes`` seeds, then prints a table and writes
+``OUT/results.json`` (a list ``runs`` with one row per configuration and agent count, plus every
+episode), ``OUT/results.csv``, ``OUT/outcomes.png`` (collision rate and progress per
+configuration) and ``OUT/latency_vs_agents.png`` with a planner latency benchmark section
+(``eval.closed_loop_bench``). Episodes run in a process pool; every finished episode is written
+at once (atomically), a crashing episode is recorded with its seed and the others go on, and
+``--resume`` skips the episodes already in OUT/results.json.
+
+Configurations: ``--configs occupancy+stopnet,trajectory+constant_velocity,no_prediction,sb3:DIR``
+or the cross product of ``--planner`` and ``--predictor`` lists. The episode metrics are
+documented in ``eval.closed_loop_episode``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import json
+import logging
+import multiprocessing as mp
+import os
+import sys
+import time
+from pathlib import Path
+
+from tqdm import tqdm
+
+from eval.closed_loop_bench import benchmark_summary, latency_benchmark
+from eval.closed_loop_episode import PLANNER_FACTORIES, EpisodeSpec, build_predictor, run_episode
+from eval.closed_loop_report import benchmark_table, plot_latency, plot_outcomes, summarise, table, write_csv
+from stopnet.config import DataConfig, data_preset
+from stopnet.errors import CheckpointError, ConfigError, StopNetError
+from stopnet.scene_io import atomic_write_text
+
+log = logging.getLogger("eval.closed_loop")
+
+DEFAULT_CONFIGS = "occupancy+stopnet,no_prediction,occupancy+constant_velocity,occupancy+oracle"
+RESULTS_FORMAT = "stopnet-closed-loop-v1"
+
+
+def _int_list(text: str) -> list[int]:
+    try:
+        vals = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected integers separated by commas, got {text!r}") from None
+    if not vals or min(vals) < 0:
+        raise argparse.ArgumentTypeError(f"expected non-negative integers, got {text!r}")
+    return vals
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m eval.closed_loop", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "--agents",
+        type=_int_list,
+        default=[200],
+        help="background agents: one number or a list for a sweep, e.g. 10,50,100,200,500 (default 200)",
+    )
+    p.add_argument(
+        "--episodes", type=int, default=3, help="episodes (seeds) per configuration and agent count (default 3)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the first episode; episode i uses seed + i (default 0)")
+    p.add_argument(
+        "--configs",
+        default=None,
+        help=f"comma list of PLANNER+PREDICTOR, no_prediction or sb3:DIR (default {DEFAULT_CONFIGS})",
+    )
+    p.add_argument(
+        "--planner",
+        default=None,
+        help=f"comma list of planners ({', '.join(sorted(PLANNER_FACTORIES))}, sb3:DIR); crossed with --predictor",
+    )
+    p.add_argument(
+        "--predictor",
+        default=None,
+        help="comma list of predictors (stopnet, constant_velocity, oracle, ...); crossed with --planner",
+    )
+    p.add_argument(
+        "--model",
+        default="crowd",
+        help="StopNet model for the stopnet predictor: bundled name or checkpoint path (default crowd)",
+    )
+    p.add_argument("--out", type=Path, default=Path("out/closed_loop"), help="output folder (default out/closed_loop)")
+    p.add_argument(
+        "--rerun",
+        type=Path,
+        default=None,
+        help="write a rerun recording (.rrd) of the first episode of the first configuration",
+    )
+    p.add_argument("--rerun-steps", type=int, default=100, help="steps logged to the recording (default 100)")
+    p.add_argument("--device", default="cpu", help="torch device of learned predictors (default cpu)")
+    p.add_argument(
+        "--workers", type=int, default=2, help="worker processes for episodes (default 2; 1 = in this process)"
+    )
+    p.add_argument(
+        "--resume", action="store_true", help="keep the episodes already in OUT/results.json and run only the rest"
+    )
+    p.add_argument(
+        "--max-steps",
+        type=int,
+        default=250,
+        help="policy steps per episode, the time budget to reach the goal (default 250 = 25 s)",
+    )
+    p.add_argument("--policy-frequency", type=int, default=10, help="planning / control rate [Hz] (default 10)")
+    p.add_argument("--goal-m", type=float, default=100.0, help="route distance to the goal [m] (default 100)")
+    p.add_argument(
+        "--map-grid",
+        type=int,
+        default=3,
+        help="intersections per side of the env map, fixed so more agents = denser (default 3)",
+    )
+    p.add_argument(
+        "--keep-ego-in-prediction",
+        action="store_true",
+        help="predict on the scene with the ego in it (by default the ego is removed so planners do not avoid themselves)",
+    )
+    p.add_argument(
+        "--benchmark-agents",
+        type=_int_list,
+        default=[10, 100, 200, 500],
+        help="agent counts of the latency benchmark section (default 10,100,200,500)",
+    )
+    p.add_argument(
+        "--benchmark-steps", type=int, default=20, help="timed scenes per agent count in the benchmark (default 20)"
+    )
+    p.add_argument("--no-benchmark", action="store_true", help="skip the latency benchmark section")
+    p.add_argument("-v", "--verbose", action="store_true", help="log progress details")
+    return p
+
+
+def parse_configs(args: argparse.Namespace) -> list[tuple[str, str]]:
+    """[(planner, predictor)] from --configs or --planner x --predictor ("none" for planners without one)."""
+    if args.configs and (args.planner or args.predictor):
+        raise ConfigError("give either --configs or --planner/--predictor, not both")
+    if args.planner or args.predictor:
+        planners = (args.planner or "occupancy").split(",")
+        predictors = (args.predictor or "stopnet").split(",")
+        items = [
+            p if p == "no_prediction" or p.startswith("sb3:") else f"{p}+{q}" for p in planners for q in predictors
+        ]
+        items = list(dict.fromkeys(items))
+    else:
+        items = (args.configs or DEFAULT_CONFIGS).split(",")
+    out = []
+    for item in (i.strip() for i in items if i.strip()):
+        if item.startswith("sb3:"):
+            from planners.sb3_policy import SB3Policy
+
+            out.append((item, SB3Policy.load(item[4:]).predictor))
+            continue
+        planner, _, predictor = item.partition("+")
+        if planner not in PLANNER_FACTORIES:
+            raise ConfigError(
+                f"config {item!r}: unknown planner {planner!r}; choose one of {sorted(PLANNER_FACTORIES)} or sb3:DIR"
+            )
+        if planner == "no_prediction":
+            if predictor:
+                raise ConfigError(f"config {item!r}: no_prediction takes no predictor")
+            out.append((planner, "none"))
+        elif not predictor:
+            raise ConfigError(f"config {item!r}: planner {planner!r} needs a predictor, e.g. {planner}+stopnet")
+        else:
+            out.append((planner, predictor))
+    return list(dict.fromkeys(out))
+
+
+def resolve_data_config(configs: list[tuple[str, str]], model: str, device: str) -> DataConfig:
+    """The StopNet model's data config when a configuration uses it (so every predictor shares its grid), else "small".
+
+    A missing bundled model is a CheckpointError naming the command that trains it.
+    """
+    if any(pred == "stopnet" for _, pred in configs):
+        try:
+            return build_predictor("stopnet", None, model, device).data_config  # type: ignore[arg-type]
+        except CheckpointError as e:
+            raise CheckpointError(
+                f"{e}\n(or run without StopNet: --configs no_prediction,occupancy+constant_velocity,occupancy+oracle)"
+            ) from e
+    for planner, _ in configs:
+        if planner.startswith("sb3:"):
+            from planners.sb3_policy import SB3Policy
+
+            return SB3Policy.load(planner[4:]).data_config
+    return data_preset("small")
+
+
+def _settings(args: argparse.Namespace, cfg: DataConfig) -> dict:
+    return {
+        "max_steps": args.max_steps,
+        "policy_frequency": args.policy_frequency,
+        "goal_m": args.goal_m,
+        "map_grid": args.map_grid,
+        "model": args.model,
+        "exclude_ego": not args.keep_ego_in_prediction,
+        "data_config": cfg.to_dict(),
+    }
+
+
+def load_previous(path: Path, settings: dict) -> list[dict]:
+    """Finished episodes of an earlier run with the same settings (ConfigError if they differ)."""
+    if not path.is_file():
+        return []
+    try:
+        prev = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"--resume: {path} is not valid JSON ({e}); remove it or use another --out") from e
+    if prev.get("format") != RESULTS_FORMAT:
+        raise ConfigError(f"--resume: {path} is not a closed-loop results file")
+    if prev.get("settings") != json.loads(json.dumps(settings)):
+        raise ConfigError(
+            f"--resume: {path} was written with other settings {prev.get('settings')}; use the same flags or another --out"
+        )
+    return [e for e in prev.get("episodes", []) if e.get("status") == "ok"]
+
+
+def _pool(workers: int, torch_threads: int) -> cf.ProcessPoolExecutor:
+    method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+    return cf.ProcessPoolExecutor(
+        max_workers=workers, mp_context=mp.get_context(method), initializer=_init_worker, initargs=(torch_threads,)
+    )
+
+
+def _init_worker(threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
+
+
+def _write(out: Path, settings: dict, episodes: list[dict], bench: list[dict], command: list[str]) -> list[dict]:
+    runs = summarise(episodes)
+    doc = {
+        "format": RESULTS_FORMAT,
+        "command": "python -m eval.closed_loop " + " ".join(command),
+        "settings": settings,
+        "runs": runs,
+        "latency_benchmark": {"rows": bench, "summary": benchmark_summary(bench)} if bench else None,
+        "memory": memory_summary(episodes),
+        "errors": [
+            {k: e.get(k) for k in ("planner", "predictor", "agents", "seed", "error")}
+            for e in episodes
+            if e["status"] != "ok"
+        ],
+        "episodes": episodes,
+    }
+    atomic_write_text(out / "results.json", json.dumps(doc, indent=1))
+    write_csv(out / "results.csv", runs)
+    return runs
+
+
+def memory_summary(episodes: list[dict]) -> dict:
+    """RSS [MiB] of each worker at its first and last episode (flat memory: last ~ first)."""
+    by_pid: dict[int, list[dict]] = {}
+    for e in episodes:
+        by_pid.setdefault(e.get("pid", 0), []).append(e)
+    return {
+        str(pid): {
+            "episodes": len(rows),
+            "rss_mb_first_end": rows[0].get("rss_mb_end"),
+            "rss_mb_last_end": rows[-1].get("rss_mb_end"),
+        }
+        for pid, rows in by_pid.items()
+    }
+
+
+def run_sweep(specs: list[EpisodeSpec], workers: int, on_done) -> None:
+    """Run specs in a process pool (or in-process for one worker); ``on_done(row)`` after each episode.
+
+    A worker that dies (segfault, OOM kill) breaks the pool: its in-flight episodes become error
+    rows and a fresh pool takes the rest.
+    """
+    bar = tqdm(total=len(specs), desc="episodes", unit="ep", file=sys.stderr)
+    if workers <= 1:
+        for s in specs:
+            on_done(run_episode(s))
+            bar.update()
+        bar.close()
+        return
+    threads = max(1, (os.cpu_count() or 2) // workers)
+    todo = list(specs)
+    while todo:
+        with _pool(workers, threads) as pool:
+            futures = {pool.submit(run_episode, s): s for s in todo}
+            todo = []
+            for fut in cf.as_completed(futures):
+                s = futures[fut]
+                try:
+                    row = fut.result()
+                except cf.process.BrokenProcessPool as e:
+                    row = {
+                        "planner": s.planner,
+                        "predictor": s.predictor,
+                        "agents": s.agents,
+                        "seed": s.seed,
+                        "status": "error",
+                        "error": f"worker process died: {e}",
+                    }
+                on_done(row)
+                bar.update()
+    bar.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
+    )
+    if args.episodes < 1 or args.max_steps < 1 or args.workers < 1:
+        raise ConfigError("--episodes, --max-steps and --workers must be >= 1")
+    configs = parse_configs(args)
+    cfg = resolve_data_config(configs, args.model, args.device)
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    settings = _settings(args, cfg)
+    episodes = load_previous(out / "results.json", settings) if args.resume else []
+    done = {(e["planner"], e["predictor"], e["agents"], e["seed"]) for e in episodes}
+    specs = []
+    for agents in args.agents:
+        for planner, predictor in configs:
+            for i in range(args.episodes):
+                spec = EpisodeSpec(
+                    planner=planner,
+                    predictor=predictor,
+                    agents=agents,
+                    seed=args.seed + i,
+                    max_steps=args.max_steps,
+                    data_config=cfg.to_dict(),
+                    model=args.model,
+                    device=args.device,
+                    policy_frequency=args.policy_frequency,
+                    goal_m=args.goal_m,
+                    map_grid=args.map_grid,
+                    exclude_ego=not args.keep_ego_in_prediction,
+                    rerun=str(args.rerun) if args.rerun and not specs and not episodes else "",
+                    rerun_steps=args.rerun_steps,
+                )
+                if spec.key not in done:
+                    specs.append(spec)
+    if len(done):
+        log.warning("resuming: %d finished episodes kept, %d to run", len(done), len(specs))
+    command = list(sys.argv[1:]) if argv is None else list(argv)
+    bench: list[dict] = []
+
+    def on_done(row: dict) -> None:
+        episodes.append(row)
+        if row["status"] != "ok":
+            log.error("episode %s seed %s failed: %s", row.get("planner"), row.get("seed"), row.get("error"))
+        _write(out, settings, episodes, bench, command)
+
+    t0 = time.perf_counter()
+    run_sweep(specs, args.workers, on_done)
+    if not args.no_benchmark:
+        main_pred = "stopnet" if any(p == "stopnet" for _, p in configs) else "constant_velocity"
+        bench.extend(
+            latency_benchmark(
+                args.benchmark_agents, cfg, main_pred, args.model, args.device, args.benchmark_steps, args.seed
+            )
+        )
+    runs = _write(out, settings, episodes, bench, command)
+    plot_outcomes(out / "outcomes.png", runs)
+    plot_latency(out / "latency_vs_agents.png", runs, bench)
+    print(table(runs))
+    if bench:
+        print()
+        print("planner latency benchmark (same scenes for every row)")
+        print(benchmark_table(bench))
+        for k, v in benchmark_summary(bench).items():
+            print(f"  {k}: {v:.3g}")
+    errors = [e for e in episodes if e["status"] != "ok"]
+    for e in errors:
+        print(
+            f"FAILED episode planner={e['planner']} predictor={e['predictor']} agents={e['agents']} seed={e['seed']}: {e['error']}"
+        )
+    print(
+        f"\nwrote {out / 'results.json'}, {out / 'results.csv'}, {out / 'outcomes.png'}, {out / 'latency_vs_agents.png'} ({time.perf_counter() - t0:.0f} s)"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    try:
+        sys.exit(main())
+    except StopNetError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)

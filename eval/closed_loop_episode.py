@@ -1,0 +1,376 @@
+"""One closed-loop episode: env -> Scene -> Predictor -> Planner -> control -> env, with metrics.
+
+Everything here runs inside a worker process of ``eval.closed_loop`` (or in-process with one
+worker). ``run_episode(spec)`` never raises: a failure becomes a row with ``status: "error"``, the
+seed and the traceback, so one crashing episode cannot lose the others.
+
+Metrics per episode (from the Scene before each step and the env's ``info`` after it):
+    collision, collision_class, collision_pedestrian: what the env reported.
+    at_fault: heuristic for the collision: the other agent's centre was ahead of the ego
+        (x > 0 in the ego frame) and the ego closed the gap at least as fast as the other did
+        (v_ego . u >= -v_other . u, u the unit vector ego -> other) one step before contact.
+    progress_m, success: metres along the route; goal reached without a collision.
+    min_distance_m: smallest gap between the ego box and any agent box (exact box distance).
+    min_ttc_s: smallest constant-velocity time to collision over the next 3 s (box overlap
+        sampled every 0.1 s; 3 s = none), ttc_below_1_5s_frac: share of steps with TTC < 1.5 s.
+    rms_jerk, max_abs_accel: longitudinal comfort from the ego speed series [m/s^3, m/s^2].
+    predictor_latency_ms / planner_latency_ms: p50 / p99 / mean of the wall time per step, and the
+        raw samples (``*_samples_ms``) so a configuration's percentiles pool every step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import resource
+import time
+import traceback
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from planners.base import Planner
+from planners.geometry import box_distance, boxes_overlap
+from planners.no_prediction import NoPredictionPlanner
+from planners.occupancy_planner import OccupancyPlanner
+from planners.trajectory_planner import TrajectoryPlanner
+from stopnet.config import DataConfig
+from stopnet.prediction import Prediction, Predictor, make_predictor
+from stopnet.scene import HEADING, LENGTH, VX, VY, WIDTH, Scene, X, Y
+
+TTC_HORIZON_S = 3.0  # [s]
+TTC_DT_S = 0.1  # [s]
+TTC_REACH_M = 40.0  # [m] agents farther than this cannot collide within the TTC horizon
+
+# Planner factories by name: f(data_config) -> Planner. "sb3:PATH" is handled separately.
+PLANNER_FACTORIES = {
+    "occupancy": lambda cfg: OccupancyPlanner(cfg),
+    "trajectory": lambda cfg: TrajectoryPlanner(cfg),
+    "no_prediction": lambda cfg: NoPredictionPlanner(),
+}
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """Everything a worker needs to run one episode (picklable).
+
+    Attributes:
+        planner: planner name (PLANNER_FACTORIES) or "sb3:PATH".
+        predictor: predictor name, or "none".
+        agents: background agents of the env.
+        seed: env reset seed.
+        max_steps: policy steps at most (the episode's time budget).
+        data_config: DataConfig.to_dict() shared by env, predictor and planner.
+        model: StopNet model name or path (for predictor "stopnet").
+        device: torch device for learned predictors.
+        policy_frequency: planner / action rate [Hz].
+        goal_m: route distance to the goal [m].
+        map_grid: intersections per side of the env map (fixed, so more agents = denser).
+        exclude_ego: predict on the scene without the ego (see ``without_ego``).
+        rerun: write a rerun recording of this episode to this path ("" = none).
+        rerun_steps: log at most this many steps to the recording.
+        env_kwargs: extra StopNetCrowd-v0 keyword arguments.
+    """
+
+    planner: str
+    predictor: str
+    agents: int
+    seed: int
+    max_steps: int
+    data_config: dict
+    model: str = "crowd"
+    device: str = "cpu"
+    policy_frequency: int = 10
+    goal_m: float = 120.0
+    map_grid: int = 3
+    exclude_ego: bool = True
+    rerun: str = ""
+    rerun_steps: int = 100
+    env_kwargs: dict = field(default_factory=dict)
+
+    @property
+    def key(self) -> tuple:
+        return (self.planner, self.predictor, self.agents, self.seed)
+
+
+# ---------------------------------------------------------------------- construction (cached per process)
+_PREDICTORS: dict[tuple, Predictor] = {}
+
+
+def build_predictor(name: str, data_config: DataConfig, model: str = "crowd", device: str = "cpu") -> Predictor:
+    """A predictor by name, cached per process (loading a model once per worker)."""
+    key = (name, model, device, data_config)
+    if key not in _PREDICTORS:
+        if name == "stopnet":
+            _PREDICTORS[key] = make_predictor("stopnet", model=model, device=device, data_config=data_config)
+        elif name in ("constant_velocity", "oracle"):
+            _PREDICTORS[key] = make_predictor(name, data_config=data_config)
+        else:
+            _PREDICTORS[key] = make_predictor(name)
+    return _PREDICTORS[key]
+
+
+def build_planner(name: str, data_config: DataConfig) -> Planner:
+    if name not in PLANNER_FACTORIES:
+        raise KeyError(f"unknown planner {name!r}; choose one of {sorted(PLANNER_FACTORIES)} or sb3:PATH")
+    return PLANNER_FACTORIES[name](data_config)
+
+
+def without_ego(scene: Scene) -> Scene:
+    """The scene with the ego's row removed (``meta.has_ego`` False), same frame and order otherwise.
+
+    The predictors render every agent they are given into the occupancy grids, the ego included;
+    a planner must not avoid its own predicted footprint, so by default the harness predicts on
+    the scene without the ego and re-aligns the trajectories with ``align_to_scene``.
+    """
+    keep = ~scene.agent_is_ego
+    fields = {k: v[keep] for k, v in scene.arrays().items() if k.startswith("agent_")}
+    return scene.replace(**fields, meta=dataclasses.replace(scene.meta, has_ego=False))
+
+
+def align_to_scene(prediction: Prediction, scene: Scene) -> Prediction:
+    """Re-insert the ego row (standing still at its position, probability 1 on mode 0) into per-agent outputs."""
+    if prediction.trajectories is None:
+        return prediction
+    ego = scene.ego_index
+    tr, pr, sd = prediction.trajectories, prediction.probabilities, prediction.stddevs
+    _, K, T, _ = tr.shape
+    ego_tr = np.broadcast_to(scene.agent_history[ego, -1, [X, Y]], (1, K, T, 2)).astype(np.float32)
+    ego_pr = np.zeros((1, K), np.float32)
+    ego_pr[0, 0] = 1.0
+    return dataclasses.replace(
+        prediction,
+        trajectories=np.insert(tr, ego, ego_tr[0], axis=0),
+        probabilities=np.insert(pr, ego, ego_pr[0], axis=0),
+        stddevs=np.insert(sd, ego, np.zeros((K, T, 2), np.float32), axis=0),
+    )
+
+
+def make_env(
+    spec: EpisodeSpec, data_config: DataConfig, observation: str = "kinematics", predictor: Predictor | None = None
+):
+    """A StopNetCrowd-v0 env for this spec (duration = max_steps / policy_frequency)."""
+    import gymnasium as gym
+
+    from envs.registration import register_envs
+
+    register_envs()  # what `import envs` does (explicit: works however envs is found on the path)
+
+    kwargs = dict(
+        agents=spec.agents,
+        simulation_frequency=max(10, spec.policy_frequency),
+        policy_frequency=spec.policy_frequency,
+        duration=spec.max_steps / spec.policy_frequency,
+        goal_distance=spec.goal_m,
+        data_config=data_config,
+        map_grid=(spec.map_grid, spec.map_grid),
+        observation=observation,
+        predictor=predictor,
+    )
+    kwargs.update(spec.env_kwargs)
+    return gym.make("StopNetCrowd-v0", **kwargs)
+
+
+# ---------------------------------------------------------------------- per-step metrics
+def _boxes(scene: Scene) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(ego box [5], other boxes [A', 5], other velocities [A', 2]) of the agents observed now."""
+    cur = scene.current_state.astype(np.float64)
+    ego = scene.ego_index
+    others = scene.current_valid & ~scene.agent_is_ego
+    cols = [X, Y, HEADING, LENGTH, WIDTH]
+    return cur[ego, cols], cur[others][:, cols], cur[others][:, [VX, VY]]
+
+
+def time_to_collision(scene: Scene) -> float:
+    """Constant-velocity time to the first ego-agent box overlap within TTC_HORIZON_S [s] (the horizon if none)."""
+    ego_box, boxes, vel = _boxes(scene)
+    ego_v = scene.current_state[scene.ego_index, [VX, VY]].astype(np.float64)
+    near = np.hypot(boxes[:, 0], boxes[:, 1]) < TTC_REACH_M
+    if not near.any():
+        return TTC_HORIZON_S
+    boxes, vel = boxes[near], vel[near]
+    t = np.arange(0.0, TTC_HORIZON_S + 1e-9, TTC_DT_S)  # [S]
+    other = np.broadcast_to(boxes, (t.size, *boxes.shape)).copy()  # [S, A, 5]
+    other[..., :2] += t[:, None, None] * vel[None]
+    ego = np.broadcast_to(ego_box, other.shape).copy()
+    ego[..., :2] += t[:, None, None] * ego_v
+    hit = boxes_overlap(ego, other).any(1)  # [S]
+    return float(t[np.argmax(hit)]) if hit.any() else TTC_HORIZON_S
+
+
+def at_fault(scene: Scene, other_id: int | None) -> bool | None:
+    """The heuristic of the module docstring; None when the other agent is not in the scene."""
+    if other_id is None:
+        return None
+    rows = np.flatnonzero(scene.agent_id == other_id)
+    if rows.size == 0 or not scene.current_valid[rows[0]]:
+        return None
+    o = scene.current_state[rows[0]].astype(np.float64)
+    e = scene.current_state[scene.ego_index].astype(np.float64)
+    rel = o[[X, Y]] - e[[X, Y]]
+    dist = float(np.hypot(*rel))
+    u = rel / dist if dist > 1e-6 else np.array([np.cos(e[HEADING]), np.sin(e[HEADING])])
+    ahead = rel @ np.array([np.cos(e[HEADING]), np.sin(e[HEADING])]) > 0
+    ego_closing = float(e[[VX, VY]] @ u)
+    other_closing = float(-(o[[VX, VY]] @ u))
+    return bool(ahead and ego_closing >= max(other_closing, 0.0) and ego_closing > 0.1)
+
+
+def _percentiles(samples: list[float]) -> dict[str, float | None]:
+    if not samples:
+        return {"p50": None, "p99": None, "mean": None}
+    a = np.asarray(samples)
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "mean": float(a.mean())}
+
+
+def rss_mb() -> float:
+    """Resident set size of this process now [MiB] (Linux /proc; peak RSS elsewhere)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except OSError:
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+# ---------------------------------------------------------------------- the episode
+def run_episode(spec: EpisodeSpec) -> dict:
+    """Run one episode; a dict row (see the module docstring), ``status`` "ok" or "error"."""
+    t_start = time.perf_counter()
+    row: dict = {
+        "planner": spec.planner,
+        "predictor": spec.predictor,
+        "agents": spec.agents,
+        "seed": spec.seed,
+        "pid": os.getpid(),
+        "rss_mb_start": rss_mb(),
+    }
+    try:
+        row.update(_run(spec))
+        row["status"] = "ok"
+    except Exception as e:  # noqa: BLE001  (the row carries the error; the sweep goes on)
+        row.update(status="error", error=f"{type(e).__name__}: {e}", traceback=traceback.format_exc(limit=8))
+    row["rss_mb_end"] = rss_mb()
+    row["wall_s"] = time.perf_counter() - t_start
+    return row
+
+
+def _run(spec: EpisodeSpec) -> dict:
+    cfg = DataConfig.from_dict(spec.data_config)
+    sb3 = spec.planner.startswith("sb3:")
+    predictor = None if spec.predictor == "none" else build_predictor(spec.predictor, cfg, spec.model, spec.device)
+    if sb3:
+        from planners.sb3_policy import SB3Policy
+
+        policy = SB3Policy.load(spec.planner[4:], device=spec.device)
+        env = make_env(spec, cfg, observation="predicted_occupancy", predictor=predictor)
+        planner = None
+    else:
+        policy = None
+        env = make_env(spec, cfg)
+        planner = build_planner(spec.planner, cfg)
+        getattr(planner, "reset", lambda: None)()
+    u = env.unwrapped
+    rec = None
+    if spec.rerun:
+        from stopnet import rerun_log
+
+        rec = rerun_log.open_recording(spec.rerun)
+    try:
+        obs, info = env.reset(seed=spec.seed)
+        pred_ms: list[float] = []
+        plan_ms: list[float] = []
+        speeds: list[float] = [float(info["ego_speed"])]
+        min_dist, ttcs, scene_agents, red = np.inf, [], [], 0
+        dt = 1.0 / spec.policy_frequency
+        steps, terminated, truncated = 0, False, False
+        scene = None
+        while steps < spec.max_steps and not (terminated or truncated):
+            scene = u.current_scene()
+            ego_box, boxes, _ = _boxes(scene)
+            if len(boxes):
+                min_dist = min(min_dist, float(box_distance(ego_box, boxes).min()))
+            ttcs.append(time_to_collision(scene))
+            scene_agents.append(scene.num_agents)
+            prediction, plan = None, None
+            if policy is not None:
+                t0 = time.perf_counter()
+                action = policy.predict(obs)
+                plan_ms.append((time.perf_counter() - t0) * 1e3)
+            else:
+                if predictor is not None:
+                    inp = u.oracle_scene() if spec.predictor == "oracle" else scene
+                    t0 = time.perf_counter()
+                    prediction = predictor.predict(without_ego(inp) if spec.exclude_ego else inp)
+                    if spec.exclude_ego:
+                        prediction = align_to_scene(prediction, scene)
+                    pred_ms.append((time.perf_counter() - t0) * 1e3)
+                t0 = time.perf_counter()
+                plan = planner.plan(scene, prediction, u.ego_route())
+                plan_ms.append((time.perf_counter() - t0) * 1e3)
+                action = u.control_to_action(*plan.control)
+            if rec is not None and steps < spec.rerun_steps:
+                _log_step(rec, steps * dt, scene, prediction, plan, cfg)
+            obs, _, terminated, truncated, info = env.step(action)
+            if policy is not None and "predictor_latency_ms" in info:
+                pred_ms.append(float(info["predictor_latency_ms"]))
+            speeds.append(float(info["ego_speed"]))
+            red += int(info.get("red_light_violation", False))
+            steps += 1
+    finally:
+        env.close()
+        if rec is not None:
+            from stopnet import rerun_log
+
+            rerun_log.close_recording(rec)
+    collided = bool(info["collision"])
+    hit = info.get("collision_with") or {}
+    v = np.asarray(speeds)
+    acc = np.diff(v) / dt
+    jerk = np.diff(acc) / dt
+    ttc = np.asarray(ttcs) if ttcs else np.array([TTC_HORIZON_S])
+    return {
+        "steps": steps,
+        "sim_time_s": steps * dt,
+        "collision": collided,
+        "collision_class": hit.get("class") if collided else None,
+        "collision_pedestrian": bool(collided and hit.get("class") == "pedestrian"),
+        "at_fault": at_fault(scene, hit.get("id"))
+        if collided and scene is not None
+        else (False if not collided else None),
+        "progress_m": float(info["progress_m"]),
+        "goal_m": float(info.get("goal_m", spec.goal_m)),
+        "goal_reached": bool(info["goal_reached"]),
+        "success": bool(info["goal_reached"] and not collided),
+        "min_distance_m": None if not np.isfinite(min_dist) else min_dist,
+        "min_ttc_s": float(ttc.min()),
+        "ttc_below_1_5s_frac": float((ttc < 1.5).mean()),
+        "rms_jerk": float(np.sqrt((jerk**2).mean())) if jerk.size else 0.0,
+        "max_abs_accel": float(np.abs(acc).max()) if acc.size else 0.0,
+        "mean_speed": float(v.mean()),
+        "red_light_violations": red,
+        "scene_agents_mean": float(np.mean(scene_agents)) if scene_agents else 0.0,
+        "predictor_latency_ms": _percentiles(pred_ms),
+        "planner_latency_ms": _percentiles(plan_ms),
+        "predictor_samples_ms": [round(x, 3) for x in pred_ms],
+        "planner_samples_ms": [round(x, 3) for x in plan_ms],
+    }
+
+
+def _log_step(rec, t: float, scene: Scene, prediction: Prediction | None, plan, cfg: DataConfig) -> None:
+    """One step of the recording, everything in that step's scene frame (the ego at the origin).
+
+    The map is logged per step under world/map_now (rerun_log.log_map logs it once, statically,
+    which only fits a fixed frame).
+    """
+    import rerun as rr
+
+    from stopnet import rerun_log
+
+    rerun_log.set_time(t, rec)
+    pts = scene.road_points.astype(np.float32) * np.array([1.0, -1.0], np.float32)  # rerun_log's (x, -y) view
+    rec.log("world/map_now", rr.Points2D(pts, radii=0.15, colors=(160, 160, 160)))
+    rerun_log.log_scene(scene, rec)
+    if prediction is not None:
+        rerun_log.log_prediction(prediction, scene, cfg, rec)
+    if plan is not None:
+        rerun_log.log_plan(plan.trajectory, rec)

@@ -1,0 +1,168 @@
+"""The closed-loop harness end to end on tiny settings (constant-velocity predictor, no model needed)."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from eval import closed_loop, closed_loop_episode
+from eval.closed_loop_episode import align_to_scene, without_ego
+from stopnet.errors import CheckpointError, ConfigError
+
+TINY = ["--agents", "10", "--max-steps", "12", "--no-benchmark", "--workers", "1"]
+
+
+def _read(out):
+    return json.loads((out / "results.json").read_text())
+
+
+def test_main_writes_results_with_the_required_keys(tmp_path):
+    out = tmp_path / "cl"
+    args = TINY + ["--configs", "occupancy+constant_velocity,no_prediction", "--out", str(out), "--episodes", "2"]
+    assert closed_loop.main(args) == 0
+    doc = _read(out)
+    assert [(r["planner"], r["predictor"]) for r in doc["runs"]] == [
+        ("occupancy", "constant_velocity"),
+        ("no_prediction", "none"),
+    ]
+    for r in doc["runs"]:
+        for key in ("planner", "predictor", "agents", "episodes", "collision_rate", "progress_m", "success_rate"):
+            assert key in r
+        assert r["episodes"] == 2 and r["agents"] == 10
+        assert set(r["planner_latency_ms"]) == {"p50", "p99"} and set(r["predictor_latency_ms"]) == {"p50", "p99"}
+        assert r["planner_latency_ms"]["p50"] > 0
+    occ, idm = doc["runs"]
+    assert occ["predictor_latency_ms"]["p99"] >= occ["predictor_latency_ms"]["p50"] > 0
+    assert idm["predictor_latency_ms"]["p50"] is None
+    eps = doc["episodes"]
+    assert len(eps) == 4 and all(e["status"] == "ok" and e["steps"] == 12 for e in eps)
+    assert {e["seed"] for e in eps} == {0, 1}
+    assert all(len(e["planner_samples_ms"]) == 12 for e in eps)
+    assert all(e["progress_m"] > 0 for e in eps)  # the ego starts from rest and drives off
+    rows = list(csv.DictReader((out / "results.csv").open()))
+    assert len(rows) == 2 and rows[0]["planner"] == "occupancy"
+    for png in ("outcomes.png", "latency_vs_agents.png"):
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_resume_skips_finished_episodes(tmp_path, monkeypatch):
+    out = tmp_path / "cl"
+    args = TINY + ["--configs", "no_prediction", "--out", str(out)]
+    closed_loop.main(args + ["--episodes", "1"])
+    first = _read(out)["episodes"]
+    calls = []
+    real = closed_loop.run_episode
+    monkeypatch.setattr(closed_loop, "run_episode", lambda spec: calls.append(spec.seed) or real(spec))
+    closed_loop.main(args + ["--episodes", "2", "--resume"])  # only seed 1 is new
+    assert calls == [1]
+    eps = _read(out)["episodes"]
+    assert [e["seed"] for e in eps] == [0, 1] and eps[0] == first[0]
+    with pytest.raises(ConfigError, match="other settings"):
+        closed_loop.main(args + ["--episodes", "2", "--resume", "--max-steps", "13"])
+
+
+def test_a_crashing_episode_is_reported_and_the_others_kept(tmp_path, monkeypatch, capsys):
+    class CrashOnSeed1:
+        name = "crash"
+
+        def __init__(self):
+            from planners.no_prediction import NoPredictionPlanner
+
+            self.inner = NoPredictionPlanner()
+
+        def plan(self, scene, prediction, route):
+            if self.seed == 1:
+                raise RuntimeError("planner exploded")
+            return self.inner.plan(scene, prediction, route)
+
+    real_run = closed_loop_episode._run
+
+    def run_with_seed(spec):
+        CrashOnSeed1.seed = spec.seed
+        return real_run(spec)
+
+    monkeypatch.setitem(closed_loop_episode.PLANNER_FACTORIES, "crash", lambda cfg: CrashOnSeed1())
+    monkeypatch.setattr(closed_loop_episode, "_run", run_with_seed)
+    out = tmp_path / "cl"
+    # Two worker processes (fork inherits the patched factory): seed 1 fails, seeds 0 and 2 finish.
+    closed_loop.main(
+        [
+            "--agents",
+            "10",
+            "--episodes",
+            "3",
+            "--max-steps",
+            "8",
+            "--no-benchmark",
+            "--workers",
+            "2",
+            "--configs",
+            "crash+constant_velocity",
+            "--out",
+            str(out),
+        ]
+    )
+    doc = _read(out)
+    by_seed = {e["seed"]: e for e in doc["episodes"]}
+    assert by_seed[1]["status"] == "error" and "planner exploded" in by_seed[1]["error"]
+    assert by_seed[0]["status"] == by_seed[2]["status"] == "ok"
+    assert doc["runs"][0]["episodes"] == 2 and doc["runs"][0]["errors"] == 1
+    assert doc["errors"] == [
+        {
+            "planner": "crash",
+            "predictor": "constant_velocity",
+            "agents": 10,
+            "seed": 1,
+            "error": "RuntimeError: planner exploded",
+        }
+    ]
+    assert "FAILED episode planner=crash predictor=constant_velocity agents=10 seed=1" in capsys.readouterr().out
+
+
+def test_config_parsing_and_errors(tmp_path, monkeypatch):
+    parse = lambda *a: closed_loop.parse_configs(closed_loop.build_parser().parse_args(list(a)))  # noqa: E731
+    assert parse() == [
+        ("occupancy", "stopnet"),
+        ("no_prediction", "none"),
+        ("occupancy", "constant_velocity"),
+        ("occupancy", "oracle"),
+    ]
+    assert parse("--planner", "occupancy,trajectory,no_prediction", "--predictor", "stopnet,oracle") == [
+        ("occupancy", "stopnet"),
+        ("occupancy", "oracle"),
+        ("trajectory", "stopnet"),
+        ("trajectory", "oracle"),
+        ("no_prediction", "none"),
+    ]
+    with pytest.raises(ConfigError, match="unknown planner"):
+        parse("--configs", "magic+stopnet")
+    with pytest.raises(ConfigError, match="needs a predictor"):
+        parse("--configs", "occupancy")
+    with pytest.raises(CheckpointError, match="train_sb3"):
+        parse("--configs", f"sb3:{tmp_path}")
+    # A missing StopNet model is a clear error that names the command that trains it.
+    with pytest.raises(CheckpointError, match="stopnet.train"):
+        closed_loop.main(TINY + ["--model", "no_such_bundled_model", "--out", str(tmp_path / "x")])
+
+
+def test_without_ego_round_trip():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "planners"))
+    from planner_scenes import cv_prediction, make_scene
+
+    from stopnet.types import AgentType
+
+    scene = make_scene(
+        5.0, [(10.0, 0.0, 0.0, 2.0, AgentType.VEHICLE), (0.0, 5.0, 0.0, 1.0, AgentType.PEDESTRIAN)], future=True
+    )
+    small = without_ego(scene).validate()
+    assert small.num_agents == 2 and not small.meta.has_ego and not small.agent_is_ego.any()
+    pred = align_to_scene(cv_prediction(small), scene)
+    pred.validate(scene)
+    assert np.array_equal(pred.trajectories[1:], cv_prediction(scene).trajectories[1:])
+    assert np.allclose(pred.trajectories[0], 0.0) and pred.probabilities[0, 0] == 1.0
