@@ -58,3 +58,14 @@ def test_truncated_shard_is_data_format_error(tmp_path, scene_factory):
     (tmp_path / "e.npz").write_bytes(b"")
     with pytest.raises(DataFormatError, match="e.npz"):
         load_scenes(tmp_path / "e.npz")
+
+
+def test_atomic_write_uses_normal_permissions(tmp_path):
+    import os
+
+    from stopnet.scene_io import atomic_write_text
+
+    atomic_write_text(tmp_path / "a.json", "{}")
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (tmp_path / "a.json").stat().st_mode & 0o777 == 0o666 & ~umask
