@@ -2,8 +2,8 @@
 
 The scene is rendered at the occupancy resolution (paper: 400 x 400; ``stopnet.baselines.render``)
 and fed to a MultiPath-style CNN: a stride-2 conv stem, then the same ResNet backbone, occupancy head,
-per-agent 11 x 11 patch encoder and ``MultiPathHead`` as StopNet (``RasterModel`` subclasses
-``StopNet`` and replaces only its input encoder). So Table II's raster-vs-sparse comparison is about
+per-agent 11 x 11 patch encoder and ``MultiPathHead`` as StopNet (``RasterModel`` reuses StopNet's
+modules and methods and replaces only its input encoder). So Table II's raster-vs-sparse comparison is about
 the input representation alone. Rendering is part of ``forward``, hence of any latency measured.
 """
 
@@ -34,11 +34,21 @@ class RasterStem(nn.Module):
 
 
 @register_model("raster")
-class RasterModel(StopNet):
-    """MultiPath-style raster baseline: StopNet with the rendered-image encoder instead of points + pillars."""
+class RasterModel(nn.Module):
+    """MultiPath-style raster baseline: StopNet's backbone and heads behind the rendered-image encoder.
+
+    It borrows StopNet's ``decode_features`` and ``heads`` (and its head modules) rather than
+    subclassing it, so code that special-cases ``StopNet`` (points + pillars) never sees a raster model.
+    """
+
+    decode_features = StopNet.decode_features
+    heads = StopNet.heads
 
     def __init__(self, cfg: ModelConfig) -> None:
-        super().__init__(cfg)
+        super().__init__()
+        self.cfg = cfg
+        donor = StopNet(cfg)  # the heads, built exactly as StopNet builds them
+        self.register_buffer("anchors", donor.anchors.clone())
         self.encoder = RasterStem(cfg)
         self.backbone = ResNetBackbone(
             cfg.backbone_channels[0],
@@ -48,6 +58,9 @@ class RasterModel(StopNet):
             cfg.decoder_channels,
             cfg.data.occupancy_size,
         )
+        self.occupancy_head = donor.occupancy_head
+        self.patch_encoder = donor.patch_encoder
+        self.trajectory_head = donor.trajectory_head
 
     def render(self, batch: SceneBatch) -> torch.Tensor:
         """[B, C_in, S, S] input image (``stopnet.baselines.render.render_batch``)."""
@@ -56,3 +69,6 @@ class RasterModel(StopNet):
     def encode(self, batch: SceneBatch) -> torch.Tensor:
         """Batch -> scene features ++ current occupancy [B, D + C, H, W]."""
         return self.decode_features(self.encoder(self.render(batch)), batch)
+
+    def forward(self, batch: SceneBatch):
+        return self.heads(self.encode(batch), batch)
