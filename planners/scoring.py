@@ -11,6 +11,7 @@ footprint). The total cost of candidate m is
   + lateral * mean((kappa v^2 / max_lateral_accel)^2)
   + lane * mean((d / lane_width)^2) + switch * |d* - previous d*| / lane_width
   + infeasible * [not feasible] + red_light * [crosses a red stop line within the horizon]
+  + off_lane * [lateral target off the lanes that run the route's way]
 
 Dimension letters: M candidates, N candidate steps, S check times, C occupancy classes.
 """
@@ -25,7 +26,7 @@ import numpy as np
 from planners.base import EgoState, Plan, default_route, ego_state
 from planners.candidates import CandidateConfig, Candidates, RoutePath, generate_candidates, local_route
 from planners.control import ControllerConfig, TrackingController
-from planners.rules import stop_line_gap
+from planners.rules import lane_offsets_allowed, stop_line_gap
 from stopnet.config import DataConfig
 from stopnet.errors import ConfigError
 from stopnet.prediction import Prediction
@@ -43,6 +44,8 @@ class ScoringConfig:
         lane: weight of the mean squared offset from the route [in lane widths].
         switch: weight of changing the lateral target from the previous plan.
         infeasible: cost added to candidates beyond the steering / lateral-acceleration limits.
+        off_lane: cost added to candidates whose lateral target leaves the lanes that run the
+            route's way (``planners.rules.lane_offsets_allowed``: oncoming lane, sidewalk).
         red_light: cost added to candidates whose front bumper passes a stop line at red
             (``planners.rules.stop_line_gap``); 0 disables the light rule.
         discount: gamma per second of the risk term (far predictions count less).
@@ -61,6 +64,7 @@ class ScoringConfig:
     switch: float = 0.3
     infeasible: float = 1000.0
     red_light: float = 100.0
+    off_lane: float = 20.0
     discount: float = 0.8  # [1/s]
     check_stride: int = 2
     lane_width: float = 3.5  # [m]
@@ -117,8 +121,15 @@ class CandidatePlanner:
         raise NotImplementedError
 
     # -------------------------------------------------------------- shared part
-    def motion_costs(self, cands: Candidates, stop_gap: float = np.inf) -> dict[str, np.ndarray]:
-        """Cost terms [M] that do not depend on other agents (``stop_gap``: metres to a red stop line)."""
+    def motion_costs(
+        self, cands: Candidates, stop_gap: float = np.inf, lane_ok: np.ndarray | None = None
+    ) -> dict[str, np.ndarray]:
+        """Cost terms [M] that do not depend on other agents.
+
+        Args:
+            stop_gap: metres from the front bumper to a red stop line (inf: none).
+            lane_ok: bool [M] the candidate's lateral target keeps to a lane going the route's way.
+        """
         w, cc = self.scoring, self.candidates
         terms = {
             "progress": -w.progress * cands.progress[:, -1] / (cc.max_speed * cc.horizon),
@@ -128,6 +139,7 @@ class CandidatePlanner:
             "lane": w.lane * np.mean((cands.offsets / w.lane_width) ** 2, axis=1),
             "infeasible": np.where(cands.feasible, 0.0, w.infeasible),
             "red_light": np.where(cands.progress[:, -1] > stop_gap, w.red_light, 0.0),
+            "off_lane": np.zeros(cands.num) if lane_ok is None else np.where(lane_ok, 0.0, w.off_lane),
         }
         prev = self._last_lateral
         terms["switch"] = (
@@ -146,7 +158,9 @@ class CandidatePlanner:
         t2 = time.perf_counter()
         weight = self.scoring.discount**self.check_times * (self.scoring.check_stride * self.candidates.dt)  # [S]
         gap = stop_line_gap(scene, path, state, self.scoring.lane_width / 2) if self.scoring.red_light else np.inf
-        terms = self.motion_costs(cands, gap)
+        targets, which = np.unique(cands.lateral_target, return_inverse=True)
+        lane_ok = lane_offsets_allowed(scene, path, state, targets, self.scoring.lane_width)[which]
+        terms = self.motion_costs(cands, gap, lane_ok)
         terms["collision"] = self.scoring.collision * (risk * weight).sum(1)
         total = sum(terms.values())
         best = int(np.argmin(total))

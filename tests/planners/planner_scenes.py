@@ -13,12 +13,13 @@ CFG = data_preset("small")
 
 
 def make_scene(
-    ego_speed: float = 8.0, agents: list[tuple] = (), future: bool = False, lights: list[tuple] = ()
+    ego_speed: float = 8.0, agents: list[tuple] = (), future: bool = False, lights: list[tuple] = (), lanes: list[tuple] = ()
 ) -> Scene:
     """A scene with the ego at the origin heading +x and ``agents`` = (x, y, heading, speed, type[, length, width]).
 
     Every agent moved at constant velocity over the history; with ``future`` its future continues so.
     ``lights`` = (x, y, LightState) stop points, in that state over the whole history.
+    ``lanes`` = (y, +1 | -1): straight lane centres along x (-40 .. 40 m, every 2 m), +1 running +x.
     """
     rows = [(0.0, 0.0, 0.0, ego_speed, AgentType.VEHICLE, 5.0, 2.0)]
     for a in agents:
@@ -45,6 +46,7 @@ def make_scene(
         agent_id=np.arange(A, dtype=np.int64),
         **{
             **empty_map(H),
+            **lane_map(lanes),
             "light_points": np.array([[(x, y)] * H for x, y, _ in lights], np.float32).reshape(-1, H, 2),
             "light_state": np.array([[s] * H for _, _, s in lights], np.int8).reshape(-1, H),
             "light_valid": np.ones((len(lights), H), bool),
@@ -76,4 +78,15 @@ def cv_prediction(scene: Scene, with_occupancy: bool = False) -> Prediction:
         trajectories=traj,
         probabilities=np.ones((A, 1), np.float32),
         stddevs=np.zeros((A, 1, T, 2), np.float32),
+    )
+
+
+def lane_map(lanes: list[tuple]) -> dict[str, np.ndarray]:
+    """Road fields for straight lane centres (see ``make_scene``)."""
+    xs = np.arange(-40.0, 40.1, 2.0)
+    pts = [np.stack([xs[::d], np.full_like(xs, y)], -1) for y, d in lanes]
+    return dict(
+        road_points=np.concatenate(pts).astype(np.float32) if pts else np.zeros((0, 2), np.float32),
+        road_type=np.zeros(len(xs) * len(lanes), np.int8),  # RoadType.LANE_CENTER
+        road_polyline_id=np.repeat(np.arange(len(lanes)), len(xs)).astype(np.int32),
     )

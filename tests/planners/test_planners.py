@@ -134,3 +134,21 @@ def test_every_planner_stops_at_a_red_light_on_its_route():
     # A yellow light too close to stop for is passed.
     yellow = make_scene(8.0, lights=[(4.0, 0.0, LightState.YELLOW)])
     assert NoPredictionPlanner().plan(yellow, None, ROUTE).control[0] > 0
+
+
+def test_lane_changes_only_to_lanes_going_the_routes_way():
+    from planners.base import ego_state
+    from planners.candidates import RoutePath
+    from planners.rules import lane_offsets_allowed
+
+    # Ego lane y = 0 and a same-direction lane at y = -3.5; the oncoming lane at y = +3.5.
+    scene = make_scene(8.0, lanes=[(0.0, 1), (-3.5, 1), (3.5, -1)])
+    ok = lane_offsets_allowed(scene, RoutePath(ROUTE), ego_state(scene), np.array([-3.5, -1.75, -0.75, 0.0, 0.75, 1.75, 3.5]))
+    assert ok.tolist() == [True, True, True, True, True, False, False]
+    # With a car parked in the ego lane the occupancy planner passes it on the right, not through the oncoming lane.
+    occ = occupancy_block(20.0, 26.0, -1.5, 1.5)
+    plan = OccupancyPlanner(CFG).plan(scene, grid_prediction(occ), ROUTE)
+    assert plan.info["lateral_target"] == -3.5 and plan.cost["off_lane"] == 0.0
+    mirrored = make_scene(8.0, lanes=[(0.0, 1), (-3.5, -1), (3.5, 1)])
+    plan = OccupancyPlanner(CFG).plan(mirrored, grid_prediction(occ), ROUTE)
+    assert plan.info["lateral_target"] == 3.5
