@@ -288,6 +288,7 @@ class StopNetCrowdEnv(gym.Env):
             self.route_stops = np.zeros((0, 2))
             self.ego_id = int(self.log.agent_id[self.log.ego_index])
             self.ego = EgoVehicle(None, xy, heading, speed)  # no highway-env lanes: the log's map is points
+            self.ego.color = (50, 200, 0)
             self.ego.LENGTH, self.ego.WIDTH = max(length, 1.0), max(width, 0.5)
             self.goal = float(_arc_length(self.route)[-1]) if len(self.route) > 1 else 0.0
         else:
@@ -587,6 +588,7 @@ class StopNetCrowdEnv(gym.Env):
             "red_light_violation": bool(red_run),
             "time_s": float(self.t),
             "agents": int(len(self._history[-1].ids) - 1) if self._history else 0,
+            "agent_collisions": int(len(self.world.collision_pairs())),
         }
         if self.predictor is not None and self.timing_in_info:
             info["predictor_latency_ms"] = float(self.predictor_latency_ms)

@@ -12,6 +12,7 @@ import copy
 
 import numpy as np
 
+from envs.collision import boxes_overlap
 from envs.scene_builder import Snapshot, StaticMap
 from stopnet.errors import ConfigError
 from stopnet.scene import HEADING, LENGTH, WIDTH, X, Y
@@ -88,6 +89,21 @@ class LogReplay:
             self.log.states[a, self.index],
             light,
         )
+
+    def collision_pairs(self) -> np.ndarray:
+        """int64 [P, 2] ids of logged agents whose boxes overlap now (log noise, parked cars)."""
+        boxes, _, ids, _ = self.boxes_kinds()
+        if len(boxes) < 2:
+            return np.zeros((0, 2), np.int64)
+        from scipy.spatial import cKDTree
+
+        pairs = cKDTree(boxes[:, :2]).query_pairs(
+            float(np.hypot(boxes[:, 3], boxes[:, 4]).max()), output_type="ndarray"
+        )
+        if len(pairs) == 0:
+            return np.zeros((0, 2), np.int64)
+        hit = boxes_overlap(boxes[pairs[:, 0]], boxes[pairs[:, 1]])
+        return ids[pairs[hit]]
 
     def step(self, dt: float, ego=None, spawn: bool = True) -> None:
         if not self.done:

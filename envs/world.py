@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
+from envs.collision import boxes_overlap
 from envs.lights import LightConfig, group_states, walk_allowed
 from envs.scene_builder import Snapshot
 from envs.urban_map import EDGE_CROSSWALK, UrbanMap
@@ -193,6 +194,19 @@ class CrowdWorld:
         a = np.flatnonzero(self.alive)
         return self.boxes()[a], self.kind[a], self.aid[a], self.vel[a]
 
+    def collision_pairs(self) -> np.ndarray:
+        """int64 [P, 2] ids of agent pairs whose boxes overlap now (statistics; candidates from a k-d tree)."""
+        a = np.flatnonzero(self.alive)
+        if a.size < 2:
+            return np.zeros((0, 2), np.int64)
+        reach = float(np.hypot(self.length[a], self.width[a]).max())
+        pairs = cKDTree(self.pos[a]).query_pairs(reach, output_type="ndarray")
+        if len(pairs) == 0:
+            return np.zeros((0, 2), np.int64)
+        b = self.boxes()[a]
+        hit = boxes_overlap(b[pairs[:, 0]], b[pairs[:, 1]])
+        return self.aid[a][pairs[hit]]
+
     def counts(self) -> dict[int, int]:
         return {t: int((self.alive & (self.kind == t)).sum()) for t in (VEH, PED, CYC)}
 
@@ -260,7 +274,7 @@ class CrowdWorld:
         m = self.map
         k = 4 * n + 16
         seg = cand[self.rng.integers(0, cand.size, k)]
-        s = self.rng.uniform(3.0, m.seg_len[seg] - 3.0)
+        s = self.rng.uniform(3.0, np.minimum(m.seg_len[seg], m.seg_stop_s[seg]) - 3.0)
         order = np.lexsort((s, seg))
         seg, s = seg[order], s[order]
         gap_ok = np.r_[True, (seg[1:] != seg[:-1]) | (np.diff(s) > 12.0)]
@@ -269,10 +283,15 @@ class CrowdWorld:
         ok = self._free(xy, np.full(len(xy), 4.0), keep_clear)
         pick = np.flatnonzero(ok)
         pick = self.rng.permutation(pick)[:n]
-        self._spawn_lane(kind, seg[pick], s[pick], speed_frac=self.rng.uniform(0.3, 1.0, pick.size))
+        seg, s = seg[pick], s[pick]
+        slots = self._spawn_lane(kind, seg, s, speed_frac=self.rng.uniform(0.3, 1.0, pick.size))
+        seg, s = seg[: slots.size], s[: slots.size]
+        # Slow enough to stop comfortably at the stop line ahead, whatever the light shows.
+        room = np.maximum(m.seg_stop_s[seg] - s - self.length[slots] / 2 - 1.0, 0.0)
+        self.speed[slots] = np.minimum(self.speed[slots], np.sqrt(2 * self.config.idm.decel * room))
         return int(pick.size)
 
-    def _spawn_lane(self, kind: int, seg: np.ndarray, s: np.ndarray, speed_frac: np.ndarray) -> None:
+    def _spawn_lane(self, kind: int, seg: np.ndarray, s: np.ndarray, speed_frac: np.ndarray) -> np.ndarray:
         slots = self._new_slots(seg.size)
         n = slots.size
         seg, s, speed_frac = seg[:n], s[:n], speed_frac[:n]
@@ -285,6 +304,7 @@ class CrowdWorld:
         self.vel[slots] = self.speed[slots, None] * np.stack(
             [np.cos(self.heading[slots]), np.sin(self.heading[slots])], -1
         )
+        return slots
 
     def _choose_successor(self, seg: np.ndarray) -> np.ndarray:
         succ = self.map.seg_succ[seg]  # [n, 2]
@@ -348,16 +368,13 @@ class CrowdWorld:
         old_vel = self.vel.copy()
         lane = np.flatnonzero(self.alive & (self.kind != PED))
         peds = np.flatnonzero(self.alive & (self.kind == PED))
-        tree_xy = self.pos[self.alive]
-        slots = np.flatnonzero(self.alive)
-        if ego is not None:
-            tree_xy = np.vstack([tree_xy, ego.box[None, :2]])
-            slots = np.r_[slots, -1]
-        tree = cKDTree(tree_xy) if len(tree_xy) else None
+        # k-d trees of the positions at the start of the step, shared by both models.
+        lane_tree = cKDTree(self.pos[lane]) if lane.size else None
+        ped_tree = cKDTree(self.pos[peds]) if peds.size else None
         if lane.size:
-            self._step_lane(lane, dt, ego, tree, slots)
+            self._step_lane(lane, dt, ego, (lane_tree, lane), (ped_tree, peds))
         if peds.size:
-            self._step_pedestrians(peds, dt, ego)
+            self._step_pedestrians(peds, dt, ego, ped_tree, (lane_tree, lane))
         self.time += dt
         self.acc = np.where(self.alive[:, None], (self.vel - old_vel) / dt, 0.0)
         self._steps += 1
@@ -377,7 +394,21 @@ class CrowdWorld:
             vel = np.where(is_ego, ego.velocity, vel)
         return box, vel, self.kind[safe], j == -1
 
-    def _step_lane(self, idx: np.ndarray, dt: float, ego: EgoObstacle | None, tree: cKDTree, slots: np.ndarray) -> None:
+    def _near(
+        self, tree_slots: tuple[cKDTree | None, np.ndarray], xy: np.ndarray, k: int, reach: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(slots [n, k], found [n, k]) of the k nearest tree entries within ``reach`` of ``xy`` [n, 2]."""
+        tree, slots = tree_slots
+        n = len(xy)
+        if tree is None:
+            return np.zeros((n, 0), np.int64), np.zeros((n, 0), bool)
+        k = min(k, tree.n)
+        dist, nb = tree.query(xy, k=k, distance_upper_bound=reach)
+        dist, nb = dist.reshape(n, k), nb.reshape(n, k)
+        found = np.isfinite(dist)
+        return slots[np.minimum(nb, tree.n - 1)], found
+
+    def _step_lane(self, idx: np.ndarray, dt: float, ego: EgoObstacle | None, lanes: tuple, peds: tuple) -> None:
         m, c = self.map, self.config.idm
         seg, s, v, L = self.seg[idx], self.s[idx], self.speed[idx], self.length[idx]
         n = idx.size
@@ -413,6 +444,13 @@ class CrowdWorld:
             & (g_stop > -0.5)
             & ((state == int(LightState.RED)) | ((state == int(LightState.YELLOW)) & can_stop))
         )
+        # Do not enter the box when the exit lane has no room (no gridlock inside intersections).
+        exit_seg = np.where(nxt >= 0, m.seg_succ[np.maximum(nxt, 0), 0], -1)
+        fe = np.where(exit_seg >= 0, first[np.maximum(exit_seg, 0)], -1)
+        fe0 = np.maximum(fe, 0)
+        room = np.where(fe >= 0, s[fe0] - L[fe0] / 2, np.inf)
+        blocked = (room < L + c.min_gap + 1.0) & (v[fe0] < 3.0) & (g_stop > v * v / (2 * c.max_brake))
+        stop |= (light >= 0) & (g_stop > -0.5) & blocked
         gaps.append(np.where(stop, g_stop, np.inf))
         vleads.append(np.zeros(n))
         # 3. Anything in the corridor ahead (pedestrians, the ego, agents on crossing lanes).
@@ -420,11 +458,11 @@ class CrowdWorld:
         d = np.stack([np.cos(h), np.sin(h)], -1)
         reach = c.look_ahead / 2
         probe = self.pos[idx] + d * (L[:, None] / 2 + reach)
-        k = min(8, tree.n)
-        dist, nb = tree.query(probe, k=k, distance_upper_bound=reach + 3.0)
-        dist, nb = dist.reshape(n, k), nb.reshape(n, k)
-        found = np.isfinite(dist)
-        j = np.where(found, slots[np.minimum(nb, tree.n - 1)], idx[:, None])
+        jl, fl = self._near(lanes, probe, 6, reach + 3.0)
+        jp, fp = self._near(peds, probe, 6, reach + 3.0)
+        j = np.concatenate([jl, jp, np.full((n, 1), -1)], axis=1)  # the ego is always a candidate
+        found = np.concatenate([fl, fp, np.full((n, 1), ego is not None)], axis=1)
+        j = np.where(found, j, idx[:, None])
         box, vel, kind, _ = self._obstacle(j, ego)
         rel = box[..., :2] - self.pos[idx, None]
         lon = np.einsum("nkd,nd->nk", rel, d)
@@ -473,7 +511,9 @@ class CrowdWorld:
         self.vel[slots] = 0.0
         self.despawned += slots.size
 
-    def _step_pedestrians(self, idx: np.ndarray, dt: float, ego: EgoObstacle | None) -> None:
+    def _step_pedestrians(
+        self, idx: np.ndarray, dt: float, ego: EgoObstacle | None, tree: cKDTree, lanes: tuple
+    ) -> None:
         m, sf = self.map, self.config.social
         walk = walk_allowed(self.config.lights, self.time, self.light_offsets)
         pos, vel = self.pos[idx], self.vel[idx]
@@ -531,7 +571,6 @@ class CrowdWorld:
         force = (v_des[:, None] * e_dir - vel) / sf.tau
         k = min(sf.neighbours + 1, n)
         if k > 1:
-            tree = cKDTree(pos)
             dist, nb = tree.query(pos, k=k, distance_upper_bound=sf.reach)
             dist, nb = dist[:, 1:], nb[:, 1:]  # drop self
             found = np.isfinite(dist)
@@ -546,16 +585,12 @@ class CrowdWorld:
             side = np.where(found & ahead, sf.sidestep * np.exp((2 * sf.radius - dd) / sf.sidestep_range), 0.0)
             force += side.sum(1)[:, None] * right
         # Repulsion from the nearest vehicle boxes and the ego (closest point of each box).
-        lane = np.flatnonzero(self.alive & (self.kind != PED))
-        boxes = self.boxes()[lane]
+        jv, found = self._near(lanes, pos, 4, 12.0)
+        b = self.boxes()[jv]  # [n, kv, 5]
         if ego is not None:
-            boxes = np.vstack([boxes, ego.box[None]])
-        if len(boxes):
-            kv = min(4, len(boxes))
-            dist, nb = cKDTree(boxes[:, :2]).query(pos, k=kv, distance_upper_bound=12.0)
-            dist, nb = dist.reshape(n, kv), nb.reshape(n, kv)
-            found = np.isfinite(dist)
-            b = boxes[np.minimum(nb, len(boxes) - 1)]  # [n, kv, 5]
+            b = np.concatenate([b, np.broadcast_to(ego.box, (n, 1, 5))], axis=1)
+            found = np.concatenate([found, np.ones((n, 1), bool)], axis=1)
+        if b.shape[1]:
             c, s_ = np.cos(b[..., 2]), np.sin(b[..., 2])
             rel = pos[:, None] - b[..., :2]
             lx = rel[..., 0] * c + rel[..., 1] * s_
