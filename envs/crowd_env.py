@@ -24,7 +24,6 @@ from highway_env.road.road import Road
 from highway_env.vehicle.kinematics import Vehicle
 
 from envs.collision import boxes_overlap
-from envs.lights import group_states
 from envs.observations import OBSERVATIONS, DrivableRaster, kinematics, observation_space, occupancy_image
 from envs.rendering import CrowdRenderer
 from envs.replay import LogReplay
@@ -434,8 +433,8 @@ class StopNetCrowdEnv(gym.Env):
     def _simulate(self, accel: float, steer: float) -> bool:
         """Run frames_per_action sim steps; return whether the ego ran a red light."""
         red_run = False
+        s_prev = self._route_progress_estimate()
         for _ in range(self.frames_per_action):
-            before = self._route_progress_estimate()
             self.ego.act({"acceleration": accel, "steering": steer})
             self.ego.step(self.sim_dt)
             self.ego.speed = max(self.ego.speed, 0.0)
@@ -449,7 +448,9 @@ class StopNetCrowdEnv(gym.Env):
                 self._record()
             if not self.crashed:
                 self._check_collision()
-            red_run |= self._ran_red(before, self._route_progress_estimate())
+            s_now = self._route_progress_estimate()
+            red_run |= self._ran_red(s_prev, s_now)
+            s_prev = s_now
         return red_run
 
     def _check_collision(self) -> None:
@@ -479,7 +480,7 @@ class StopNetCrowdEnv(gym.Env):
         crossed = (self.route_stops[:, 0] > s_before) & (self.route_stops[:, 0] <= s_after)
         if not crossed.any():
             return False
-        groups = group_states(self.world.config.lights, self.world.time, self.world.light_offsets)
+        groups = self.world.group_states()
         return bool((groups[self.route_stops[crossed, 1].astype(np.int64)] == int(LightState.RED)).any())
 
     def _project(self, xy: np.ndarray) -> tuple[float, float, int]:

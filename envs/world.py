@@ -169,12 +169,21 @@ class CrowdWorld:
         self._edge_of[be[:, 1], be[:, 0]] = np.arange(len(be))
         self.despawned = 0
         self._steps = 0
+        self._groups_time = None
+        self._groups = np.zeros(0, np.int8)
 
     # ------------------------------------------------------------------ queries
     @property
     def lights(self) -> np.ndarray:
         """int8 [L] LightState of every light point of the map."""
-        return group_states(self.config.lights, self.time, self.light_offsets)[self.map.light_group]
+        return self.group_states()[self.map.light_group]
+
+    def group_states(self) -> np.ndarray:
+        """int8 [2 * I] LightState of every (intersection, axis) group now (cached per time)."""
+        if self._groups_time != self.time:
+            self._groups = group_states(self.config.lights, self.time, self.light_offsets)
+            self._groups_time = self.time
+        return self._groups
 
     def boxes(self) -> np.ndarray:
         """float64 [N, 5] (x, y, heading, length, width) of every slot."""
@@ -434,7 +443,7 @@ class CrowdWorld:
         gaps.append(gl)
         vleads.append(v[lead_any])
         # 2. Stop lines at red, and at yellow when the agent can still stop comfortably.
-        groups = group_states(self.config.lights, self.time, self.light_offsets)
+        groups = self.group_states()
         light = m.seg_light[seg]
         state = np.where(light >= 0, groups[np.maximum(light, 0)], int(LightState.GREEN))
         g_stop = m.seg_stop_s[seg] - s - L / 2
