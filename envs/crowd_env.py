@@ -59,8 +59,8 @@ class EgoVehicle(Vehicle):
 
 
 def auto_grid(agents: int) -> tuple[int, int]:
-    """Intersections per side so that the density stays urban: 3 x 3 up to 300 agents, up to 6 x 6."""
-    side = int(np.clip(np.ceil(np.sqrt(max(agents, 1) / 35.0)), 3, 6))
+    """Intersections per side so that the density stays urban: 3 x 3 up to 405 agents, 5 x 5 at 1,000, at most 7 x 7."""
+    side = int(np.clip(np.ceil(np.sqrt(max(agents, 1) / 45.0)), 3, 7))
     return (side, side)
 
 
@@ -269,6 +269,8 @@ class StopNetCrowdEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         rng = self.np_random
+        self._episode = f"s{seed}" if seed is not None else f"n{getattr(self, '_resets', 0)}"
+        self._resets = getattr(self, "_resets", 0) + 1
         self.t = 0.0
         self.steps = 0
         self.progress_m = 0.0
@@ -544,7 +546,7 @@ class StopNetCrowdEnv(gym.Env):
         self._history[-1] = _with_ego(self.world.snapshot(), self.ego_id, self._ego_state())
 
     def _scene_id(self) -> str:
-        return f"crowd-{self._source()}-t{self.t:.1f}"
+        return f"crowd-{self._source()}-e{self._episode}-t{self.t:.1f}"
 
     def _source(self) -> str:
         return "sim" if self.log is None else f"replay-{self.log.source}"

@@ -50,8 +50,8 @@ class MapConfig:
     """
 
     grid: tuple[int, int] = (3, 3)
-    block_m: float = 100.0  # [m]
-    edge_m: float = 70.0  # [m]
+    block_m: float = 80.0  # [m]
+    edge_m: float = 40.0  # [m]
     lanes: int = 2
     lane_width_m: float = 3.5  # [m]
     sidewalk_m: float = 3.0  # [m]

@@ -177,3 +177,36 @@ def test_render_shows_agents_lights_and_overlay():
     if (kinds == AgentType.PEDESTRIAN).any():
         assert any(c[0] == 255 and 120 < c[1] < 160 and c[2] == 0 for c in {tuple(c) for c in frame.reshape(-1, 3)})
     assert env.unwrapped._overlay is not None
+
+
+def test_kinematics_features_on_a_hand_built_snapshot():
+    from envs.observations import kinematics
+    from stopnet.config import data_preset
+
+    cfg = data_preset("small")  # 80 m FOV
+    ids = np.array([7, 0, 9, 11])
+    kinds = np.array([AgentType.PEDESTRIAN, AgentType.VEHICLE, AgentType.CYCLIST, AgentType.VEHICLE], np.int8)
+    st = np.zeros((4, 9), np.float32)
+    st[:, 3:5] = (4.0, 2.0)
+    st[1, :3] = (10.0, 5.0, np.pi / 2)  # the ego, facing +y
+    st[1, 5:7] = (0.0, 6.0)
+    st[0, :3] = (10.0, 15.0, np.pi / 2)  # 10 m ahead
+    st[2, :3] = (4.0, 5.0, 0.0)  # 6 m to the left (west of a north-facing ego)
+    st[3, :3] = (10.0, 200.0, 0.0)  # outside the FOV
+    obs = kinematics(ids, kinds, st, 0, cfg, 3).reshape(4, 11)
+    np.testing.assert_allclose(obs[0, :7], [1, 0, 0, 6 / 30, 0, 1, 0], atol=1e-6)
+    np.testing.assert_allclose(obs[1, :3], [1, 0, 6 / 40], atol=1e-6)  # nearest first: the cyclist
+    assert obs[1, 10] == 1 and obs[1, 9] == 0
+    np.testing.assert_allclose(obs[2, :3], [1, 10 / 40, 0], atol=1e-6)
+    assert obs[2, 9] == 1
+    np.testing.assert_array_equal(obs[3], 0)  # padding: the far agent is not seen
+
+
+def test_occupancy_observation_marks_the_ego_and_the_road():
+    env = make(agents=10, observation="occupancy")
+    obs, _ = env.reset(seed=0)
+    S = env.unwrapped.data_config.occupancy_size
+    c = S // 2
+    assert obs[0, c - 1 : c + 1, c - 1 : c + 1].min() == 255  # the ego is a vehicle at the centre
+    assert obs[-1, c, c] == 255  # on the drivable area
+    assert obs[-1].mean() < 200  # blocks are not drivable

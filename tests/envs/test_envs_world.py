@@ -35,7 +35,7 @@ def test_idm_stops_at_red_light(umap):
     w = CrowdWorld(umap, WorldConfig(agents=1, pedestrian_share=0.0, cyclist_share=0.0), seed=0)
     seg = int(np.flatnonzero((umap.seg_kind == SEG_ROAD) & (umap.seg_light >= 0) & ~umap.seg_is_entry)[0])
     stop = umap.seg_stop_s[seg]
-    w._spawn_lane(VEH, np.array([seg]), np.array([stop - 60.0]), speed_frac=np.array([1.0]))
+    w._spawn_lane(VEH, np.array([seg]), np.array([stop - 45.0]), speed_frac=np.array([1.0]))
     # Hold this approach's light red: shift its intersection's cycle into the other axis' green.
     x, axis = divmod(int(umap.seg_light[seg]), 2)
     cfg = w.config.lights
