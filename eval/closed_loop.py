@@ -117,6 +117,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=3,
         help="intersections per side of the env map, fixed so more agents = denser (default 3)",
     )
+    p.add_argument("--jaywalker-share", type=float, default=0.3, help="share of pedestrians who cross mid-block now and then (default 0.3)")
+    p.add_argument("--pedestrian-share", type=float, default=0.4, help="share of pedestrians among the agents (default 0.4)")
     p.add_argument(
         "--keep-ego-in-prediction",
         action="store_true",
@@ -198,6 +200,8 @@ def _settings(args: argparse.Namespace, cfg: DataConfig) -> dict:
         "policy_frequency": args.policy_frequency,
         "goal_m": args.goal_m,
         "map_grid": args.map_grid,
+        "jaywalker_share": args.jaywalker_share,
+        "pedestrian_share": args.pedestrian_share,
         "model": args.model,
         "exclude_ego": not args.keep_ego_in_prediction,
         "data_config": cfg.to_dict(),
@@ -340,6 +344,7 @@ def main(argv: list[str] | None = None) -> int:
                     exclude_ego=not args.keep_ego_in_prediction,
                     rerun=str(args.rerun) if args.rerun and not specs and not episodes else "",
                     rerun_steps=args.rerun_steps,
+                    env_kwargs={"jaywalker_share": args.jaywalker_share, "pedestrian_share": args.pedestrian_share},
                 )
                 if spec.key not in done:
                     specs.append(spec)

@@ -13,7 +13,11 @@ CFG = data_preset("small")
 
 
 def make_scene(
-    ego_speed: float = 8.0, agents: list[tuple] = (), future: bool = False, lights: list[tuple] = (), lanes: list[tuple] = ()
+    ego_speed: float = 8.0,
+    agents: list[tuple] = (),
+    future: bool = False,
+    lights: list[tuple] = (),
+    lanes: list[tuple] = (),
 ) -> Scene:
     """A scene with the ego at the origin heading +x and ``agents`` = (x, y, heading, speed, type[, length, width]).
 

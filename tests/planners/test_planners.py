@@ -143,7 +143,9 @@ def test_lane_changes_only_to_lanes_going_the_routes_way():
 
     # Ego lane y = 0 and a same-direction lane at y = -3.5; the oncoming lane at y = +3.5.
     scene = make_scene(8.0, lanes=[(0.0, 1), (-3.5, 1), (3.5, -1)])
-    ok = lane_offsets_allowed(scene, RoutePath(ROUTE), ego_state(scene), np.array([-3.5, -1.75, -0.75, 0.0, 0.75, 1.75, 3.5]))
+    ok = lane_offsets_allowed(
+        scene, RoutePath(ROUTE), ego_state(scene), np.array([-3.5, -1.75, -0.75, 0.0, 0.75, 1.75, 3.5])
+    )
     assert ok.tolist() == [True, True, True, True, True, False, False]
     # With a car parked in the ego lane the occupancy planner passes it on the right, not through the oncoming lane.
     occ = occupancy_block(20.0, 26.0, -1.5, 1.5)

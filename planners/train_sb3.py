@@ -1,0 +1,164 @@
+"""Train an SB3 policy on StopNetCrowd-v0's predicted-occupancy observations.
+
+    python -m planners.train_sb3 --algo ppo --agents 100 --timesteps 20000 --out runs/sb3
+
+The env observes ``observation="predicted_occupancy"`` (uint8 [C, H, W]: predicted occupancy per
+class and future step, current occupancy, drivable area) from ``--predictor`` (constant_velocity
+by default; ``stopnet`` uses the bundled model). The policy is SB3's CnnPolicy with
+``planners.features.OccupancyExtractor``. Writes DIR/model.zip, DIR/config.json (how it was
+trained, which the harness reads), TensorBoard logs under DIR/tb and a progress bar. Evaluate it
+with ``python -m eval.closed_loop --configs sb3:DIR,no_prediction``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+from planners.features import OccupancyExtractor
+from planners.sb3_policy import algorithms
+from stopnet.config import DataConfig, data_preset
+from stopnet.errors import StopNetError
+from stopnet.prediction import make_predictor
+from stopnet.scene_io import atomic_write_text
+
+log = logging.getLogger("planners.train_sb3")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m planners.train_sb3", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--algo", choices=sorted(algorithms()), default="ppo", help="SB3 algorithm (default ppo)")
+    p.add_argument("--agents", type=int, default=100, help="background agents of the env (default 100)")
+    p.add_argument("--timesteps", type=int, default=20_000, help="environment steps to train for (default 20000)")
+    p.add_argument("--out", type=Path, required=True, help="output folder: model.zip, config.json, tb/")
+    p.add_argument(
+        "--predictor",
+        default="constant_velocity",
+        help="predictor behind the observation: constant_velocity (default), stopnet, oracle",
+    )
+    p.add_argument("--model", default="crowd", help="StopNet model with --predictor stopnet (default crowd)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the policy and the env (default 0)")
+    p.add_argument("--n-steps", type=int, default=256, help="rollout length per update for ppo/a2c (default 256)")
+    p.add_argument("--batch-size", type=int, default=64, help="minibatch size for ppo (default 64)")
+    p.add_argument("--n-epochs", type=int, default=10, help="ppo epochs per update (default 10)")
+    p.add_argument(
+        "--cnn-channels",
+        default="32,64,64,64",
+        help="channels of the extractor's strided conv stages (default 32,64,64,64)",
+    )
+    p.add_argument("--features-dim", type=int, default=256, help="extractor output size (default 256)")
+    p.add_argument("--learning-rate", type=float, default=3e-4, help="learning rate (default 3e-4)")
+    p.add_argument("--policy-frequency", type=int, default=5, help="actions per second [Hz] (default 5)")
+    p.add_argument("--duration", type=float, default=30.0, help="episode length [s] (default 30)")
+    p.add_argument("--goal-m", type=float, default=100.0, help="route distance to the goal [m] (default 100)")
+    p.add_argument(
+        "--map-grid", type=int, default=3, help="intersections per side of the map (default 3, as the harness)"
+    )
+    p.add_argument("--device", default="cpu", help="torch device (default cpu)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def make_env(args: argparse.Namespace, data_config: DataConfig):
+    """The training env (predicted-occupancy observations), wrapped in a Monitor for episode stats."""
+    import gymnasium as gym
+    from stable_baselines3.common.monitor import Monitor
+
+    from envs.registration import register_envs
+
+    register_envs()
+    if args.predictor == "stopnet":
+        predictor = make_predictor("stopnet", model=args.model, device=args.device)
+    else:
+        predictor = make_predictor(args.predictor, data_config=data_config)
+    env = gym.make(
+        "StopNetCrowd-v0",
+        agents=args.agents,
+        observation="predicted_occupancy",
+        predictor=predictor,
+        data_config=getattr(predictor, "data_config", data_config),
+        policy_frequency=args.policy_frequency,
+        duration=args.duration,
+        goal_distance=args.goal_m,
+        map_grid=(args.map_grid, args.map_grid),
+    )
+    return Monitor(env)
+
+
+def train(args: argparse.Namespace) -> Path:
+    """Train and save; returns DIR/model.zip."""
+    import torch
+
+    algo = algorithms()[args.algo]
+    data_config = data_preset("small")
+    env = make_env(args, data_config)
+    data_config = env.unwrapped.data_config
+    channels = tuple(int(c) for c in args.cnn_channels.split(","))
+    policy_kwargs = dict(
+        features_extractor_class=OccupancyExtractor,
+        features_extractor_kwargs=dict(features_dim=args.features_dim, channels=channels),
+    )
+    kwargs = dict(
+        learning_rate=args.learning_rate,
+        seed=args.seed,
+        device=args.device,
+        verbose=0,
+        tensorboard_log=str(args.out / "tb"),
+        policy_kwargs=policy_kwargs,
+    )
+    if args.algo in ("ppo", "a2c"):
+        kwargs["n_steps"] = args.n_steps
+    if args.algo == "ppo":
+        kwargs.update(batch_size=args.batch_size, n_epochs=args.n_epochs)
+    if args.algo in ("sac", "td3"):
+        kwargs["buffer_size"] = min(50_000, max(1_000, args.timesteps))
+    torch.manual_seed(args.seed)
+    model = algo("CnnPolicy", env, **kwargs)
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=args.timesteps, progress_bar=not args.no_progress, tb_log_name=args.algo)
+    args.out.mkdir(parents=True, exist_ok=True)
+    path = args.out / "model.zip"
+    model.save(path)
+    config = {
+        "algo": args.algo,
+        "agents": args.agents,
+        "timesteps": args.timesteps,
+        "observation": "predicted_occupancy",
+        "predictor": args.predictor,
+        "model": args.model if args.predictor == "stopnet" else None,
+        "seed": args.seed,
+        "policy_frequency": args.policy_frequency,
+        "duration": args.duration,
+        "goal_m": args.goal_m,
+        "map_grid": args.map_grid,
+        "cnn_channels": list(channels),
+        "features_dim": args.features_dim,
+        "data_config": data_config.to_dict(),
+        "train_seconds": time.perf_counter() - t0,
+        "command": "python -m planners.train_sb3 " + " ".join(sys.argv[1:]),
+    }
+    atomic_write_text(args.out / "config.json", json.dumps(config, indent=1))
+    env.close()
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    path = train(args)
+    log.info("saved %s", path)
+    return 0
+
+
+if __name__ == "__main__":
+    try:
+        sys.exit(main())
+    except StopNetError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
