@@ -320,9 +320,12 @@ class StopNetCrowdEnv(gym.Env):
             {"progress": 0.0, "collision": 0.0, "comfort": 0.0, "off_route": 0.0}, False, False
         )
 
-    def step(self, action):
+    def _require_reset(self, what: str) -> None:
         if self.world is None:
-            raise StopNetError("call reset() before step()")
+            raise StopNetError(f"call reset() before {what}()")
+
+    def step(self, action):
+        self._require_reset("step")
         accel, steer = self._check_action(action)
         moved_before = self.progress_m
         red_run = self._simulate(accel, steer)
@@ -352,6 +355,7 @@ class StopNetCrowdEnv(gym.Env):
         if self.render_mode is None:
             gym.logger.warn("render() needs render_mode='rgb_array' at make; returning None")
             return None
+        self._require_reset("render")
         if self._renderer is None:
             self._renderer = CrowdRenderer(self.render_size, self.data_config.fov_m)
         boxes, kinds, _, _ = self.world.boxes_kinds()
@@ -380,11 +384,13 @@ class StopNetCrowdEnv(gym.Env):
 
     def current_scene(self) -> Scene:
         """The scene-frame Scene now: history of the last history_steps records, no future."""
+        self._require_reset("current_scene")
         hist = [None] * (self.data_config.history_steps - len(self._history)) + list(self._history)
         return assemble_scene(hist, None, self.ego_id, self.data_config, self.static, self._scene_id(), self._source())
 
     def oracle_scene(self) -> Scene:
         """``current_scene`` with agent_future from rolling a copy of the crowd forward (ego at constant velocity)."""
+        self._require_reset("oracle_scene")
         twin = self.world.clone()
         ego_state = self._ego_state()
         v = ego_state[5:7].astype(np.float64)
@@ -410,6 +416,7 @@ class StopNetCrowdEnv(gym.Env):
 
     def ego_route(self) -> np.ndarray:
         """float32 [P, 2] the ego's route polyline in the current scene frame, from 10 m behind the ego on."""
+        self._require_reset("ego_route")
         c, s = np.cos(-self.ego.heading), np.sin(-self.ego.heading)
         s_now = self._cum[self._route_idx]
         start = int(np.searchsorted(self._cum, s_now - 10.0))
