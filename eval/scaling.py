@@ -18,7 +18,7 @@ Baselines use the ``paper`` preset (same FOV and grids as ``stopnet``). FLOPs co
 the encoder's (StopNet: pillar encoder + ResNet backbone; raster: stem + the same backbone;
 agent-centric: the per-agent scene encoder + state embedding), ``total_flops`` the whole forward.
 The run also measures this machine's fp32 and bf16 GEMM peak and the fraction the backbone reaches.
-Scenes come from the simulator (``envs.sim_dataset.generate_scenes``) at each preset's FOV.
+Scenes come from the simulator (``env_scenes``: its crowds on its map, exactly A agents in each preset's FOV).
 """
 
 from __future__ import annotations
@@ -139,15 +139,85 @@ def synthetic_scenes(seed: int, num_scenes: int, agents: int, config: DataConfig
     return out
 
 
+def take_agents(scene: Scene, rows: np.ndarray) -> Scene:
+    """The scene restricted to the agents ``rows`` (in that order)."""
+    fields = (
+        "agent_history",
+        "agent_history_valid",
+        "agent_future",
+        "agent_future_valid",
+        "agent_type",
+        "agent_is_ego",
+        "agent_id",
+    )
+    return scene.replace(**{f: getattr(scene, f)[rows] for f in fields})
+
+
+def env_scenes(seed: int, num_scenes: int, agents: int, config: DataConfig, warmup_s: float = 3.0) -> list[Scene]:
+    """Simulator scenes whose FOV holds exactly ``agents`` agents (the ego and its nearest others).
+
+    The simulator (``envs``) caps its crowd at an urban density of a few hundred agents per FOV, so
+    for denser scenes independent crowds are simulated on the same map in lockstep and overlaid
+    (agents of one crowd may overlap those of another; every agent still moves on the map's lanes
+    and sidewalks with the simulator's own dynamics). Scenes have no future ground truth.
+    """
+    from envs.scene_builder import Snapshot, StaticMap, assemble_scene
+    from envs.sim_dataset import SIM_DT
+    from envs.urban_map import MapConfig, build_map
+    from envs.world import VEH, CrowdWorld, WorldConfig
+
+    umap = build_map(MapConfig(grid=(2, 2)))
+    static = StaticMap(umap.road_points, umap.road_type, umap.road_polyline_id, umap.light_xy.astype(np.float32))
+    every = max(1, round(config.history_dt / SIM_DT))
+    rng = np.random.default_rng(seed)
+    out: list[Scene] = []
+    for n in range(num_scenes):
+        worlds: list[CrowdWorld] = []
+        scene = None
+        while scene is None or scene.num_agents < agents:
+            if len(worlds) >= 16:
+                raise ConfigError(f"env_scenes: could not fit {agents} agents in a {config.fov_m} m FOV")
+            w = CrowdWorld(umap, WorldConfig(agents=1000), int(rng.integers(2**31)))
+            w.populate()
+            worlds.append(w)
+            for w in worlds:  # restart every crowd's clock together: warm up, then record the history
+                for _ in range(round(warmup_s / SIM_DT)):
+                    w.step(SIM_DT)
+            hist = []
+            for h in range(config.history_steps):
+                snaps = [w.snapshot() for w in worlds]
+                hist.append(
+                    Snapshot(
+                        ids=np.concatenate([s.ids + k * 10_000_000 for k, s in enumerate(snaps)]),
+                        kinds=np.concatenate([s.kinds for s in snaps]),
+                        states=np.concatenate([s.states for s in snaps]),
+                        light_state=snaps[0].light_state,
+                    )
+                )
+                if h < config.history_steps - 1:
+                    for w in worlds:
+                        for _ in range(every):
+                            w.step(SIM_DT)
+            now = hist[-1]
+            vehicles = now.ids[(now.kinds == VEH) & (np.abs(now.states[:, :2]).max(1) < 40.0)]  # an ego near the centre
+            ego = int(rng.choice(vehicles if vehicles.size else now.ids))
+            scene = assemble_scene(hist, None, ego, config, static, f"scaling-s{seed}-{n}", "sim")
+        d = np.linalg.norm(scene.agent_history[:, -1, :2], axis=1)
+        d[~scene.current_valid] = np.inf
+        d[scene.agent_is_ego] = -1.0
+        out.append(take_agents(scene, np.sort(np.argsort(d, kind="stable")[:agents])).validate())
+    return out
+
+
 def make_scenes(source: str, seed: int, num_scenes: int, agents: int, config: DataConfig) -> list[Scene]:
-    """Benchmark scenes from the simulator ("env") or ``synthetic_scenes`` ("synthetic")."""
+    """Benchmark scenes from the simulator ("env", ``env_scenes``) or ``synthetic_scenes`` ("synthetic")."""
     if source == "synthetic":
         return synthetic_scenes(seed, num_scenes, agents, config)
     try:
-        from envs.sim_dataset import generate_scenes
+        import envs  # noqa: F401
     except ImportError as e:
-        raise ConfigError(f"--scenes env needs envs.sim_dataset.generate_scenes ({e}); use --scenes synthetic") from e
-    return generate_scenes(seed, num_scenes, agents, config)
+        raise ConfigError(f"--scenes env needs the simulator package envs ({e}); use --scenes synthetic") from e
+    return env_scenes(seed, num_scenes, agents, config)
 
 
 # ---------------------------------------------------------------------- models
@@ -264,24 +334,21 @@ def gemm_peak(dtype: torch.dtype, n: int = 2048, repeats: int = 5) -> float:
 
 
 def backbone_throughput(bench: Bench, batch: SceneBatch, repeats: int) -> dict[str, float]:
-    """Median time and GFLOP/s of the optimized backbone alone (bf16 autocast, channels_last, BN folded)."""
+    """Median time and GFLOP/s of the optimized backbone alone (its dtype, channels_last, BN folded)."""
     fast = bench.run
-    model = fast.model
-    x = fast.encode_input(batch)
     with torch.inference_mode():
-        if fast.fast_encoder is None:
-            x = model.encoder(x)
+        x = fast.encode_input(batch)
+        if fast.dtype is not None:
+            x = x.to(fast.dtype)
         x = x.contiguous(memory_format=torch.channels_last)
-    flops = count_flops(bench.reference.backbone, x.float().contiguous())
-    times = []
-    with (
-        torch.inference_mode(),
-        torch.autocast("cpu", dtype=fast.dtype or torch.bfloat16, enabled=fast.dtype is not None),
-    ):
-        model.backbone(x)
+        if fast.fast_encoder is None:
+            x = fast.model.encoder(x)
+        flops = count_flops(bench.reference.backbone, x.float().contiguous())
+        fast.model.backbone(x)
+        times = []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            model.backbone(x)
+            fast.model.backbone(x)
             times.append(time.perf_counter() - t0)
     t = float(np.median(times))
     return {"backbone_ms": 1000 * t, "backbone_gflops_per_s": flops / t / 1e9, "backbone_flops": flops}
@@ -296,18 +363,24 @@ def loadavg() -> list[float] | None:
 
 def measure(
     benches: list[Bench], scenes: dict[DataConfig, list[Scene]], warmup: int, repeats: int
-) -> dict[str, list[float]]:
-    """Interleaved timing: each round calls every model once on the next scene. -> name: times [s]."""
-    times: dict[str, list[float]] = {b.name: [] for b in benches}
+) -> dict[str, tuple[list[float], list[float]]]:
+    """Interleaved timing: each round calls every model once on the next scene.
+
+    Returns:
+        name -> (wall times [s], process CPU times [s]); CPU time (all threads) is less sensitive to
+        other processes competing for the cores than wall time.
+    """
+    times: dict[str, tuple[list[float], list[float]]] = {b.name: ([], []) for b in benches}
     for r in range(warmup + repeats):
         for b in benches:
             pool = scenes[b.cfg.data]
             scene = pool[r % len(pool)]
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             b.run(collate_scenes([scene]))
-            dt = time.perf_counter() - t0
+            dt, dc = time.perf_counter() - t0, time.process_time() - c0
             if r >= warmup:
-                times[b.name].append(dt)
+                times[b.name][0].append(dt)
+                times[b.name][1].append(dc)
     return times
 
 
@@ -481,7 +554,8 @@ def main(argv: list[str] | None = None) -> int:
         for b in benches:
             scene = scenes[b.cfg.data][0]
             batch = collate_scenes([scene])
-            t = np.asarray(times[b.name]) * 1000
+            t = np.asarray(times[b.name][0]) * 1000
+            cpu = np.asarray(times[b.name][1]) * 1000
             row = {
                 "model": b.name,
                 "agents": A,
@@ -489,6 +563,7 @@ def main(argv: list[str] | None = None) -> int:
                 "latency_ms_p50": float(np.percentile(t, 50)),
                 "latency_ms_p99": float(np.percentile(t, 99)),
                 "latency_ms_mean": float(t.mean()),
+                "cpu_ms_p50": float(np.percentile(cpu, 50)),
                 "repeats": int(t.size),
                 "path": b.path,
                 "preset": next(

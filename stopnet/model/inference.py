@@ -21,8 +21,8 @@
    equals the reference up to floating-point rounding.
 4. **Buffer reuse** for the scatter-max output, and ``mallopt`` thresholds so that glibc keeps large
    freed blocks instead of returning them to the OS and page-faulting them in again on every call.
-5. **bf16 autocast + channels_last** for the backbone and the occupancy head (the dense, GEMM-bound
-   part); the per-agent trajectory decoder stays fp32 (it is cheap, and waypoints need metres of
+5. **bf16 weights and activations + channels_last** for the backbone and the occupancy head (the dense,
+   GEMM-bound part; weights are converted once, unlike autocast which re-casts them on every call); the per-agent trajectory decoder stays fp32 (it is cheap, and waypoints need metres of
    range at centimetre precision). ``tests/model/test_inference.py`` checks the tolerance below.
 6. Optional ``torch.compile`` of the dense part (``compile=True``; a cold compile takes tens of seconds).
 
@@ -220,16 +220,16 @@ class InferenceStopNet(nn.Module):
         return self.model.render(batch)
 
     def _dense_impl(self, x: torch.Tensor, batch: SceneBatch) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """(Raster stem,) backbone and occupancy head under ``dtype`` autocast -> (scene features, logits | None), fp32."""
+        """(Raster stem,) backbone and occupancy head in ``dtype`` -> (scene features, logits | None), fp32."""
         model = self.model
+        if self.dtype is not None:
+            x = x.to(self.dtype)
         if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
-        use_autocast = self.dtype is not None and x.device.type == "cpu"
-        with torch.autocast("cpu", dtype=self.dtype or torch.bfloat16, enabled=use_autocast):
-            if self.fast_encoder is None:
-                x = model.encoder(x)  # raster stem
-            scene = model.decode_features(x, batch)
-            occ = model.occupancy_head(scene) if model.occupancy_head is not None else None
+        if self.fast_encoder is None:
+            x = model.encoder(x)  # raster stem
+        scene = model.decode_features(x, batch)
+        occ = model.occupancy_head(scene) if model.occupancy_head is not None else None
         return scene.float(), (None if occ is None else occ.float())
 
     @torch.inference_mode()
@@ -253,7 +253,7 @@ def optimize_for_inference(
 
     Args:
         model: a ``StopNet`` (``stopnet.model.stopnet``) or subclass.
-        dtype: autocast dtype for the backbone and occupancy head (None keeps fp32: only the exact
+        dtype: dtype of the backbone and occupancy head (None keeps fp32: only the exact
             rewrites — BN folding, decomposed pillar FC, pruning, buffers — are applied).
         channels_last: run the convolutions in NHWC memory format.
         compile: ``torch.compile`` the dense part (slow first call).
@@ -263,6 +263,14 @@ def optimize_for_inference(
     for p in fast.parameters():
         p.requires_grad_(False)
     fold_batchnorm(fast)
+    if dtype is not None:  # weights stored in dtype once (autocast would re-cast them on every call)
+        for part in (
+            fast.backbone,
+            fast.occupancy_head,
+            None if isinstance(fast.encoder, PillarEncoder) else fast.encoder,
+        ):
+            if part is not None:
+                part.to(dtype)
     if channels_last:
         fast = fast.to(memory_format=torch.channels_last)
     return InferenceStopNet(fast, dtype, channels_last, compile).eval()
