@@ -225,7 +225,7 @@ def train(args: argparse.Namespace) -> dict:
     result: dict = {"steps": step, "train_seconds": round(time.time() - t0, 1)}
     if rank == 0:
         if data.eval and not args.no_eval:
-            result["eval"] = evaluate(model, data.eval, cfg)
+            result["eval"] = evaluate(model, data.eval, cfg, k=args.eval_k)
             for key, v in result["eval"].get("model", {}).items():
                 writer.add_scalar(f"eval/{key}", v, step)
             log.info("held-out metrics: %s", result["eval"])
@@ -284,6 +284,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--eval-fraction", type=float, default=0.1, help="held-out share of sim/womd/av2 scenes (default: 0.1)"
     )
+    p.add_argument("--eval-k", type=int, default=6, help="modes scored by the held-out minADE/minFDE (default: 6)")
     p.add_argument("--augment-rotation", action="store_true", help="rotate each scene randomly about its origin")
     p.add_argument("--no-eval", action="store_true", help="skip the held-out evaluation at the end")
     p.add_argument("--export", metavar="NAME", help="copy the final checkpoint to stopnet/models/NAME.*")

@@ -1,8 +1,10 @@
-"""Occupancy decoder: a lightweight CNN repeated per future step with shared weights.
+"""Occupancy decoder: a lightweight CNN shared by all future steps, with one output layer per step.
 
-A shared 3 x 3 conv reads the scene features once; each future step t adds its own learned
-embedding e_t (a per-channel bias, so the steps differ) before two shared 1 x 1 layers that emit
-one logit per occupancy class. Steps are folded into the batch axis, no loop over T.
+Two 3 x 3 conv layers (BatchNorm, ReLU) read the scene features once; a 1 x 1 conv per future step
+t (all steps in one conv with T x C output channels) emits that step's per-class logits. Per-step
+output layers rather than T passes of a shared CNN keep the cost at the occupancy resolution
+independent of T apart from the last layer (the paper repeats its light CNN per step; this is the
+"per-step heads" form of that design).
 """
 
 from __future__ import annotations
@@ -16,29 +18,27 @@ class OccupancyHead(nn.Module):
 
     Args:
         in_channels: D.
-        hidden: channels of the per-step layers.
+        hidden: channels of the shared layers.
         num_classes: C.
         future_steps: T.
     """
 
     def __init__(self, in_channels: int, hidden: int, num_classes: int, future_steps: int) -> None:
         super().__init__()
-        self.trunk = nn.Sequential(nn.Conv2d(in_channels, hidden, 3, padding=1, bias=False), nn.BatchNorm2d(hidden))
-        self.step_embedding = nn.Parameter(torch.zeros(future_steps, hidden))
-        nn.init.normal_(self.step_embedding, std=0.5)
-        self.per_step = nn.Sequential(
+        self.num_classes, self.future_steps = num_classes, future_steps
+        self.shared = nn.Sequential(
+            nn.Conv2d(in_channels, hidden, 3, padding=1, bias=False),
+            nn.BatchNorm2d(hidden),
             nn.ReLU(inplace=True),
-            nn.Conv2d(hidden, hidden, 1),
+            nn.Conv2d(hidden, hidden, 3, padding=1, bias=False),
+            nn.BatchNorm2d(hidden),
             nn.ReLU(inplace=True),
-            nn.Conv2d(hidden, num_classes, 1),
         )
-        # Occupied cells are rare: start near the prior (RetinaNet-style bias) so early steps are stable.
-        nn.init.constant_(self.per_step[-1].bias, -4.0)
+        self.per_step = nn.Conv2d(hidden, future_steps * num_classes, 1)
+        # Occupied cells are rare: start near that prior (RetinaNet-style bias) so early steps are stable.
+        nn.init.constant_(self.per_step.bias, -4.0)
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         B, _, H, W = features.shape
-        T, Ch = self.step_embedding.shape
-        h = self.trunk(features)  # [B, Ch, H, W]
-        z = h[:, None] + self.step_embedding[None, :, :, None, None]  # [B, T, Ch, H, W]
-        logits = self.per_step(z.reshape(B * T, Ch, H, W))  # [B * T, C, H, W]
-        return logits.reshape(B, T, -1, H, W).transpose(1, 2)  # [B, C, T, H, W]
+        logits = self.per_step(self.shared(features))  # [B, T * C, H, W]
+        return logits.reshape(B, self.future_steps, self.num_classes, H, W).transpose(1, 2)  # [B, C, T, H, W]
