@@ -117,6 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=3,
         help="intersections per side of the env map, fixed so more agents = denser (default 3)",
     )
+    p.add_argument("--scenario", default=None, help="replay a logged scene (Waymo Scenario TFRecord or AV2 folder) around the ego instead of the simulated crowd: non-reactive agents")
     p.add_argument("--jaywalker-share", type=float, default=0.3, help="share of pedestrians who cross mid-block now and then (default 0.3)")
     p.add_argument("--pedestrian-share", type=float, default=0.4, help="share of pedestrians among the agents (default 0.4)")
     p.add_argument(
@@ -200,6 +201,7 @@ def _settings(args: argparse.Namespace, cfg: DataConfig) -> dict:
         "policy_frequency": args.policy_frequency,
         "goal_m": args.goal_m,
         "map_grid": args.map_grid,
+        "scenario": args.scenario,
         "jaywalker_share": args.jaywalker_share,
         "pedestrian_share": args.pedestrian_share,
         "model": args.model,
@@ -325,6 +327,9 @@ def main(argv: list[str] | None = None) -> int:
     settings = _settings(args, cfg)
     episodes = load_previous(out / "results.json", settings) if args.resume else []
     done = {(e["planner"], e["predictor"], e["agents"], e["seed"]) for e in episodes}
+    env_kwargs = {"jaywalker_share": args.jaywalker_share, "pedestrian_share": args.pedestrian_share}
+    if args.scenario:
+        env_kwargs["scenario"] = args.scenario
     specs = []
     for agents in args.agents:
         for planner, predictor in configs:
@@ -344,7 +349,7 @@ def main(argv: list[str] | None = None) -> int:
                     exclude_ego=not args.keep_ego_in_prediction,
                     rerun=str(args.rerun) if args.rerun and not specs and not episodes else "",
                     rerun_steps=args.rerun_steps,
-                    env_kwargs={"jaywalker_share": args.jaywalker_share, "pedestrian_share": args.pedestrian_share},
+                    env_kwargs=env_kwargs,
                 )
                 if spec.key not in done:
                     specs.append(spec)

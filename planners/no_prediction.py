@@ -10,6 +10,7 @@ prediction it is given: what it sees now is all it uses.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -64,6 +65,14 @@ def idm_accel(v: np.ndarray, gap: np.ndarray, v_lead: np.ndarray, cfg: IDMConfig
     )
     inter = np.where(np.isfinite(gap), (s_star / np.maximum(gap, 0.1)) ** 2, 0.0)
     return np.clip(cfg.max_accel * (free - inter), -cfg.max_brake, cfg.max_accel)
+
+
+def _idm_scalar(v: float, gap: float, v_lead: float, cfg: IDMConfig) -> float:
+    """``idm_accel`` for Python floats."""
+    free = 1.0 - (max(v, 0.0) / cfg.max_speed) ** cfg.delta
+    s_star = cfg.min_gap + max(0.0, v * cfg.time_headway + v * (v - v_lead) / (2 * math.sqrt(cfg.max_accel * cfg.comfort_brake)))
+    inter = (s_star / max(gap, 0.1)) ** 2 if math.isfinite(gap) else 0.0
+    return min(max(cfg.max_accel * (free - inter), -cfg.max_brake), cfg.max_accel)
 
 
 class NoPredictionPlanner:
@@ -126,8 +135,8 @@ class NoPredictionPlanner:
         cc = self.candidates
         v, g = max(state.speed, 0.0), gap
         speeds, accels = np.empty(cc.steps), np.empty(cc.steps)
-        for i in range(cc.steps):
-            a = float(idm_accel(v, g, v_lead, self.config))
+        for i in range(cc.steps):  # scalar maths: numpy call overhead would dominate here
+            a = _idm_scalar(v, g, v_lead, self.config)
             v_new = max(v + a * cc.dt, 0.0)
             g = g + (v_lead - 0.5 * (v + v_new)) * cc.dt
             accels[i], speeds[i], v = (v_new - v) / cc.dt, v_new, v_new

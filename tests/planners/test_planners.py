@@ -154,3 +154,11 @@ def test_lane_changes_only_to_lanes_going_the_routes_way():
     mirrored = make_scene(8.0, lanes=[(0.0, 1), (-3.5, -1), (3.5, 1)])
     plan = OccupancyPlanner(CFG).plan(mirrored, grid_prediction(occ), ROUTE)
     assert plan.info["lateral_target"] == 3.5
+
+
+def test_idm_scalar_matches_vectorised():
+    from planners.no_prediction import IDMConfig, _idm_scalar, idm_accel
+
+    cfg = IDMConfig()
+    for v, gap, vl in [(8.0, 10.0, 0.0), (0.0, np.inf, 0.0), (5.0, 30.0, 6.0), (12.0, 0.05, 0.0)]:
+        assert _idm_scalar(v, gap, vl, cfg) == pytest.approx(float(idm_accel(v, gap, vl, cfg)))
