@@ -49,12 +49,12 @@ from stopnet.model.output import ModelOutput
 from stopnet.model.pillars import NUM_AUGMENT, PillarEncoder
 from stopnet.model.points import (
     POSITION_SCALE,
-    agent_box_points,
     agent_source_features,
     light_source_features,
     road_source_features,
 )
 from stopnet.model.trajectory_head import decode_to_scene
+from stopnet.scene import HEADING, LENGTH, WIDTH, X, Y
 
 log = logging.getLogger(__name__)
 
@@ -141,36 +141,50 @@ class FastPillarEncoder(nn.Module):
         self._zmax: torch.Tensor | None = None  # reused scatter-max buffer [B*M*N, C]
 
     def _keys(self, xy: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-        """Flat pillar key b * M * N + i * N + j of positions [B, ..., 2]; -1 where invalid or outside the FOV."""
+        """Flat pillar keys b * M * N + i * N + j (as float, exact) of positions [B, ..., 2]; -1 where
+        invalid or outside the FOV. Same cells as ``Grid.cell_of``."""
         g = self.grid
-        i, j, inside = g.cell_of(xy)
-        b = torch.arange(xy.shape[0], device=xy.device).view(-1, *([1] * (xy.dim() - 2)))
-        key = b * (g.size * g.size) + i * g.size + j
-        return torch.where(valid & inside, key, torch.full_like(key, -1))
+        cell = ((xy + g.half_m) / g.cell_m).floor_()  # [..., 2] (col j, row i)
+        ok = valid & ((cell >= 0) & (cell < g.size)).all(-1)
+        b = torch.arange(xy.shape[0], device=xy.device, dtype=xy.dtype).view(-1, *([1] * (xy.dim() - 2)))
+        key = (cell[..., 1] * g.size + cell[..., 0]).add_(b * (g.size * g.size))
+        return key.masked_fill_(~ok, -1.0)
+
+    def _lattice(self, batch: SceneBatch) -> torch.Tensor:
+        """[B, A, H, n, n, 2] the points of ``stopnet.model.points.agent_box_points`` (length axis, width axis)."""
+        n = self.cfg.points_per_side
+        hist = batch.agent_history  # [B, A, H, 9]
+        c, s = torch.cos(hist[..., HEADING]), torch.sin(hist[..., HEADING])
+        along = torch.stack([c, s], -1) * hist[..., LENGTH, None]  # [B, A, H, 2]
+        across = torch.stack([-s, c], -1) * hist[..., WIDTH, None]
+        g = (torch.arange(n, device=hist.device, dtype=hist.dtype) + 0.5) / n - 0.5  # [n]
+        u = g[:, None, None] * along[..., None, None, :]  # [B, A, H, n, 1, 2]
+        v = g[None, :, None] * across[..., None, None, :]  # [B, A, H, 1, n, 2]
+        return (hist[..., None, None, [X, Y]] + u) + v  # [B, A, H, n, n, 2]
 
     @torch.inference_mode()
     def forward(self, batch: SceneBatch) -> torch.Tensor:
         cfg, g = self.cfg, self.grid
         B = batch.batch_size
         n, C, Q = cfg.points_per_side, self.bias.shape[0], g.size * g.size
-        # Agents: all lattice points count for the means; only unpruned ones enter the max.
-        axy, avalid = agent_box_points(batch, cfg)  # [B, A, H, n*n, 2], [B, A, H, n*n]
-        akey = self._keys(axy, avalid)
-        lat = akey.view(*akey.shape[:-1], n, n)  # [B, A, H, n (length axis), n (width axis)]
-        dominated = torch.zeros_like(lat, dtype=torch.bool)
+        dump = B * Q  # count/sum slot of points without a pillar
+        # Agents: every lattice point counts for the pillar means; only unpruned ones enter the max.
+        axy = self._lattice(batch)  # [B, A, H, n, n, 2]
+        valid = (batch.agent_history_valid & batch.agent_mask[..., None])[..., None, None]
+        lat = self._keys(axy, valid)  # [B, A, H, n, n] float keys, -1 = none
+        keep = lat >= 0
         if n >= 3:
             mid_u = lat[..., 1:-1, :]
-            dominated[..., 1:-1, :] |= (mid_u == lat[..., :-2, :]) & (mid_u == lat[..., 2:, :])
+            keep[..., 1:-1, :] &= (mid_u != lat[..., :-2, :]) | (mid_u != lat[..., 2:, :])
             mid_v = lat[..., :, 1:-1]
-            dominated[..., :, 1:-1] |= (mid_v == lat[..., :, :-2]) & (mid_v == lat[..., :, 2:])
-        keep = (lat >= 0) & ~dominated  # [B, A, H, n, n]
+            keep[..., :, 1:-1] &= (mid_v != lat[..., :, :-2]) | (mid_v != lat[..., :, 2:])
+        # NB: the two prunings read `lat`, not `keep`, so each uses the full lattice (as the proof needs).
+        idx = keep.view(-1).nonzero().squeeze(1)  # kept points, flat over [B, A, H, n, n]
+        step = idx // (n * n)  # their agent step (flat over [B, A, H])
+        kxy = axy.view(-1, 2).index_select(0, idx)  # [P', 2]
         u_agent = torch.addmm(self.bias, agent_source_features(batch, cfg).flatten(0, 2), self.w_src)  # [B*A*H, C]
-        kb, ka, kh, ku, kv = keep.nonzero(as_tuple=True)
-        A, H = akey.shape[1:3]
-        step = (kb * A + ka) * H + kh  # agent step of each kept point
-        kxy = axy.view(*lat.shape, 2)[kb, ka, kh, ku, kv]  # [P', 2]
         z_agent = torch.addmm(u_agent.index_select(0, step), kxy, self.m_xy)  # [P', C]
-        key_agent = lat[kb, ka, kh, ku, kv]
+        key_agent = lat.view(-1).index_select(0, idx).long()
         # Road and light points: one point per source.
         rkey = self._keys(batch.road_points, batch.road_mask)  # [B, R]
         lkey = self._keys(batch.light_points, batch.light_valid)  # [B, L, H]
@@ -179,20 +193,20 @@ class FastPillarEncoder(nn.Module):
         u_light = torch.addmm(self.bias, light_source_features(batch, cfg)[lsel], self.w_src)
         z_road = torch.addmm(u_road, batch.road_points[rsel], self.m_xy)
         z_light = torch.addmm(u_light, batch.light_points[lsel], self.m_xy)
-        # Pillar counts and means over every point.
-        all_keys = torch.cat([akey[akey >= 0], rkey[rsel], lkey[lsel]])
-        all_xy = torch.cat([axy[akey >= 0], batch.road_points[rsel], batch.light_points[lsel]])
-        count = torch.zeros(B * Q, device=all_xy.device).index_add_(
-            0, all_keys, torch.ones_like(all_keys, dtype=torch.float32)
-        )
-        total = torch.zeros(B * Q, 2, device=all_xy.device).index_add_(0, all_keys, all_xy)
-        mean = total / count.clamp(min=1)[:, None]  # [B*Q, 2]
+        # Pillar counts and means over every point (bincount; points without a pillar go to `dump`).
+        all_keys = torch.cat([lat.view(-1), rkey.view(-1), lkey.view(-1)])
+        all_keys = all_keys.masked_fill_(all_keys < 0, dump).long()
+        all_xy = torch.cat([axy.view(-1, 2), batch.road_points.reshape(-1, 2), batch.light_points.reshape(-1, 2)])
+        count = torch.bincount(all_keys, minlength=dump + 1)[:dump]
+        sx = torch.bincount(all_keys, weights=all_xy[:, 0], minlength=dump + 1)[:dump]
+        sy = torch.bincount(all_keys, weights=all_xy[:, 1], minlength=dump + 1)[:dump]
+        mean = torch.stack([sx, sy], -1).float() / count.clamp(min=1)[:, None]  # [B*Q, 2]
         v = torch.addmm(self.v_centre.repeat(B, 1), mean, self.w_mean)  # [B*Q, C]
         # Scatter-max of u + M xy into a reused buffer, then ReLU(max - v) where a pillar has points.
         if self._zmax is None or self._zmax.shape != (B * Q, C) or self._zmax.device != v.device:
             self._zmax = torch.empty(B * Q, C, device=v.device)
         zmax = self._zmax.fill_(float("-inf"))
-        keys = torch.cat([key_agent, rkey[rsel], lkey[lsel]])
+        keys = torch.cat([key_agent, rkey[rsel].long(), lkey[lsel].long()])
         z = torch.cat([z_agent, z_road, z_light])
         zmax.scatter_reduce_(0, keys[:, None].expand(-1, C), z, reduce="amax", include_self=True)
         out = torch.where(count[:, None] > 0, torch.relu(zmax - v), torch.zeros((), device=v.device))
