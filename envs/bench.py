@@ -6,7 +6,9 @@
 StopNetCrowd-v0 runs at its defaults (10 Hz simulation, 5 Hz policy, kinematics observation, no
 predictor); highway-v0 at its defaults (15 Hz simulation, 1 Hz policy) with ``vehicles_count``
 vehicles. "sim_second_ms" is the wall time of one simulated second (StopNetCrowd: 5 steps;
-highway-v0: 1 step), the fair unit across policy frequencies. Writes bench/env_step.csv and .json.
+highway-v0: 1 step), the fair unit across policy frequencies; each highway-v0 count is also
+compared with a StopNetCrowd run made right after it ("paired" speed-ups, robust to a machine
+whose load changes). Writes bench/env_step.csv and .json.
 """
 
 from __future__ import annotations
@@ -126,11 +128,20 @@ def main(argv: list[str] | None = None) -> int:
     steps = args.steps or (8 if args.quick else 30)
     hw_steps = args.highway_steps or (2 if args.quick else 3)
     hw_counts = tuple(c for c in HIGHWAY if c <= 100) if args.quick else HIGHWAY
-    jobs = [("ours", n) for n in OURS] + [("highway", n) for n in hw_counts]
-    rows = []
+    # highway-v0 runs are each followed by StopNetCrowd at the same count ("paired"), so the speed-up
+    # compares runs made under the same machine load.
+    jobs = [("ours", n) for n in OURS] + [(k, n) for n in hw_counts for k in ("highway", "paired")]
+    rows, paired = [], {}
     for kind, n in tqdm(jobs, desc="bench", unit="config"):
-        rows.append(time_ours(n, steps) if kind == "ours" else time_highway(n, hw_steps))
+        if kind == "highway":
+            rows.append(time_highway(n, hw_steps))
+        elif kind == "paired":
+            paired[n] = time_ours(n, steps)
+        else:
+            rows.append(time_ours(n, steps))
     summary = summarize(rows)
+    hw = {r["agents"]: r for r in rows if r["env"] == "highway-v0"}
+    summary.update({f"speedup_{n}_paired": hw[n]["sim_second_ms"] / paired[n]["sim_second_ms"] for n in paired})
     print(table(rows))
     for k, v in summary.items():
         print(f"{k}: {v:.1f}")

@@ -202,6 +202,10 @@ class StopNetCrowdEnv(gym.Env):
         self.log = None
         if scenario is not None:
             self.log = self._load_scenario(scenario)
+            if abs(self.sim_dt - self.log.dt) > 1e-6:
+                raise ConfigError(
+                    f"scenario {scenario}: replay steps at the log's {self.log.dt} s; set simulation_frequency={round(1 / self.log.dt)}"
+                )
             self.umap = None
             self.static = None
         else:

@@ -467,8 +467,8 @@ class CrowdWorld:
         d = np.stack([np.cos(h), np.sin(h)], -1)
         reach = c.look_ahead / 2
         probe = self.pos[idx] + d * (L[:, None] / 2 + reach)
-        jl, fl = self._near(lanes, probe, 6, reach + 3.0)
-        jp, fp = self._near(peds, probe, 6, reach + 3.0)
+        jl, fl = self._near(lanes, probe, 5, reach + 3.0)
+        jp, fp = self._near(peds, probe, 5, reach + 3.0)
         j = np.concatenate([jl, jp, np.full((n, 1), -1)], axis=1)  # the ego is always a candidate
         found = np.concatenate([fl, fp, np.full((n, 1), ego is not None)], axis=1)
         j = np.where(found, j, idx[:, None])
@@ -477,8 +477,9 @@ class CrowdWorld:
         lon = np.einsum("nkd,nd->nk", rel, d)
         lat = np.abs(rel[..., 0] * d[:, None, 1] - rel[..., 1] * d[:, None, 0])
         dh = box[..., 2] - h[:, None]
-        half_ext_lon = np.abs(np.cos(dh)) * box[..., 3] / 2 + np.abs(np.sin(dh)) * box[..., 4] / 2
-        half_ext_lat = np.abs(np.sin(dh)) * box[..., 3] / 2 + np.abs(np.cos(dh)) * box[..., 4] / 2
+        cdh, sdh = np.abs(np.cos(dh)), np.abs(np.sin(dh))
+        half_ext_lon = (cdh * box[..., 3] + sdh * box[..., 4]) / 2
+        half_ext_lat = (sdh * box[..., 3] + cdh * box[..., 4]) / 2
         margin = np.where(kind == PED, 0.8, 0.3)
         hit = found & (j != idx[:, None]) & (lon > 0) & (lat < self.width[idx, None] / 2 + half_ext_lat + margin)
         gc = np.where(hit, lon - L[:, None] / 2 - half_ext_lon, np.inf)

@@ -89,3 +89,11 @@ def test_womd_replay_runs_through_the_real_scene(shared_data):
             break
     oracle = u.oracle_scene()
     assert oracle.agent_future_valid.any()
+
+
+def test_replay_rejects_a_simulation_frequency_other_than_the_logs(shared_data):
+    path = shared_data / WOMD
+    if not path.exists():
+        pytest.skip(f"{path} missing")
+    with pytest.raises(ConfigError, match="simulation_frequency=10"):
+        gym.make("StopNetCrowd-v0", scenario=str(path), simulation_frequency=20)
