@@ -23,33 +23,39 @@ Scenes come from the simulator (``env_scenes``: its crowds on its map, exactly A
 
 from __future__ import annotations
 
-import argparse
-import json
-import logging
 import os
-import platform
-import sys
-import time
-from collections.abc import Callable
-from dataclasses import dataclass
-from pathlib import Path
 
-import numpy as np
-import torch
-from torch import nn
-from torch.utils.flop_counter import FlopCounterMode
-from tqdm import tqdm
+# Before torch loads OpenMP: idle threads sleep instead of spinning. On a shared, oversubscribed
+# machine spinning makes every parallel op wait a scheduler quantum for its partner thread (measured
+# here: 10-30x slower small ops at 2 threads). Set OMP_WAIT_POLICY yourself to override.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from stopnet.batch import SceneBatch, collate_scenes
-from stopnet.config import DataConfig
-from stopnet.errors import ConfigError
-from stopnet.model.config import ModelConfig, model_preset
-from stopnet.model.inference import optimize_for_inference, tune_malloc
-from stopnet.model.points import build_points
-from stopnet.model.registry import build_model
-from stopnet.scene import Scene, SceneMeta
-from stopnet.scene_io import atomic_write_bytes, atomic_write_text
-from stopnet.types import AgentType
+import argparse  # noqa: E402
+import json  # noqa: E402
+import logging  # noqa: E402
+import platform  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from torch import nn  # noqa: E402
+from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from stopnet.batch import SceneBatch, collate_scenes  # noqa: E402
+from stopnet.config import DataConfig  # noqa: E402
+from stopnet.errors import ConfigError  # noqa: E402
+from stopnet.model.config import ModelConfig, model_preset  # noqa: E402
+from stopnet.model.inference import optimize_for_inference, tune_malloc  # noqa: E402
+from stopnet.model.points import build_points  # noqa: E402
+from stopnet.model.registry import build_model  # noqa: E402
+from stopnet.scene import Scene, SceneMeta  # noqa: E402
+from stopnet.scene_io import atomic_write_bytes, atomic_write_text  # noqa: E402
+from stopnet.types import AgentType  # noqa: E402
 
 log = logging.getLogger("eval.scaling")
 
@@ -585,6 +591,7 @@ def main(argv: list[str] | None = None) -> int:
     result = {
         "command": "python -m eval.scaling " + " ".join(argv if argv is not None else sys.argv[1:]),
         "threads": threads,
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
         "dtype": args.dtype,
         "scenes": args.scenes,
         "loadavg_before": load_before,
