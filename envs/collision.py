@@ -1,26 +1,14 @@
 """Oriented-box overlap by the separating-axis theorem, vectorised over pairs of boxes.
 
-Box layout: ``[..., 5]`` = (x, y, heading, length, width) [m, rad]. Boxes that only touch
-(overlap depth below ``eps``) do not collide.
+Box layout: ``[..., 5]`` = (x, y, heading, length, width) [m, rad]. For two rectangles the only
+candidate separating axes are their own four edge normals; along each, the boxes overlap when the
+centre distance projected on the axis is below the sum of the projected half extents. Boxes that
+only touch (overlap depth below ``eps``) do not collide.
 """
 
 from __future__ import annotations
 
 import numpy as np
-
-
-def _corners(boxes: np.ndarray) -> np.ndarray:
-    """[..., 4, 2] corners of boxes [..., 5]."""
-    c, s = np.cos(boxes[..., 2]), np.sin(boxes[..., 2])
-    hl, hw = boxes[..., 3] / 2, boxes[..., 4] / 2
-    u = np.stack([c, s], -1)  # [..., 2] length axis
-    v = np.stack([-s, c], -1)  # [..., 2] width axis
-    signs = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]], np.float64)
-    return (
-        boxes[..., None, :2]
-        + signs[:, 0, None] * (hl[..., None, None] * u[..., None, :])
-        + signs[:, 1, None] * (hw[..., None, None] * v[..., None, :])
-    )
 
 
 def boxes_overlap(a: np.ndarray, b: np.ndarray, eps: float = 1e-6) -> np.ndarray:
@@ -33,19 +21,18 @@ def boxes_overlap(a: np.ndarray, b: np.ndarray, eps: float = 1e-6) -> np.ndarray
     """
     a = np.asarray(a, np.float64)
     b = np.asarray(b, np.float64)
-    a, b = np.broadcast_arrays(a, b)
-    ca, cb = _corners(a), _corners(b)  # [..., 4, 2]
-    ha, hb = a[..., 2], b[..., 2]
-    axes = np.stack(
-        [
-            np.stack([np.cos(ha), np.sin(ha)], -1),
-            np.stack([-np.sin(ha), np.cos(ha)], -1),
-            np.stack([np.cos(hb), np.sin(hb)], -1),
-            np.stack([-np.sin(hb), np.cos(hb)], -1),
-        ],
-        axis=-2,
-    )  # [..., 4 axes, 2]
-    pa = np.einsum("...kd,...cd->...kc", axes, ca)  # [..., 4 axes, 4 corners]
-    pb = np.einsum("...kd,...cd->...kc", axes, cb)
-    depth = np.minimum(pa.max(-1), pb.max(-1)) - np.maximum(pa.min(-1), pb.min(-1))  # [..., 4]
-    return (depth > eps).all(-1)
+    tx, ty = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
+    ca, sa = np.cos(a[..., 2]), np.sin(a[..., 2])
+    cb, sb = np.cos(b[..., 2]), np.sin(b[..., 2])
+    la, wa = a[..., 3] / 2, a[..., 4] / 2
+    lb, wb = b[..., 3] / 2, b[..., 4] / 2
+    d = b[..., 2] - a[..., 2]
+    cd, sd = np.abs(np.cos(d)), np.abs(np.sin(d))
+    # Centre offset projected on each box's length (u) and width (v) axes.
+    ua, va = np.abs(tx * ca + ty * sa), np.abs(-tx * sa + ty * ca)
+    ub, vb = np.abs(tx * cb + ty * sb), np.abs(-tx * sb + ty * cb)
+    ok = la + lb * cd + wb * sd - ua > eps
+    ok &= wa + lb * sd + wb * cd - va > eps
+    ok &= lb + la * cd + wa * sd - ub > eps
+    ok &= wb + la * sd + wa * cd - vb > eps
+    return ok

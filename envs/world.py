@@ -213,6 +213,10 @@ class CrowdWorld:
         if len(pairs) == 0:
             return np.zeros((0, 2), np.int64)
         b = self.boxes()[a]
+        half_diag = np.hypot(b[:, 3], b[:, 4]) / 2
+        p, q = pairs[:, 0], pairs[:, 1]
+        close = np.hypot(*(b[p, :2] - b[q, :2]).T) < half_diag[p] + half_diag[q]
+        pairs = pairs[close]
         hit = boxes_overlap(b[pairs[:, 0]], b[pairs[:, 1]])
         return self.aid[a][pairs[hit]]
 

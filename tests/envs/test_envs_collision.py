@@ -39,3 +39,21 @@ def test_vectorised_broadcast_over_many_boxes():
     pair = boxes_overlap(others[:, None], others[None])
     assert pair.shape == (4, 4) and pair.diagonal().all()
     np.testing.assert_array_equal(pair, pair.T)
+
+
+def test_agrees_with_point_sampling_on_random_boxes():
+    rng = np.random.default_rng(0)
+
+    def inside(p, b):
+        c, s = np.cos(b[2]), np.sin(b[2])
+        d = p - b[:2]
+        return (np.abs(d @ [c, s]) < b[3] / 2) & (np.abs(d @ [-s, c]) < b[4] / 2)
+
+    a = np.column_stack([rng.uniform(-3, 3, (200, 2)), rng.uniform(-3, 3, 200), rng.uniform(0.5, 5, (200, 2))])
+    b = np.column_stack([rng.uniform(-3, 3, (200, 2)), rng.uniform(-3, 3, 200), rng.uniform(0.5, 5, (200, 2))])
+    got = boxes_overlap(a, b)
+    pts = rng.uniform(-8, 8, (20000, 2))
+    ref = np.array([(inside(pts, p) & inside(pts, q)).any() for p, q in zip(a, b)])
+    assert not (ref & ~got).any()  # sampling found a shared point: SAT must say overlap
+    assert (got & ~ref).sum() <= 4  # the rest are slivers too thin for 20,000 samples
+    assert 40 < got.sum() < 160  # both outcomes occur
