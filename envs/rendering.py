@@ -95,9 +95,13 @@ class CrowdRenderer:
         """
         sf = self.surface
         sf.fill(_BG)
-        sf.move_display_window_to(np.asarray(centre, np.float64))
+        centre = np.asarray(centre, np.float64)
+        sf.move_display_window_to(centre)
+        view = 0.75 * max(self.size) / sf.scaling  # [m] beyond the half diagonal of the frame
+        seen = np.abs(boxes[:, :2] - centre).max(axis=1) < view
+        boxes, kinds = boxes[seen], kinds[seen]
         if umap is not None:
-            self._draw_map(umap)
+            self._draw_map(umap, centre, view)
         if road_points is not None:
             self._draw_polylines(*road_points)
         if route is not None and len(route) > 1:
@@ -119,7 +123,7 @@ class CrowdRenderer:
         frame = np.moveaxis(pygame.surfarray.array3d(sf), 0, 1)  # [H, W, 3], +y down
         return np.ascontiguousarray(frame[::-1])
 
-    def _draw_map(self, umap: UrbanMap) -> None:
+    def _draw_map(self, umap: UrbanMap, centre: np.ndarray, view: float) -> None:
         for poly in umap.asphalt:
             self._poly(poly, _ASPHALT)
         for poly in umap.sidewalks:
@@ -139,8 +143,10 @@ class CrowdRenderer:
                 self.surface.vec2pix(line[1]),
                 max(1, self.surface.pix(0.4)),
             )
-        for lane, kind in zip(umap.seg_lanes, umap.seg_kind):
-            if kind == 0:
+        mid = umap.seg_xy[np.arange(len(umap.seg_len)), umap.seg_npts // 2]
+        near = np.abs(mid - centre).max(axis=1) < view + umap.seg_len / 2
+        for lane, kind, ok in zip(umap.seg_lanes, umap.seg_kind, near):
+            if kind == 0 and ok:
                 LaneGraphics.display(lane, self.surface)
 
     def _draw_polylines(self, pts: np.ndarray, types: np.ndarray, pids: np.ndarray) -> None:
