@@ -23,6 +23,7 @@ import json
 import logging
 import math
 import os
+import shlex
 import shutil
 import sys
 import time
@@ -162,7 +163,7 @@ def train(args: argparse.Namespace) -> dict:
 
         writer = SummaryWriter(str(out_dir / "tb"))
     meta = {
-        "command": " ".join(sys.argv) if args.command is None else args.command,
+        "command": args.command,
         "data": data.identity,
         "preset": args.config or args.preset,
         "variant": args.variant,
@@ -297,7 +298,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
+    if args.command is None:
+        args.command = "python -m stopnet.train " + shlex.join(argv)
     result = train(args)
     if int(os.environ.get("RANK", "0")) == 0:
         print(json.dumps(result, indent=1))

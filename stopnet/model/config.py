@@ -30,7 +30,7 @@ class ModelConfig:
         backbone_blocks: BasicBlocks per stage (torchvision style, e.g. (2, 2, 2)).
         backbone_strides: stride of each stage's first block.
         decoder_channels: channels of the scene feature map at the occupancy resolution.
-        occupancy_hidden: hidden channels of the per-step occupancy head.
+        occupancy_hidden: channels of the occupancy head's shared layers.
         patch_size: the trajectory decoder's per-agent patch is patch_size x patch_size samples.
         patch_spacing_m: distance between patch samples [m] (the patch is rotated to the agent heading).
         traj_hidden: hidden width of the per-agent MLP before MultiPathHead.

@@ -45,7 +45,7 @@ def test_soft_render_tends_to_hard_and_is_differentiable():
     layer = torch.tensor([[0, 1]])
     hard = render_boxes(boxes.detach(), layer, 2, grid).double()
     soft = render_boxes(boxes, layer, 2, grid, softness_m=1e-3)
-    assert float((soft - hard).abs().max()) < 1e-2
+    assert float((soft.detach() - hard).abs().max()) < 1e-2
     soft = render_boxes(boxes, layer, 2, grid, softness_m=0.3)
     soft.sum().backward()
     assert boxes.grad is not None and boxes.grad[0, :, :2].abs().sum() > 0
