@@ -226,18 +226,50 @@ def speed_profiles(v0: float, a0: float, targets: np.ndarray, config: CandidateC
     return vs, as_
 
 
-def generate_candidates(state: EgoState, route: RoutePath, config: CandidateConfig) -> Candidates:
+def stop_profile(
+    v0: float, gap: float, config: CandidateConfig, min_gap: float = 1.0, headway: float = 1.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Speeds and accelerations [N] that come to rest ``min_gap`` before a point ``gap`` metres ahead.
+
+    The Intelligent Driver Model against a standing obstacle (desired speed ``max_speed``,
+    acceleration ``max_accel``, comfortable deceleration ``comfort_brake``, braking up to
+    ``hard_brake``): the natural "stop at the line" profile that constant-speed targets lack.
+    """
+    v, g, dt = max(v0, 0.0), float(gap), config.dt
+    root = 2.0 * np.sqrt(config.max_accel * config.comfort_brake)
+    vs, as_ = np.empty(config.steps), np.empty(config.steps)
+    for i in range(config.steps):  # scalar maths: N small steps
+        s_star = min_gap + max(0.0, v * headway + v * v / root)
+        a = config.max_accel * (1.0 - (v / config.max_speed) ** 4 - (s_star / max(g, 0.1)) ** 2)
+        a = min(max(a, -config.hard_brake), config.max_accel)
+        v_new = max(v + a * dt, 0.0)
+        g -= 0.5 * (v + v_new) * dt
+        vs[i], as_[i], v = v_new, (v_new - v) / dt, v_new
+    return vs, as_
+
+
+def generate_candidates(
+    state: EgoState, route: RoutePath, config: CandidateConfig, stop_gap: float = np.inf
+) -> Candidates:
     """All lateral offsets x speed profiles (+ one hard stop per offset) from the ego's state.
 
-    Returns M = len(lateral_offsets) * (len(speed_fractions) + 1) candidates; the hard-stop
-    profile of each offset comes last within that offset's block.
+    With a finite ``stop_gap`` (metres from the front bumper to a stop line) every offset also
+    gets the ``stop_profile`` that halts before it (its speed_target is -2).
+
+    Returns M = len(lateral_offsets) * (len(speed_fractions) + 1 [+ 1]) candidates; the
+    hard-stop (and stop-at-line) profiles of each offset come last within its block.
     """
     offsets = np.asarray(config.lateral_offsets, np.float64)
     speeds = np.concatenate([np.asarray(config.speed_fractions) * config.max_speed, [-1.0]])
+    v, a = speed_profiles(state.speed, state.accel, speeds, config)  # [V, N], one per speed target
+    if np.isfinite(stop_gap):
+        sv, sa = stop_profile(state.speed, stop_gap, config)
+        speeds, v, a = np.r_[speeds, -2.0], np.vstack([v, sv]), np.vstack([a, sa])
     lat_t = np.repeat(offsets, speeds.size)  # [M]
     spd_t = np.tile(speeds, offsets.size)  # [M]
-    v, a = speed_profiles(state.speed, state.accel, spd_t, config)  # [M, N]
-    return trajectories_along(state, route, v, a, lat_t, spd_t, config)
+    return trajectories_along(
+        state, route, np.tile(v, (offsets.size, 1)), np.tile(a, (offsets.size, 1)), lat_t, spd_t, config
+    )
 
 
 def trajectories_along(

@@ -70,7 +70,9 @@ def idm_accel(v: np.ndarray, gap: np.ndarray, v_lead: np.ndarray, cfg: IDMConfig
 def _idm_scalar(v: float, gap: float, v_lead: float, cfg: IDMConfig) -> float:
     """``idm_accel`` for Python floats."""
     free = 1.0 - (max(v, 0.0) / cfg.max_speed) ** cfg.delta
-    s_star = cfg.min_gap + max(0.0, v * cfg.time_headway + v * (v - v_lead) / (2 * math.sqrt(cfg.max_accel * cfg.comfort_brake)))
+    s_star = cfg.min_gap + max(
+        0.0, v * cfg.time_headway + v * (v - v_lead) / (2 * math.sqrt(cfg.max_accel * cfg.comfort_brake))
+    )
     inter = (s_star / max(gap, 0.1)) ** 2 if math.isfinite(gap) else 0.0
     return min(max(cfg.max_accel * (free - inter), -cfg.max_brake), cfg.max_accel)
 

@@ -58,7 +58,7 @@ class ScoringConfig:
     collision: float = 40.0
     progress: float = 2.0
     accel: float = 0.2
-    jerk: float = 0.05
+    jerk: float = 0.2
     lateral: float = 0.3
     lane: float = 0.6
     switch: float = 0.3
@@ -152,12 +152,12 @@ class CandidatePlanner:
         t0 = time.perf_counter()
         state = ego_state(scene)
         path = RoutePath(default_route(state) if route is None else local_route(route, state.xy))
-        cands = generate_candidates(state, path, self.candidates)
+        gap = stop_line_gap(scene, path, state, self.scoring.lane_width / 2) if self.scoring.red_light else np.inf
+        cands = generate_candidates(state, path, self.candidates, gap)
         t1 = time.perf_counter()
         risk, extra_timing = self.collision_risk(scene, prediction, cands, state)
         t2 = time.perf_counter()
         weight = self.scoring.discount**self.check_times * (self.scoring.check_stride * self.candidates.dt)  # [S]
-        gap = stop_line_gap(scene, path, state, self.scoring.lane_width / 2) if self.scoring.red_light else np.inf
         targets, which = np.unique(cands.lateral_target, return_inverse=True)
         lane_ok = lane_offsets_allowed(scene, path, state, targets, self.scoring.lane_width)[which]
         terms = self.motion_costs(cands, gap, lane_ok)

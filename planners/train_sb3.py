@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import signal
 import sys
 import time
 from pathlib import Path
@@ -91,6 +92,10 @@ def make_env(args: argparse.Namespace, data_config: DataConfig):
     return Monitor(env)
 
 
+def _raise_interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
 def train(args: argparse.Namespace) -> Path:
     """Train and save; returns DIR/model.zip."""
     import torch
@@ -121,7 +126,16 @@ def train(args: argparse.Namespace) -> Path:
     torch.manual_seed(args.seed)
     model = algo("CnnPolicy", env, **kwargs)
     t0 = time.perf_counter()
-    model.learn(total_timesteps=args.timesteps, progress_bar=not args.no_progress, tb_log_name=args.algo)
+    # SIGTERM (e.g. `timeout`) and Ctrl-C stop training early; the model trained so far is saved.
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    interrupted = False
+    try:
+        model.learn(total_timesteps=args.timesteps, progress_bar=not args.no_progress, tb_log_name=args.algo)
+    except KeyboardInterrupt:
+        interrupted = True
+        log.warning("training interrupted after %d timesteps; saving the model so far", model.num_timesteps)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / "model.zip"
     model.save(path)
@@ -129,6 +143,8 @@ def train(args: argparse.Namespace) -> Path:
         "algo": args.algo,
         "agents": args.agents,
         "timesteps": args.timesteps,
+        "timesteps_done": int(model.num_timesteps),
+        "interrupted": interrupted,
         "observation": "predicted_occupancy",
         "predictor": args.predictor,
         "model": args.model if args.predictor == "stopnet" else None,
