@@ -39,6 +39,7 @@ import ctypes.util
 import logging
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
 
@@ -46,6 +47,7 @@ from stopnet.batch import SceneBatch
 from stopnet.model.config import ModelConfig
 from stopnet.model.frames import agent_pose
 from stopnet.model.output import ModelOutput
+from stopnet.model.patches import agent_state_features, sample_patches
 from stopnet.model.pillars import NUM_AUGMENT, PillarEncoder
 from stopnet.model.points import (
     POSITION_SCALE,
@@ -53,6 +55,7 @@ from stopnet.model.points import (
     light_source_features,
     road_source_features,
 )
+from stopnet.model.render import current_occupancy
 from stopnet.model.trajectory_head import decode_to_scene
 from stopnet.scene import HEADING, LENGTH, WIDTH, X, Y
 
@@ -233,26 +236,66 @@ class InferenceStopNet(nn.Module):
             return self.fast_encoder(batch)
         return self.model.render(batch)
 
-    def _dense_impl(self, x: torch.Tensor, batch: SceneBatch) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """(Raster stem,) backbone and occupancy head in ``dtype`` -> (scene features, logits | None), fp32."""
+    def _dense_impl(self, x: torch.Tensor, batch: SceneBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """(Raster stem,) backbone, occupancy head in ``dtype`` -> (features [B, D, H, W] and current
+        occupancy [B, C, H, W] in ``dtype``, channels_last; occupancy logits fp32 [B, C, T, H, W] | None).
+
+        ``StopNet.decode_features`` concatenates features and current occupancy; here they stay apart
+        (no full-resolution copy): the occupancy head's first conv is split by input channel, and the
+        patch sampler reads both maps.
+        """
         model = self.model
-        if self.dtype is not None:
-            x = x.to(self.dtype)
+        dtype = self.dtype or torch.float32
+        x = x.to(dtype)
         if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
         if self.fast_encoder is None:
             x = model.encoder(x)  # raster stem
-        scene = model.decode_features(x, batch)
-        occ = model.occupancy_head(scene) if model.occupancy_head is not None else None
-        return scene.float(), (None if occ is None else occ.float())
+        features = model.backbone(x)  # [B, D, H, W]
+        occ_now = current_occupancy(batch, self.cfg.data).to(dtype)  # [B, C, H, W]
+        if self.channels_last:
+            occ_now = occ_now.contiguous(memory_format=torch.channels_last)
+        logits = None if model.occupancy_head is None else self._occupancy(features, occ_now)
+        return features, occ_now, logits
+
+    def _occupancy(self, features: torch.Tensor, occ_now: torch.Tensor) -> torch.Tensor:
+        """``OccupancyHead`` on ``cat([features, occ_now])`` with its first conv split by input channel
+        (no concatenated full-resolution copy) -> fp32 [B, C, T, H, W]."""
+        head = self.model.occupancy_head
+        first = head.shared[0]  # Conv2d, BatchNorm folded into it
+        D = features.shape[1]
+        pad = first.padding
+        h = F.conv2d(features, first.weight[:, :D], first.bias, first.stride, pad)
+        h = h + F.conv2d(occ_now, first.weight[:, D:], None, first.stride, pad)
+        logits = head.per_step(head.shared[1:](h))  # [B, T * C, H, W]
+        B, _, H, W = logits.shape
+        return logits.float().contiguous().view(B, head.future_steps, head.num_classes, H, W).transpose(1, 2)
+
+    def _agent_features(self, features: torch.Tensor, occ_now: torch.Tensor, batch: SceneBatch) -> torch.Tensor:
+        """``AgentPatchEncoder`` on ``cat([features, occ_now])``: patches sampled from each map separately
+        (fp32 channels_last, where ``grid_sample`` is fastest on CPU), then its convs and FC in fp32 -> [B, A, F]."""
+        enc = self.model.patch_encoder
+        B, A = batch.agent_mask.shape
+        origin, heading = agent_pose(batch.agent_history)  # [B, A, 2], [B, A]
+        patches = torch.cat(
+            [
+                sample_patches(m.float(), enc.grid, origin, heading, enc.size, enc.spacing_m)
+                for m in (features, occ_now)
+            ],
+            2,
+        )  # [B, A, D + C, P, P]
+        z = enc.convs(patches.flatten(0, 1)).reshape(B, A, -1)  # [B, A, ch * p * p]
+        if enc.with_state:
+            z = torch.cat([z, agent_state_features(batch)], -1)
+        return enc.fc(z)
 
     @torch.inference_mode()
     def forward(self, batch: SceneBatch) -> ModelOutput:
-        scene, occ = self._dense(self.encode_input(batch), batch)
+        features, occ_now, logits = self._dense(self.encode_input(batch), batch)
         model = self.model
-        out = ModelOutput(occupancy_logits=occ)
+        out = ModelOutput(occupancy_logits=logits)
         if model.trajectory_head is not None:  # per-agent part in fp32, as in StopNet.heads
-            agent_features = model.patch_encoder(scene, batch)  # [B, A, F]
+            agent_features = self._agent_features(features, occ_now, batch)  # [B, A, F]
             logits, deltas, log_std = model.trajectory_head(agent_features, model.anchors)
             origin, heading = agent_pose(batch.agent_history)
             out.anchor_logits = logits
