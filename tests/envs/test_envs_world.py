@@ -87,3 +87,33 @@ def test_count_stays_near_target(umap):
     assert max(counts) <= 120
     c = w.counts()
     assert abs(c[PED] - 48) <= 8
+
+
+def test_jaywalkers_cross_mid_block_and_others_wait_for_the_walk_phase(umap):
+    w = CrowdWorld(
+        umap,
+        WorldConfig(agents=40, pedestrian_share=1.0, cyclist_share=0.0, jaywalker_share=1.0, jaywalk_rate=2.0),
+        seed=3,
+    )
+    w.populate()
+    crossed = np.zeros(w.alive.size, bool)
+    for _ in range(100):
+        w.step(0.1, spawn=False)
+        crossed |= w.jay_mode & w.alive
+    assert crossed.sum() >= 10  # most pedestrians started a mid-block crossing
+    # Nobody jaywalks with jaywalker_share = 0.
+    w2 = CrowdWorld(
+        umap,
+        WorldConfig(agents=40, pedestrian_share=1.0, cyclist_share=0.0, jaywalker_share=0.0, jaywalk_rate=2.0),
+        seed=3,
+    )
+    w2.populate()
+    waited = 0
+    for _ in range(150):
+        w2.step(0.1, spawn=False)
+        assert not w2.jay_mode.any()
+        # Pedestrians waiting at a crosswalk stay on the sidewalk (off the road): near their node.
+        wait = w2.alive & w2.waiting
+        waited += int(wait.sum())
+        assert (np.linalg.norm(w2.pos[wait] - umap.node_xy[w2.prev_node[wait]], axis=1) < 1.5).all()
+    assert waited > 0
