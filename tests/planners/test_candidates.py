@@ -63,3 +63,16 @@ def test_speed_profile_starts_from_current_accel():
     v, a = speed_profiles(5.0, -3.0, np.array([10.0]), cfg)
     # The jerk limit (6 m/s^3, 0.6 m/s^2 per step) keeps the first step braking.
     assert a[0, 0] == pytest.approx(-2.4) and v[0, 0] == pytest.approx(5.0 - 0.24)
+
+
+def test_stop_profile_halts_before_the_line():
+    from planners.candidates import stop_profile
+
+    cfg = CandidateConfig()
+    v, a = stop_profile(8.0, 30.0, cfg)
+    travelled = np.cumsum(0.5 * (np.r_[8.0, v[:-1]] + v) * cfg.dt)
+    assert v[-1] < 1.0 and (v >= 0).all() and travelled[-1] < 30.0 - 0.5  # IDM creeps up to the line
+    assert a.min() >= -cfg.hard_brake - 1e-9 and a.max() <= cfg.max_accel + 1e-9
+    # Candidates gain one stop-at-line profile per lateral offset.
+    c = generate_candidates(_state(), RoutePath(np.array([[-10.0, 0.0], [200.0, 0.0]])), cfg, stop_gap=30.0)
+    assert c.num == len(cfg.lateral_offsets) * (len(cfg.speed_fractions) + 2) and (c.speed_target == -2.0).sum() == 7
