@@ -196,14 +196,15 @@ class FastPillarEncoder(nn.Module):
         u_light = torch.addmm(self.bias, light_source_features(batch, cfg)[lsel], self.w_src)
         z_road = torch.addmm(u_road, batch.road_points[rsel], self.m_xy)
         z_light = torch.addmm(u_light, batch.light_points[lsel], self.m_xy)
-        # Pillar counts and means over every point (bincount; points without a pillar go to `dump`).
-        all_keys = torch.cat([lat.view(-1), rkey.view(-1), lkey.view(-1)])
-        all_keys = all_keys.masked_fill_(all_keys < 0, dump).long()
-        all_xy = torch.cat([axy.view(-1, 2), batch.road_points.reshape(-1, 2), batch.light_points.reshape(-1, 2)])
-        count = torch.bincount(all_keys, minlength=dump + 1)[:dump]
-        sx = torch.bincount(all_keys, weights=all_xy[:, 0], minlength=dump + 1)[:dump]
-        sy = torch.bincount(all_keys, weights=all_xy[:, 1], minlength=dump + 1)[:dump]
-        mean = torch.stack([sx, sy], -1).float() / count.clamp(min=1)[:, None]  # [B*Q, 2]
+        # Pillar counts and means over every point (points without a pillar go to the `dump` slot).
+        count = torch.zeros(dump + 1, device=axy.device)
+        total = torch.zeros(dump + 1, 2, device=axy.device)
+        for k, xy in ((lat, axy), (rkey, batch.road_points), (lkey, batch.light_points)):
+            k = k.reshape(-1).masked_fill(k.reshape(-1) < 0, dump).long()
+            count += torch.bincount(k, minlength=dump + 1)
+            total.index_add_(0, k, xy.reshape(-1, 2))
+        mean = total[:dump] / count[:dump].clamp(min=1)[:, None]  # [B*Q, 2]
+        count = count[:dump]
         v = torch.addmm(self.v_centre.repeat(B, 1), mean, self.w_mean)  # [B*Q, C]
         # Scatter-max of u + M xy into a reused buffer, then ReLU(max - v) where a pillar has points.
         if self._zmax is None or self._zmax.shape != (B * Q, C) or self._zmax.device != v.device:
