@@ -166,3 +166,20 @@ def test_without_ego_round_trip():
     pred.validate(scene)
     assert np.array_equal(pred.trajectories[1:], cv_prediction(scene).trajectories[1:])
     assert np.allclose(pred.trajectories[0], 0.0) and pred.probabilities[0, 0] == 1.0
+
+
+def test_rerun_recording_is_written(tmp_path):
+    rrd = tmp_path / "loop.rrd"
+    args = TINY + [
+        "--configs",
+        "occupancy+constant_velocity",
+        "--episodes",
+        "1",
+        "--max-steps",
+        "4",
+        "--out",
+        str(tmp_path / "cl"),
+    ]
+    closed_loop.main(args + ["--rerun", str(rrd)])
+    data = rrd.read_bytes()
+    assert len(data) > 10_000 and data[:4] == b"RRF2"
