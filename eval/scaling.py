@@ -420,7 +420,7 @@ def plot(rows: list[dict], out_dir: Path) -> list[Path]:
     fig.savefig(paths[-1], dpi=120)
     plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    fig, (ax, ax_cpu) = plt.subplots(1, 2, figsize=(12, 4.4))
     for name in names:
         rs = sorted((r for r in rows if r["model"] == name), key=lambda r: r["agents"])
         x = [r["agents"] for r in rs]
@@ -429,14 +429,23 @@ def plot(rows: list[dict], out_dir: Path) -> list[Path]:
         ax.fill_between(
             x, [r["latency_ms_p50"] for r in rs], [r["latency_ms_p99"] for r in rs], color=line.get_color(), alpha=0.15
         )
+        ax_cpu.plot(x, [r["cpu_ms_p50"] for r in rs], style, marker="o", color=line.get_color(), label=name)
     ax.set(
         xscale="log",
         yscale="log",
         xlabel="agents in the scene",
-        ylabel="latency [ms] (p50, band to p99)",
-        title="End-to-end latency vs agents (batch 1, CPU)",
+        ylabel="wall latency [ms] (p50, band to p99)",
+        title="(a) end-to-end latency vs agents (batch 1, CPU)",
     )
-    ax.grid(True, which="both", alpha=0.3)
+    ax_cpu.set(
+        xscale="log",
+        yscale="log",
+        xlabel="agents in the scene",
+        ylabel="process CPU time per call [ms] (p50)",
+        title="(b) CPU time per call (less sensitive to load)",
+    )
+    for a in (ax, ax_cpu):
+        a.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
     paths.append(out_dir / "scaling_latency.png")

@@ -52,3 +52,15 @@ def test_quick_run_writes_json(tmp_path):
     assert result["backbone"]["backbone_gflops_per_s"] > 0
     assert (tmp_path / "scaling_latency.png").stat().st_size > 0
     assert (tmp_path / "scaling_flops_params.png").stat().st_size > 0
+
+
+def test_env_scenes_hold_exactly_the_requested_agents():
+    from eval.scaling import env_scenes
+
+    cfg = data_preset("small")
+    for agents in (5, 60):
+        (scene,) = env_scenes(3, 1, agents, cfg)
+        assert scene.num_agents == agents and scene.current_valid.all()
+        ego = scene.ego_index
+        assert ego is not None and abs(scene.agent_history[ego, -1, :2]).max() < 1e-5  # scene frame, ego at origin
+        assert scene.road_points.shape[0] > 0 and scene.meta.source == "sim"
