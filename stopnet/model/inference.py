@@ -210,9 +210,8 @@ class FastPillarEncoder(nn.Module):
         if self._zmax is None or self._zmax.shape != (B * Q, C) or self._zmax.device != v.device:
             self._zmax = torch.empty(B * Q, C, device=v.device)
         zmax = self._zmax.fill_(float("-inf"))
-        keys = torch.cat([key_agent, rkey[rsel].long(), lkey[lsel].long()])
-        z = torch.cat([z_agent, z_road, z_light])
-        zmax.scatter_reduce_(0, keys[:, None].expand(-1, C), z, reduce="amax", include_self=True)
+        for keys, z in ((key_agent, z_agent), (rkey[rsel].long(), z_road), (lkey[lsel].long(), z_light)):
+            zmax.scatter_reduce_(0, keys[:, None].expand(-1, C), z, reduce="amax", include_self=True)  # no concat copy
         out = torch.where(count[:, None] > 0, torch.relu(zmax - v), torch.zeros((), device=v.device))
         return out.view(B, g.size, g.size, C).permute(0, 3, 1, 2)  # [B, C, M, N], channels_last in memory
 
