@@ -117,9 +117,25 @@ def build_parser() -> argparse.ArgumentParser:
         default=3,
         help="intersections per side of the env map, fixed so more agents = denser (default 3)",
     )
-    p.add_argument("--scenario", default=None, help="replay a logged scene (Waymo Scenario TFRecord or AV2 folder) around the ego instead of the simulated crowd: non-reactive agents")
-    p.add_argument("--jaywalker-share", type=float, default=0.3, help="share of pedestrians who cross mid-block now and then (default 0.3)")
-    p.add_argument("--pedestrian-share", type=float, default=0.4, help="share of pedestrians among the agents (default 0.4)")
+    p.add_argument(
+        "--scenario",
+        default=None,
+        help="replay a logged scene (Waymo Scenario TFRecord or AV2 folder) around the ego instead of the simulated crowd: non-reactive agents",
+    )
+    p.add_argument(
+        "--non-reactive",
+        action="store_true",
+        help="background agents do not see the ego (nuPlan-style non-reactive agents; by default they yield to it)",
+    )
+    p.add_argument(
+        "--jaywalker-share",
+        type=float,
+        default=0.3,
+        help="share of pedestrians who cross mid-block now and then (default 0.3)",
+    )
+    p.add_argument(
+        "--pedestrian-share", type=float, default=0.4, help="share of pedestrians among the agents (default 0.4)"
+    )
     p.add_argument(
         "--keep-ego-in-prediction",
         action="store_true",
@@ -202,6 +218,7 @@ def _settings(args: argparse.Namespace, cfg: DataConfig) -> dict:
         "goal_m": args.goal_m,
         "map_grid": args.map_grid,
         "scenario": args.scenario,
+        "non_reactive": args.non_reactive,
         "jaywalker_share": args.jaywalker_share,
         "pedestrian_share": args.pedestrian_share,
         "model": args.model,
@@ -350,6 +367,7 @@ def main(argv: list[str] | None = None) -> int:
                     rerun=str(args.rerun) if args.rerun and not specs and not episodes else "",
                     rerun_steps=args.rerun_steps,
                     env_kwargs=env_kwargs,
+                    non_reactive=args.non_reactive,
                 )
                 if spec.key not in done:
                     specs.append(spec)

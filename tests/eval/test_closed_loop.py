@@ -183,3 +183,20 @@ def test_rerun_recording_is_written(tmp_path):
     closed_loop.main(args + ["--rerun", str(rrd)])
     data = rrd.read_bytes()
     assert len(data) > 10_000 and data[:4] == b"RRF2"
+
+
+def test_non_reactive_mode_hides_the_ego_from_the_crowd(tmp_path):
+    from eval.closed_loop_episode import EpisodeSpec, make_env
+    from stopnet.config import data_preset
+
+    cfg = data_preset("small")
+    spec = EpisodeSpec("no_prediction", "none", 30, 0, 10, cfg.to_dict(), non_reactive=True)
+    env = make_env(spec, cfg)
+    env.reset(seed=0)
+    u = env.unwrapped
+    assert u._ego_obstacle() is None  # the crowd steps without the ego
+    assert u.oracle_scene().agent_future_valid.any()
+    closed_loop.main(
+        TINY + ["--configs", "no_prediction", "--episodes", "1", "--non-reactive", "--out", str(tmp_path / "cl")]
+    )
+    assert _read(tmp_path / "cl")["settings"]["non_reactive"] is True
