@@ -101,6 +101,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--workers", type=int, default=2, help="worker processes for episodes (default 2; 1 = in this process)"
     )
     p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch threads per process (default: CPU cores / workers; the benchmark uses the same)",
+    )
+    p.add_argument(
         "--resume", action="store_true", help="keep the episodes already in OUT/results.json and run only the rest"
     )
     p.add_argument(
@@ -293,7 +299,7 @@ def memory_summary(episodes: list[dict]) -> dict:
     }
 
 
-def run_sweep(specs: list[EpisodeSpec], workers: int, on_done) -> None:
+def run_sweep(specs: list[EpisodeSpec], workers: int, on_done, threads: int) -> None:
     """Run specs in a process pool (or in-process for one worker); ``on_done(row)`` after each episode.
 
     A worker that dies (segfault, OOM kill) breaks the pool: its in-flight episodes become error
@@ -301,12 +307,12 @@ def run_sweep(specs: list[EpisodeSpec], workers: int, on_done) -> None:
     """
     bar = tqdm(total=len(specs), desc="episodes", unit="ep", file=sys.stderr)
     if workers <= 1:
+        _init_worker(threads)
         for s in specs:
             on_done(run_episode(s))
             bar.update()
         bar.close()
         return
-    threads = max(1, (os.cpu_count() or 2) // workers)
     todo = list(specs)
     while todo:
         with _pool(workers, threads) as pool:
@@ -383,8 +389,12 @@ def main(argv: list[str] | None = None) -> int:
         _write(out, settings, episodes, bench, command)
 
     t0 = time.perf_counter()
-    run_sweep(specs, args.workers, on_done)
+    threads = args.threads or max(1, (os.cpu_count() or 2) // args.workers)
+    run_sweep(specs, args.workers, on_done, threads)
     if not args.no_benchmark:
+        # Same threads per process as the episodes: on a loaded 2-core machine a second torch
+        # thread makes StopNet 10-20x slower (measured 47 ms vs 1,050 ms per call).
+        _init_worker(threads)
         main_pred = "stopnet" if any(p == "stopnet" for _, p in configs) else "constant_velocity"
         bench.extend(
             latency_benchmark(
