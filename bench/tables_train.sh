@@ -53,17 +53,6 @@ print(json.dumps(c.replace(data=dataclasses.replace(c.data, num_pillars=$P)).to_
 done
 
 SIM="sim:$OUT/sim-train"
-# The pillar count does not change a scene, but training checks the shards' data config: give each
-# ablation a view of the same shards whose manifest names its own num_pillars.
-for P in 20 40 80 160; do
-  mkdir -p "$OUT/sim-train-p$P"
-  for f in "$OUT"/sim-train/*.npz; do ln -sf "$(realpath "$f")" "$OUT/sim-train-p$P/"; done
-  $PY -c "
-import json, sys
-m = json.load(open('$OUT/sim-train/manifest.json'))
-m['data_config']['num_pillars'] = $P
-json.dump(m, open('$OUT/sim-train-p$P/manifest.json', 'w'), indent=1)"
-done
 # Table I: M_T, M_TO, the raster (MultiPath), VectorNet and PointNet encoders with the same decoder.
 train m_t "$SIM" --preset "$PRESET" --variant T
 train m_to "$SIM" --preset "$PRESET" --variant TO
@@ -72,7 +61,7 @@ train vectornet_t "$SIM" --preset "$PRESET" --variant T --model-type vectornet
 train pointnet_t "$SIM" --preset "$PRESET" --variant T --model-type pointnet
 # Table II: raster vs sparse occupancy models (M_O).
 train raster_o "$SIM" --preset "$PRESET" --variant O --model-type raster
-for P in 20 40 80 160; do train "sparse${P}_o" "sim:$OUT/sim-train-p$P" --config "$OUT/configs/sparse$P.json" --variant O; done
+for P in 20 40 80 160; do train "sparse${P}_o" "$SIM" --config "$OUT/configs/sparse$P.json" --variant O; done
 # ETH/UCY leave-one-out: one model per held-out scene, trained on the other scenes' train/val files.
 ETH_FOLDS=""
 if [ "${TABLES_SKIP_ETH:-0}" != 1 ]; then

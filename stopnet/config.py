@@ -85,6 +85,10 @@ class DataConfig:
         """Map AgentType id -> occupancy class index (types in no class are absent)."""
         return {t: c for c, types in enumerate(self.occupancy_classes) for t in types}
 
+    def scene_fields(self) -> dict:
+        """The fields that shape a Scene itself (FOV, history, future); grids and classes don't."""
+        return {k: getattr(self, k) for k in ("fov_m", "history_steps", "history_dt", "future_times")}
+
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 

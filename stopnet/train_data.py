@@ -66,8 +66,11 @@ def _load_sim(directory: str, cfg: DataConfig) -> tuple[list[Scene], dict]:
     except json.JSONDecodeError as e:
         raise DataFormatError(f"{mpath}: invalid JSON ({e})") from e
     stored = manifest.get("data_config")
-    if stored is not None and DataConfig.from_dict(stored) != cfg:
-        raise ConfigError(f"{mpath}: generated for data config {stored}, the model needs {cfg.to_dict()}")
+    # Only the fields that shape a scene must agree: the same shards serve any pillar/occupancy grid.
+    if stored is not None and DataConfig.from_dict(stored).scene_fields() != cfg.scene_fields():
+        raise ConfigError(
+            f"{mpath}: generated for {DataConfig.from_dict(stored).scene_fields()}, the model needs {cfg.scene_fields()}"
+        )
     scenes: list[Scene] = []
     for shard in manifest.get("shards", []):
         scenes.extend(load_scenes(d / shard["file"]))

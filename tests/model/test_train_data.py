@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 from conftest import TINY_DATA, write_sim_dir
 
@@ -25,8 +27,11 @@ def test_sim_spec_split_and_config_check(tmp_path):
     data = load_dataset(f"sim:{d}", TINY_DATA, eval_fraction=0.2)
     assert (len(data.train), len(data.eval)) == (8, 2)
     assert data.identity["spec"] == f"sim:{d}" and data.identity["train_scenes"] == 8
-    with pytest.raises(ConfigError, match="generated for data config"):
+    with pytest.raises(ConfigError, match="generated for"):
         load_dataset(f"sim:{d}", data_preset("small"))
+    # Another pillar / occupancy grid over the same FOV and steps reads the same shards.
+    regridded = dataclasses.replace(TINY_DATA, num_pillars=TINY_DATA.num_pillars * 2, occupancy_size=8)
+    assert len(load_dataset(f"sim:{d}", regridded, eval_fraction=0.2).train) == 8
     with pytest.raises(DataFormatError, match="envs.generate"):
         load_dataset(f"sim:{tmp_path / 'missing'}", TINY_DATA)
     with pytest.raises(ConfigError, match="unknown kind"):
