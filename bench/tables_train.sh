@@ -25,7 +25,7 @@ OUT=${TABLES_OUT:-runs/tables}
 AGENTS=${TABLES_AGENTS:-50:250}
 THREADS=${TABLES_THREADS:-2}
 ETH_PRESET=${TABLES_ETH_PRESET:-eth_ucy}
-ETH_DIR=${TABLES_ETH_DIR:-/work/shared/data/eth_ucy}
+ETH_DIR=${TABLES_ETH_DIR:-${STOPNET_SHARED_DATA:-../shared/data}/eth_ucy}
 mkdir -p "$OUT/configs"
 
 # Data: simulated crowds at the preset's data config (train and a disjoint-seed test set).

@@ -1,6 +1,6 @@
 """Open-loop evaluation: run a predictor over a dataset's scenes and score it.
 
-    python -m eval.open_loop --dataset eth_ucy --data-dir /work/shared/data/eth_ucy --scene zara1 \
+    python -m eval.open_loop --dataset eth_ucy --data-dir ../shared/data/eth_ucy --scene zara1 \
         --split test --predictor constant_velocity --json out.json
 
 Every scene is mapped into the scene frame (``to_scene_frame``) and predicted. Trajectory metrics

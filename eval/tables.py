@@ -12,7 +12,7 @@ RUNS.json lists what to evaluate (checkpoints written by ``python -m stopnet.tra
                  {"label": "Constant velocity", "predictor": "constant_velocity"}],
       "table2": [{"label": "Raster", "pillars": null, "checkpoint": "runs/raster-o/model.safetensors"},
                  {"label": "Sparse", "pillars": 40, "checkpoint": "runs/sparse40-o/model.safetensors"}],
-      "eth_ucy": {"data_dir": "/work/shared/data/eth_ucy",
+      "eth_ucy": {"data_dir": "../shared/data/eth_ucy",
                   "rows": [{"label": "StopNet M_TO", "folds": {"eth": "runs/eth/model.safetensors", ...}},
                            {"label": "Constant velocity", "predictor": "constant_velocity"}]},
       "limit": null                                          # optional: score only the first N test scenes
@@ -21,7 +21,7 @@ RUNS.json lists what to evaluate (checkpoints written by ``python -m stopnet.tra
 Every row is scored by ``eval.open_loop.evaluate`` (``stopnet.metrics``: minADE/minFDE/MR over the
 evaluated agents; per-class CE, PR-AUC and Soft-IoU at 3 s and 6 s) on the same test scenes. Table I
 uses k = 6, ETH/UCY k = 20 (best-of-20). The ETH/UCY table is printed next to the published rows of
-``/work/shared/data/eth_ucy/PUBLISHED_RESULTS.md``. The Markdown goes to ``--out`` and the raw
+``../shared/data/eth_ucy/PUBLISHED_RESULTS.md`` (``$STOPNET_SHARED_DATA`` overrides ``../shared/data``). The Markdown goes to ``--out`` and the raw
 numbers to the same path with ``.json``.
 """
 
@@ -37,6 +37,7 @@ from pathlib import Path
 from eval.open_loop import MISS_THRESHOLDS, _json_safe, evaluate
 from stopnet.config import DataConfig, data_preset
 from stopnet.errors import ConfigError, StopNetError
+from stopnet.paths import shared_data_dir
 from stopnet.prediction import Predictor, make_predictor
 from stopnet.scene import Scene
 from stopnet.scene_io import atomic_write_text
@@ -44,7 +45,7 @@ from stopnet.scene_io import atomic_write_text
 log = logging.getLogger("eval.tables")
 
 ETH_UCY_SCENES = ("eth", "hotel", "univ", "zara1", "zara2")
-PUBLISHED = Path("/work/shared/data/eth_ucy/PUBLISHED_RESULTS.md")
+PUBLISHED = shared_data_dir() / "eth_ucy" / "PUBLISHED_RESULTS.md"
 TABLE1_K, ETH_UCY_K = 6, 20
 TABLE2_CLASSES = ("pedestrian", "vehicle")  # the paper's column order
 HORIZONS = ("3s", "6s")
