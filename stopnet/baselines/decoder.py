@@ -6,10 +6,12 @@ the same trajectory decoder), so the comparison is about the encoders only.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import nn
 
-from stopnet.baselines.agent_frame import AgentPose, agent_state_features
+from stopnet.baselines.agent_frame import AgentPose, agent_pose, agent_state_features
 from stopnet.batch import SceneBatch
 from stopnet.model.config import ModelConfig
 from stopnet.model.output import ModelOutput
@@ -59,3 +61,53 @@ class AgentDecoder(nn.Module):
         logits, deltas, log_std = self.head(features, anchors)
         traj, log_std = decode_to_scene(anchors, deltas, log_std, pose.xy, pose.heading)
         return ModelOutput(anchor_logits=logits, trajectories=traj, log_std=log_std)
+
+
+@dataclass(frozen=True)
+class AgentCentricConfig:
+    """Sizes of the agent-centric inputs (shared by the PointNet and VectorNet baselines).
+
+    Attributes:
+        num_neighbours: agents per target, the target itself included.
+        num_road_points: nearest road points per target (PointNet).
+        num_polylines: nearest road polyline chunks per target (VectorNet).
+        polyline_points: points per road polyline chunk (VectorNet).
+        num_lights: nearest traffic lights per target.
+        hidden: width of the point / vector MLPs.
+    """
+
+    num_neighbours: int = 32
+    num_road_points: int = 256
+    num_polylines: int = 48
+    polyline_points: int = 16
+    num_lights: int = 8
+    hidden: int = 64
+
+
+class AgentCentricModel(nn.Module):
+    """An agent-centric encoder (``encoder_cls``) + own-state embedding + the MultiPath decoder.
+
+    Subclasses set ``encoder_cls``: a module built as ``encoder_cls(H, ac, width)`` whose
+    ``forward(batch, pose)`` gives per-agent world features [B, A, width].
+    """
+
+    encoder_cls: type[nn.Module]
+
+    def __init__(self, cfg: ModelConfig, ac: AgentCentricConfig | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.ac = ac or AgentCentricConfig()
+        H = cfg.data.history_steps
+        self.encoder = self.encoder_cls(H, self.ac, cfg.traj_hidden)
+        self.state = StateEmbedding(H, cfg.traj_hidden)
+        self.decoder = AgentDecoder(2 * cfg.traj_hidden, cfg)
+        self.register_buffer("anchors", self.decoder.default_anchors())
+
+    def encode(self, batch: SceneBatch) -> tuple[torch.Tensor, AgentPose]:
+        """Per-agent features [B, A, 2F] (world embedding, own state embedding) and the agents' poses."""
+        pose = agent_pose(batch)
+        return torch.cat([self.encoder(batch, pose), self.state(batch, pose)], -1), pose
+
+    def forward(self, batch: SceneBatch) -> ModelOutput:
+        feats, pose = self.encode(batch)
+        return self.decoder(feats, pose, self.anchors)

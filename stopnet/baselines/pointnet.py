@@ -10,14 +10,11 @@ A x (N x H + R_k + L_k): linear in the number of agents.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 from torch import nn
 
 from stopnet.baselines.agent_frame import (
     AgentPose,
-    agent_pose,
     agent_state_features,
     current_lights,
     gather_rows,
@@ -28,33 +25,10 @@ from stopnet.baselines.agent_frame import (
     road_type_one_hot,
     to_agent_frame,
 )
-from stopnet.baselines.decoder import AgentDecoder, StateEmbedding, mlp
+from stopnet.baselines.decoder import AgentCentricConfig, AgentCentricModel, mlp
 from stopnet.batch import SceneBatch
-from stopnet.model.config import ModelConfig
-from stopnet.model.output import ModelOutput
 from stopnet.model.registry import register_model
 from stopnet.types import NUM_LIGHT_STATES, NUM_ROAD_TYPES
-
-
-@dataclass(frozen=True)
-class AgentCentricConfig:
-    """Sizes of the agent-centric inputs (shared by the PointNet and VectorNet baselines).
-
-    Attributes:
-        num_neighbours: agents per target, the target itself included.
-        num_road_points: nearest road points per target (PointNet).
-        num_polylines: nearest road polyline chunks per target (VectorNet).
-        polyline_points: points per road polyline chunk (VectorNet).
-        num_lights: nearest traffic lights per target.
-        hidden: width of the point / vector MLPs.
-    """
-
-    num_neighbours: int = 32
-    num_road_points: int = 256
-    num_polylines: int = 48
-    polyline_points: int = 16
-    num_lights: int = 8
-    hidden: int = 64
 
 
 class PointNetEncoder(nn.Module):
@@ -102,25 +76,7 @@ class PointNetEncoder(nn.Module):
 
 
 @register_model("pointnet")
-class PointNetModel(nn.Module):
+class PointNetModel(AgentCentricModel):
     """CBP-style agent-centric PointNet encoder + per-agent state embedding + MultiPath decoder."""
 
-    def __init__(self, cfg: ModelConfig, ac: AgentCentricConfig | None = None) -> None:
-        super().__init__()
-        self.cfg = cfg
-        self.ac = ac or AgentCentricConfig()
-        H = cfg.data.history_steps
-        self.encoder = PointNetEncoder(H, self.ac, cfg.traj_hidden)
-        self.state = StateEmbedding(H, cfg.traj_hidden)
-        self.decoder = AgentDecoder(2 * cfg.traj_hidden, cfg)
-        self.register_buffer("anchors", self.decoder.default_anchors())
-
-    def encode(self, batch: SceneBatch) -> tuple[torch.Tensor, AgentPose]:
-        """Per-agent features [B, A, 2F] (world embedding, own state embedding) and the agents' poses."""
-        pose = agent_pose(batch)
-        world = self.encoder(batch, pose)
-        return torch.cat([world, self.state(batch, pose)], -1), pose
-
-    def forward(self, batch: SceneBatch) -> ModelOutput:
-        feats, pose = self.encode(batch)
-        return self.decoder(feats, pose, self.anchors)
+    encoder_cls = PointNetEncoder

@@ -16,7 +16,6 @@ from torch import nn
 
 from stopnet.baselines.agent_frame import (
     AgentPose,
-    agent_pose,
     agent_state_features,
     gather_rows,
     masked_max,
@@ -26,11 +25,8 @@ from stopnet.baselines.agent_frame import (
     road_type_one_hot,
     to_agent_frame,
 )
-from stopnet.baselines.decoder import AgentDecoder, StateEmbedding, mlp
-from stopnet.baselines.pointnet import AgentCentricConfig
+from stopnet.baselines.decoder import AgentCentricConfig, AgentCentricModel, mlp
 from stopnet.batch import SceneBatch
-from stopnet.model.config import ModelConfig
-from stopnet.model.output import ModelOutput
 from stopnet.model.registry import register_model
 from stopnet.types import NUM_ROAD_TYPES
 
@@ -102,24 +98,7 @@ class VectorNetEncoder(nn.Module):
 
 
 @register_model("vectornet")
-class VectorNetModel(nn.Module):
+class VectorNetModel(AgentCentricModel):
     """VectorNet-style agent-centric encoder + per-agent state embedding + MultiPath decoder."""
 
-    def __init__(self, cfg: ModelConfig, ac: AgentCentricConfig | None = None) -> None:
-        super().__init__()
-        self.cfg = cfg
-        self.ac = ac or AgentCentricConfig()
-        H = cfg.data.history_steps
-        self.encoder = VectorNetEncoder(H, self.ac, cfg.traj_hidden)
-        self.state = StateEmbedding(H, cfg.traj_hidden)
-        self.decoder = AgentDecoder(2 * cfg.traj_hidden, cfg)
-        self.register_buffer("anchors", self.decoder.default_anchors())
-
-    def encode(self, batch: SceneBatch) -> tuple[torch.Tensor, AgentPose]:
-        """Per-agent features [B, A, 2F] and the agents' poses."""
-        pose = agent_pose(batch)
-        return torch.cat([self.encoder(batch, pose), self.state(batch, pose)], -1), pose
-
-    def forward(self, batch: SceneBatch) -> ModelOutput:
-        feats, pose = self.encode(batch)
-        return self.decoder(feats, pose, self.anchors)
+    encoder_cls = VectorNetEncoder
