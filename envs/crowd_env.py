@@ -115,6 +115,7 @@ class StopNetCrowdEnv(gym.Env):
         warmup: float = 3.0,
         reward_weights: dict[str, float] | None = None,
         timing_in_info: bool = True,
+        reactive_to_ego: bool = True,
     ) -> None:
         """
         Args:
@@ -140,6 +141,10 @@ class StopNetCrowdEnv(gym.Env):
             timing_in_info: put "predictor_latency_ms" into info (wall time, so two runs differ;
                 gymnasium's check_env determinism test needs False; ``env.unwrapped.predictor_latency_ms``
                 always has it).
+            reactive_to_ego: background agents see and avoid the ego (vehicles brake for it,
+                pedestrians step around it). False is the non-reactive mode of nuPlan / log replay:
+                after the warm-up the crowd ignores the ego, so the ego's own decisions decide
+                collisions (also in ``oracle_scene``'s rollout).
         """
         super().__init__()
         if observation not in OBSERVATIONS:
@@ -188,6 +193,7 @@ class StopNetCrowdEnv(gym.Env):
         self.warmup_steps = max(self.data_config.history_steps * self.record_every, int(round(warmup / self.sim_dt)))
         self.duration = float(duration)
         self.timing_in_info = bool(timing_in_info)
+        self.reactive_to_ego = bool(reactive_to_ego)
         self.observation_mode = observation
         self.kinematics_agents = int(kinematics_agents)
         self.goal_distance = float(goal_distance)
@@ -405,7 +411,7 @@ class StopNetCrowdEnv(gym.Env):
         for k in range(1, max(self.future_steps_idx) + 1):
             box = box.copy()
             box[:2] += v * self.sim_dt
-            twin.step(self.sim_dt, EgoObstacle(box, v), spawn=False)
+            twin.step(self.sim_dt, EgoObstacle(box, v) if self.reactive_to_ego else None, spawn=False)
             if k in wanted:
                 st = ego_state.copy()
                 st[:2] = box[:2]
@@ -454,7 +460,7 @@ class StopNetCrowdEnv(gym.Env):
             vel = self.ego.velocity.copy()
             self._ego_acc = (vel - self._prev_vel) / self.sim_dt
             self._prev_vel = vel
-            self.world.step(self.sim_dt, self._ego_obstacle())
+            self.world.step(self.sim_dt, self._ego_seen())
             self.t += self.sim_dt
             self._frame += 1
             if self._frame % self.record_every == 0:
@@ -523,6 +529,10 @@ class StopNetCrowdEnv(gym.Env):
 
     def _ego_obstacle(self) -> EgoObstacle:
         return EgoObstacle(self._ego_box(), self.ego.velocity.copy())
+
+    def _ego_seen(self) -> EgoObstacle | None:
+        """The ego as the crowd sees it while the episode runs (None when not reactive to it)."""
+        return self._ego_obstacle() if self.reactive_to_ego else None
 
     def _ego_state(self) -> np.ndarray:
         h = float(hw_utils.wrap_to_pi(self.ego.heading))

@@ -67,7 +67,7 @@ class EpisodeSpec:
         goal_m: route distance to the goal [m].
         map_grid: intersections per side of the env map (fixed, so more agents = denser).
         exclude_ego: predict on the scene without the ego (see ``without_ego``).
-        non_reactive: the background agents do not see the ego after reset (see ``make_non_reactive``).
+        non_reactive: the background agents ignore the ego after the warm-up (env ``reactive_to_ego=False``).
         rerun: write a rerun recording of this episode to this path ("" = none).
         rerun_steps: log at most this many steps to the recording.
         env_kwargs: extra StopNetCrowd-v0 keyword arguments.
@@ -168,45 +168,10 @@ def make_env(
         map_grid=(spec.map_grid, spec.map_grid),
         observation=observation,
         predictor=predictor,
+        reactive_to_ego=not spec.non_reactive,
     )
     kwargs.update(spec.env_kwargs)
-    env = gym.make("StopNetCrowd-v0", **kwargs)
-    if spec.non_reactive:
-        make_non_reactive(env.unwrapped)
-    return env
-
-
-def make_non_reactive(u) -> None:
-    """Make the crowd of a StopNetCrowd-v0 env blind to the ego after each reset (nuPlan's non-reactive mode).
-
-    In StopNetCrowd-v0 every vehicle brakes for the ego and every pedestrian steps around it, so
-    the ego's own mistakes rarely end in a collision. This evaluation variant, as in log replay,
-    hides the ego from the background agents (and from the oracle's rollout of them), so what
-    the ego decides is what decides a collision. At reset the ego is still kept clear of the
-    initial placement. It relies on two env internals (``_ego_obstacle``, ``world.clone``);
-    replace it by an env keyword when the env offers one.
-    """
-    cls_obstacle = type(u)._ego_obstacle
-    reset = u.reset
-    u._ego_blind = False
-
-    def blind_reset(**kwargs):
-        u._ego_blind = False
-        out = reset(**kwargs)
-        u._ego_blind = True
-        world_clone = u.world.clone
-
-        def clone():
-            twin = world_clone()
-            twin_step = twin.step
-            twin.step = lambda dt, ego=None, spawn=True: twin_step(dt, None, spawn)
-            return twin
-
-        u.world.clone = clone
-        return out
-
-    u.reset = blind_reset
-    u._ego_obstacle = lambda: None if u._ego_blind else cls_obstacle(u)
+    return gym.make("StopNetCrowd-v0", **kwargs)
 
 
 # ---------------------------------------------------------------------- per-step metrics

@@ -18,7 +18,7 @@ from planners.candidates import Candidates
 from planners.geometry import boxes_overlap
 from planners.scoring import CandidatePlanner
 from stopnet.errors import PredictionError
-from stopnet.occupancy import _heading_along, agent_occupancy_class, last_extent
+from stopnet.occupancy import agent_occupancy_class, heading_along, last_extent
 from stopnet.prediction import Prediction
 from stopnet.scene import HEADING, Scene, X, Y
 
@@ -46,7 +46,7 @@ class TrajectoryPlanner(CandidatePlanner):
             cur = scene.agent_history[keep, -1]
             traj = prediction.trajectories[keep].astype(np.float64)  # [A, K, T, 2]
             prob = prediction.probabilities[keep].astype(np.float64)  # [A, K]
-            heading = _heading_along(traj, cur[:, [X, Y]], cur[:, HEADING])  # [A, K, T]
+            heading = heading_along(traj, cur[:, [X, Y]], cur[:, HEADING])  # [A, K, T]
             ext = last_extent(scene)[keep].astype(np.float64)  # [A, 2]
             A, K, T, _ = traj.shape
             # Interpolate the modes at the check times: [A, K, S, 2], heading of the segment in use.

@@ -155,7 +155,7 @@ def trajectories_to_occupancy(
     C = config.num_occupancy_classes
     cls = agent_occupancy_class(scene, config)
     ext = last_extent(scene)
-    heading = _heading_along(
+    heading = heading_along(
         trajectories, scene.agent_history[:, -1, [X, Y]], scene.agent_history[:, -1, HEADING]
     )  # [A, K, T]
     if stddevs is None:
@@ -186,7 +186,7 @@ def trajectories_to_occupancy(
     return occ.reshape(C, T, grid.size, grid.size)
 
 
-def _heading_along(traj: np.ndarray, current_xy: np.ndarray, current_heading: np.ndarray) -> np.ndarray:
+def heading_along(traj: np.ndarray, current_xy: np.ndarray, current_heading: np.ndarray) -> np.ndarray:
     """[A, K, T] heading of motion along each mode; the current heading where a step is < 0.2 m."""
     A, K, T, _ = traj.shape
     start = np.broadcast_to(current_xy[:, None, None, :], (A, K, 1, 2))

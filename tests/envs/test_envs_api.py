@@ -210,3 +210,24 @@ def test_occupancy_observation_marks_the_ego_and_the_road():
     assert obs[0, c - 1 : c + 1, c - 1 : c + 1].min() == 255  # the ego is a vehicle at the centre
     assert obs[-1, c, c] == 255  # on the drivable area
     assert obs[-1].mean() < 200  # blocks are not drivable
+
+
+def test_non_reactive_crowd_ignores_the_ego():
+    """A braking ego: the reactive crowd brakes/steps around it, the non-reactive one does not."""
+
+    def run(reactive: bool) -> tuple[np.ndarray, bool]:  # (agent positions at the end, ego hit)
+        env = make(agents=120, reactive_to_ego=reactive, map_grid=(2, 2))
+        env.reset(seed=4)
+        u = env.unwrapped
+        hit = False
+        for _ in range(40):
+            _, _, term, trunc, info = env.step(u.control_to_action(-5.0, 0.0))
+            hit |= bool(info["collision"])
+            if term or trunc:
+                break
+        return u.world.snapshot().states[:, :2].copy(), hit
+
+    xy_r, hit_r = run(True)
+    xy_n, _ = run(False)
+    assert not hit_r
+    assert xy_r.shape != xy_n.shape or not np.allclose(xy_r, xy_n)

@@ -194,7 +194,7 @@ def test_non_reactive_mode_hides_the_ego_from_the_crowd(tmp_path):
     env = make_env(spec, cfg)
     env.reset(seed=0)
     u = env.unwrapped
-    assert u._ego_obstacle() is None  # the crowd steps without the ego
+    assert not u.reactive_to_ego and u._ego_seen() is None  # the crowd steps without the ego
     assert u.oracle_scene().agent_future_valid.any()
     closed_loop.main(
         TINY + ["--configs", "no_prediction", "--episodes", "1", "--non-reactive", "--out", str(tmp_path / "cl")]
