@@ -143,11 +143,6 @@ def build_parser() -> argparse.ArgumentParser:
         "--pedestrian-share", type=float, default=0.4, help="share of pedestrians among the agents (default 0.4)"
     )
     p.add_argument(
-        "--keep-ego-in-prediction",
-        action="store_true",
-        help="predict on the scene with the ego in it (by default the ego is removed so planners do not avoid themselves)",
-    )
-    p.add_argument(
         "--benchmark-agents",
         type=_int_list,
         default=[10, 100, 200, 500],
@@ -228,7 +223,6 @@ def _settings(args: argparse.Namespace, cfg: DataConfig) -> dict:
         "jaywalker_share": args.jaywalker_share,
         "pedestrian_share": args.pedestrian_share,
         "model": args.model,
-        "exclude_ego": not args.keep_ego_in_prediction,
         "data_config": cfg.to_dict(),
     }
 
@@ -369,7 +363,6 @@ def main(argv: list[str] | None = None) -> int:
                     policy_frequency=args.policy_frequency,
                     goal_m=args.goal_m,
                     map_grid=args.map_grid,
-                    exclude_ego=not args.keep_ego_in_prediction,
                     rerun=str(args.rerun) if args.rerun and not specs and not episodes else "",
                     rerun_steps=args.rerun_steps,
                     env_kwargs=env_kwargs,

@@ -24,7 +24,7 @@ import time
 import numpy as np
 from tqdm import tqdm
 
-from eval.closed_loop_episode import EpisodeSpec, align_to_scene, build_predictor, make_env, without_ego
+from eval.closed_loop_episode import EpisodeSpec, build_predictor, make_env
 from planners.no_prediction import NoPredictionPlanner
 from planners.occupancy_planner import OccupancyPlanner
 from planners.trajectory_planner import TrajectoryPlanner
@@ -130,7 +130,7 @@ def latency_benchmark(
             main, main_ms = None, 0.0
             for name, pred in predictors.items():
                 t0 = time.perf_counter()
-                out = align_to_scene(pred.predict(without_ego(scene)), scene)
+                out = pred.predict(scene)
                 dt_pred = (time.perf_counter() - t0) * 1e3
                 ms.setdefault(("predictor", name, agents), []).append(dt_pred)
                 if name == main_predictor:

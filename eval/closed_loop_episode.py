@@ -20,7 +20,6 @@ Metrics per episode (from the Scene before each step and the env's ``info`` afte
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import resource
 import time
@@ -66,7 +65,6 @@ class EpisodeSpec:
         policy_frequency: planner / action rate [Hz].
         goal_m: route distance to the goal [m].
         map_grid: intersections per side of the env map (fixed, so more agents = denser).
-        exclude_ego: predict on the scene without the ego (see ``without_ego``).
         non_reactive: the background agents ignore the ego after the warm-up (env ``reactive_to_ego=False``).
         rerun: write a rerun recording of this episode to this path ("" = none).
         rerun_steps: log at most this many steps to the recording.
@@ -84,7 +82,6 @@ class EpisodeSpec:
     policy_frequency: int = 10
     goal_m: float = 120.0
     map_grid: int = 3
-    exclude_ego: bool = True
     non_reactive: bool = False
     rerun: str = ""
     rerun_steps: int = 100
@@ -116,36 +113,6 @@ def build_planner(name: str, data_config: DataConfig) -> Planner:
     if name not in PLANNER_FACTORIES:
         raise KeyError(f"unknown planner {name!r}; choose one of {sorted(PLANNER_FACTORIES)} or sb3:PATH")
     return PLANNER_FACTORIES[name](data_config)
-
-
-def without_ego(scene: Scene) -> Scene:
-    """The scene with the ego's row removed (``meta.has_ego`` False), same frame and order otherwise.
-
-    The predictors render every agent they are given into the occupancy grids, the ego included;
-    a planner must not avoid its own predicted footprint, so by default the harness predicts on
-    the scene without the ego and re-aligns the trajectories with ``align_to_scene``.
-    """
-    keep = ~scene.agent_is_ego
-    fields = {k: v[keep] for k, v in scene.arrays().items() if k.startswith("agent_")}
-    return scene.replace(**fields, meta=dataclasses.replace(scene.meta, has_ego=False))
-
-
-def align_to_scene(prediction: Prediction, scene: Scene) -> Prediction:
-    """Re-insert the ego row (standing still at its position, probability 1 on mode 0) into per-agent outputs."""
-    if prediction.trajectories is None:
-        return prediction
-    ego = scene.ego_index
-    tr, pr, sd = prediction.trajectories, prediction.probabilities, prediction.stddevs
-    _, K, T, _ = tr.shape
-    ego_tr = np.broadcast_to(scene.agent_history[ego, -1, [X, Y]], (1, K, T, 2)).astype(np.float32)
-    ego_pr = np.zeros((1, K), np.float32)
-    ego_pr[0, 0] = 1.0
-    return dataclasses.replace(
-        prediction,
-        trajectories=np.insert(tr, ego, ego_tr[0], axis=0),
-        probabilities=np.insert(pr, ego, ego_pr[0], axis=0),
-        stddevs=np.insert(sd, ego, np.zeros((K, T, 2), np.float32), axis=0),
-    )
 
 
 def make_env(
@@ -303,9 +270,7 @@ def _run(spec: EpisodeSpec) -> dict:
                 if predictor is not None:
                     inp = u.oracle_scene() if spec.predictor == "oracle" else scene
                     t0 = time.perf_counter()
-                    prediction = predictor.predict(without_ego(inp) if spec.exclude_ego else inp)
-                    if spec.exclude_ego:
-                        prediction = align_to_scene(prediction, scene)
+                    prediction = predictor.predict(inp)  # output occupancy leaves the ego out
                     pred_ms.append((time.perf_counter() - t0) * 1e3)
                 t0 = time.perf_counter()
                 plan = planner.plan(scene, prediction, u.ego_route())

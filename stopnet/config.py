@@ -31,6 +31,9 @@ class DataConfig:
         future_times: the T output times [s], strictly increasing, > 0.
         occupancy_classes: one tuple of AgentType ids per occupancy class.
         occupancy_class_names: a name per occupancy class (for logs, plots, metrics).
+        ego_in_occupancy: whether the ego's own box is part of the *output* occupancy (targets,
+            predictions, the consistency rendering, ground truth for metrics). Off by default: a
+            planner reads these grids, and must not avoid itself. Inputs always include the ego.
     """
 
     fov_m: float = 160.0  # [m]
@@ -44,6 +47,7 @@ class DataConfig:
         (int(AgentType.PEDESTRIAN),),
     )
     occupancy_class_names: tuple[str, ...] = ("vehicle", "pedestrian")
+    ego_in_occupancy: bool = False
 
     def __post_init__(self) -> None:
         if not self.fov_m > 0:

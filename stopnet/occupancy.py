@@ -100,6 +100,13 @@ def agent_occupancy_class(scene: Scene, config: DataConfig) -> np.ndarray:
     return np.array([lut.get(int(t), -1) for t in scene.agent_type], np.int64)
 
 
+def output_occupancy_class(scene: Scene, config: DataConfig) -> np.ndarray:
+    """int64 [A] class of every agent in *output* occupancy: also -1 for the ego unless
+    ``config.ego_in_occupancy`` (inputs, like ``current_occupancy``, keep the ego)."""
+    cls = agent_occupancy_class(scene, config)
+    return cls if config.ego_in_occupancy else np.where(scene.agent_is_ego, -1, cls)
+
+
 def current_occupancy(scene: Scene, config: DataConfig, grid: Grid | None = None) -> np.ndarray:
     """bool [C, H, W]: the boxes at t = 0 (the model's binary occupancy input)."""
     grid = grid or config.occupancy_grid
@@ -119,10 +126,12 @@ def last_extent(scene: Scene) -> np.ndarray:
 
 
 def future_occupancy(scene: Scene, config: DataConfig, grid: Grid | None = None) -> np.ndarray:
-    """bool [C, T, H, W]: ground-truth boxes at every future step (extent from the last observation)."""
+    """bool [C, T, H, W]: ground-truth boxes at every future step (extent from the last observation).
+
+    The ego is left out unless ``config.ego_in_occupancy``."""
     grid = grid or config.occupancy_grid
     C, T = config.num_occupancy_classes, scene.future_steps
-    cls = agent_occupancy_class(scene, config)
+    cls = output_occupancy_class(scene, config)
     ext = last_extent(scene)
     A = scene.num_agents
     boxes = np.concatenate([scene.agent_future, np.broadcast_to(ext[:, None], (A, T, 2))], axis=-1)  # [A, T, 5]
@@ -153,7 +162,7 @@ def trajectories_to_occupancy(
     grid = grid or config.occupancy_grid
     A, K, T, _ = trajectories.shape
     C = config.num_occupancy_classes
-    cls = agent_occupancy_class(scene, config)
+    cls = output_occupancy_class(scene, config)
     ext = last_extent(scene)
     heading = heading_along(
         trajectories, scene.agent_history[:, -1, [X, Y]], scene.agent_history[:, -1, HEADING]

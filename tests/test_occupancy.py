@@ -87,6 +87,7 @@ def test_scene_occupancy_per_class(scene_factory):
         types=[AgentType.VEHICLE, AgentType.PEDESTRIAN],
         velocities=[[1.0, 0.0], [0.0, 0.0]],
         extent=(1.0, 1.0),
+        has_ego=False,
     )
     cur = current_occupancy(scene, cfg)
     assert cells(cur[0]) == [(5, 5)] and cells(cur[1]) == [(2, 2)]
@@ -98,3 +99,16 @@ def test_scene_occupancy_per_class(scene_factory):
     traj = scene.agent_future[:, None, :, :2]
     occ = trajectories_to_occupancy(scene, traj, np.ones((2, 1)), cfg)
     assert ((occ > 0.5) == fut).all()
+
+
+def test_output_occupancy_leaves_the_ego_out_inputs_keep_it(scene_factory):
+    import dataclasses
+
+    cfg = DataConfig(fov_m=10.0, num_pillars=5, occupancy_size=10, future_times=(1.0, 2.0))
+    scene = scene_factory([[0.5, 0.5], [-2.5, -2.5]], extent=(1.0, 1.0))  # agent 0 is the ego
+    assert cells(current_occupancy(scene, cfg)[0]) == [(2, 2), (5, 5)]
+    assert cells(future_occupancy(scene, cfg)[0, 0]) == [(2, 2)]
+    occ = trajectories_to_occupancy(scene, scene.agent_future[:, None, :, :2], np.ones((2, 1)), cfg)
+    assert cells(occ[0, 0] > 0.5) == [(2, 2)]
+    with_ego = dataclasses.replace(cfg, ego_in_occupancy=True)
+    assert cells(future_occupancy(scene, with_ego)[0, 0]) == [(2, 2), (5, 5)]

@@ -27,7 +27,13 @@ from stopnet.model.config import ModelConfig
 from stopnet.model.frames import agent_pose, to_agent_frame
 from stopnet.model.output import ModelOutput
 from stopnet.model.render import future_occupancy as render_future_occupancy
-from stopnet.model.render import heading_along, last_extent, occupancy_class_lut, render_boxes
+from stopnet.model.render import (
+    heading_along,
+    last_extent,
+    occupancy_class_lut,
+    output_occupancy_classes,
+    render_boxes,
+)
 
 
 def occupancy_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -81,7 +87,7 @@ def most_likely_occupancy(output: ModelOutput, batch: SceneBatch, cfg: ModelConf
     heading = heading_along(traj, origin, heading0)  # [B, A, T]
     ext = last_extent(batch.agent_history, batch.agent_history_valid)  # [B, A, 2]
     boxes = torch.cat([traj, heading[..., None], ext[:, :, None].expand(B, A, T, 2)], -1)  # [B, A, T, 5]
-    cls = occupancy_class_lut(data, batch.agent_type.device)[batch.agent_type]  # [B, A]
+    cls = output_occupancy_classes(batch, data)  # [B, A]
     valid = batch.agent_mask & batch.agent_history_valid[:, :, -1] & (cls >= 0)
     t_idx = torch.arange(T, device=cls.device)
     layer = torch.where(valid[..., None], cls[..., None] * T + t_idx, -1)  # [B, A, T]

@@ -29,6 +29,13 @@ def occupancy_class_lut(cfg: DataConfig, device: torch.device | str = "cpu") -> 
     return lut
 
 
+def output_occupancy_classes(batch, cfg: DataConfig) -> torch.Tensor:
+    """int64 [B, A] class of every agent in *output* occupancy (targets, consistency): -1 for
+    types in no class and, unless ``cfg.ego_in_occupancy``, for the ego."""
+    cls = occupancy_class_lut(cfg, batch.agent_type.device)[batch.agent_type]
+    return cls if cfg.ego_in_occupancy else torch.where(batch.agent_is_ego, -1, cls)
+
+
 def render_boxes(
     boxes: torch.Tensor,
     layer: torch.Tensor,
@@ -146,7 +153,7 @@ def future_occupancy(batch, cfg: DataConfig, grid: Grid | None = None) -> torch.
     grid = grid or cfg.occupancy_grid
     B, A, T, _ = batch.agent_future.shape
     C = cfg.num_occupancy_classes
-    cls = occupancy_class_lut(cfg, batch.agent_type.device)[batch.agent_type]  # [B, A]
+    cls = output_occupancy_classes(batch, cfg)  # [B, A]
     ext = last_extent(batch.agent_history, batch.agent_history_valid)  # [B, A, 2]
     boxes = torch.cat([batch.agent_future, ext[:, :, None].expand(B, A, T, 2)], -1)  # [B, A, T, 5]
     t_idx = torch.arange(T, device=cls.device)

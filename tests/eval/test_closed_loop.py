@@ -5,11 +5,9 @@ from __future__ import annotations
 import csv
 import json
 
-import numpy as np
 import pytest
 
 from eval import closed_loop, closed_loop_episode
-from eval.closed_loop_episode import align_to_scene, without_ego
 from stopnet.errors import CheckpointError, ConfigError
 
 TINY = ["--agents", "10", "--max-steps", "12", "--no-benchmark", "--workers", "1"]
@@ -146,26 +144,6 @@ def test_config_parsing_and_errors(tmp_path, monkeypatch):
     # A missing StopNet model is a clear error that names the command that trains it.
     with pytest.raises(CheckpointError, match="stopnet.train"):
         closed_loop.main(TINY + ["--model", "no_such_bundled_model", "--out", str(tmp_path / "x")])
-
-
-def test_without_ego_round_trip():
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "planners"))
-    from planner_scenes import cv_prediction, make_scene
-
-    from stopnet.types import AgentType
-
-    scene = make_scene(
-        5.0, [(10.0, 0.0, 0.0, 2.0, AgentType.VEHICLE), (0.0, 5.0, 0.0, 1.0, AgentType.PEDESTRIAN)], future=True
-    )
-    small = without_ego(scene).validate()
-    assert small.num_agents == 2 and not small.meta.has_ego and not small.agent_is_ego.any()
-    pred = align_to_scene(cv_prediction(small), scene)
-    pred.validate(scene)
-    assert np.array_equal(pred.trajectories[1:], cv_prediction(scene).trajectories[1:])
-    assert np.allclose(pred.trajectories[0], 0.0) and pred.probabilities[0, 0] == 1.0
 
 
 def test_rerun_recording_is_written(tmp_path):
