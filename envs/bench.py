@@ -28,6 +28,7 @@ import numpy as np
 from tqdm import tqdm
 
 import envs  # noqa: F401  (registers StopNetCrowd-v0)
+from stopnet.cli import run_main
 from stopnet.scene_io import atomic_write_text
 
 log = logging.getLogger(__name__)
@@ -163,4 +164,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run_main(main)

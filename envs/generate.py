@@ -20,6 +20,7 @@ import numpy as np
 from tqdm import tqdm
 
 from envs.sim_dataset import GeneratorConfig, generate_scenes, parse_agents
+from stopnet.cli import run_main
 from stopnet.config import DataConfig, data_preset
 from stopnet.errors import ConfigError, StopNetError
 from stopnet.scene_io import atomic_write_text, save_scenes
@@ -156,4 +157,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run_main(main)

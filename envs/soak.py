@@ -12,8 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
-import resource
 import time
 from pathlib import Path
 
@@ -22,18 +20,10 @@ import numpy as np
 from tqdm import tqdm
 
 import envs  # noqa: F401  (registers StopNetCrowd-v0)
+from stopnet.cli import rss_mb, run_main
 from stopnet.scene_io import atomic_write_text
 
 log = logging.getLogger(__name__)
-
-
-def rss_mb() -> float:
-    """Resident set size of this process [MB] (from /proc, else the peak from getrusage)."""
-    try:
-        with open("/proc/self/statm") as f:
-            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
-    except OSError:
-        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def follow_route(env_u, speed: float = 8.0, look_ahead: float = 8.0) -> np.ndarray:
@@ -105,4 +95,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run_main(main)

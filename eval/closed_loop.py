@@ -34,8 +34,9 @@ from tqdm import tqdm
 from eval.closed_loop_bench import benchmark_summary, latency_benchmark
 from eval.closed_loop_episode import PLANNER_FACTORIES, EpisodeSpec, build_predictor, run_episode
 from eval.closed_loop_report import benchmark_table, plot_latency, plot_outcomes, summarise, table, write_csv
+from stopnet.cli import run_main
 from stopnet.config import DataConfig, data_preset
-from stopnet.errors import CheckpointError, ConfigError, StopNetError
+from stopnet.errors import CheckpointError, ConfigError
 from stopnet.scene_io import atomic_write_text
 
 log = logging.getLogger("eval.closed_loop")
@@ -416,8 +417,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except StopNetError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    run_main(main)

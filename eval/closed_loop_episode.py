@@ -21,7 +21,6 @@ Metrics per episode (from the Scene before each step and the env's ``info`` afte
 from __future__ import annotations
 
 import os
-import resource
 import time
 import traceback
 from dataclasses import dataclass, field
@@ -33,6 +32,7 @@ from planners.geometry import box_distance, boxes_overlap
 from planners.no_prediction import NoPredictionPlanner
 from planners.occupancy_planner import OccupancyPlanner
 from planners.trajectory_planner import TrajectoryPlanner
+from stopnet.cli import rss_mb
 from stopnet.config import DataConfig
 from stopnet.prediction import Prediction, Predictor, make_predictor
 from stopnet.scene import HEADING, LENGTH, VX, VY, WIDTH, Scene, X, Y
@@ -191,15 +191,6 @@ def _percentiles(samples: list[float]) -> dict[str, float | None]:
         return {"p50": None, "p99": None, "mean": None}
     a = np.asarray(samples)
     return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "mean": float(a.mean())}
-
-
-def rss_mb() -> float:
-    """Resident set size of this process now [MiB] (Linux /proc; peak RSS elsewhere)."""
-    try:
-        with open("/proc/self/statm") as f:
-            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
-    except OSError:
-        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 # ---------------------------------------------------------------------- the episode

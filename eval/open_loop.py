@@ -21,7 +21,6 @@ import inspect
 import json
 import logging
 import math
-import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -29,6 +28,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from stopnet.cli import run_main
 from stopnet.config import DataConfig, data_preset
 from stopnet.errors import ConfigError, StopNetError
 from stopnet.metrics import (
@@ -318,4 +318,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_main(main)

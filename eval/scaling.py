@@ -47,6 +47,7 @@ from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from stopnet.batch import SceneBatch, collate_scenes  # noqa: E402
+from stopnet.cli import run_main
 from stopnet.config import DataConfig  # noqa: E402
 from stopnet.errors import ConfigError  # noqa: E402
 from stopnet.model.config import ModelConfig, model_preset  # noqa: E402
@@ -629,4 +630,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_main(main)

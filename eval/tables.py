@@ -35,6 +35,7 @@ import sys
 from pathlib import Path
 
 from eval.open_loop import MISS_THRESHOLDS, _json_safe, evaluate
+from stopnet.cli import run_main
 from stopnet.config import DataConfig, data_preset
 from stopnet.errors import ConfigError, StopNetError
 from stopnet.paths import shared_data_dir
@@ -344,4 +345,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run_main(main)

@@ -22,8 +22,8 @@ from pathlib import Path
 
 from planners.features import OccupancyExtractor
 from planners.sb3_policy import algorithms
+from stopnet.cli import run_main
 from stopnet.config import DataConfig, data_preset
-from stopnet.errors import StopNetError
 from stopnet.prediction import make_predictor
 from stopnet.scene_io import atomic_write_text
 
@@ -173,8 +173,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except StopNetError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+    run_main(main)

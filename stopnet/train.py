@@ -36,6 +36,7 @@ from torch import nn
 from tqdm import tqdm
 
 from stopnet.checkpoint import Checkpoint, json_path, load_checkpoint, save_checkpoint
+from stopnet.cli import run_main
 from stopnet.errors import ConfigError
 from stopnet.metrics import summarize_trajectory_errors, trajectory_errors
 from stopnet.model.anchors import agent_frame_futures, fit_anchors
@@ -311,4 +312,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run_main(main)

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from stopnet.cli import run_main
 from stopnet.data import Log, load_logs, supported_files
 from stopnet.errors import DataFormatError
 from stopnet.scene_io import atomic_write_text
@@ -100,4 +101,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run_main(main)
