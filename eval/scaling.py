@@ -146,20 +146,6 @@ def synthetic_scenes(seed: int, num_scenes: int, agents: int, config: DataConfig
     return out
 
 
-def take_agents(scene: Scene, rows: np.ndarray) -> Scene:
-    """The scene restricted to the agents ``rows`` (in that order)."""
-    fields = (
-        "agent_history",
-        "agent_history_valid",
-        "agent_future",
-        "agent_future_valid",
-        "agent_type",
-        "agent_is_ego",
-        "agent_id",
-    )
-    return scene.replace(**{f: getattr(scene, f)[rows] for f in fields})
-
-
 def env_scenes(seed: int, num_scenes: int, agents: int, config: DataConfig, warmup_s: float = 3.0) -> list[Scene]:
     """Simulator scenes whose FOV holds exactly ``agents`` agents (the ego and its nearest others).
 
@@ -212,7 +198,7 @@ def env_scenes(seed: int, num_scenes: int, agents: int, config: DataConfig, warm
         d = np.linalg.norm(scene.agent_history[:, -1, :2], axis=1)
         d[~scene.current_valid] = np.inf
         d[scene.agent_is_ego] = -1.0
-        out.append(take_agents(scene, np.sort(np.argsort(d, kind="stable")[:agents])).validate())
+        out.append(scene.select_agents(np.sort(np.argsort(d, kind="stable")[:agents])).validate())
     return out
 
 

@@ -141,6 +141,10 @@ class Scene:
     def replace(self, **changes) -> Scene:
         return dataclasses.replace(self, **changes)
 
+    def select_agents(self, rows: np.ndarray) -> Scene:
+        """The scene restricted to the agents ``rows`` (an index array or bool mask [A]), in that order."""
+        return self.replace(**{k: v[rows] for k, v in self.arrays().items() if k.startswith("agent_")})
+
     def arrays(self) -> dict[str, np.ndarray]:
         """All array fields by name (no meta)."""
         return {name: getattr(self, name) for name in _DTYPES}

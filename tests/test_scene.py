@@ -54,7 +54,7 @@ def test_nan_in_invalid_entry_is_allowed(scene_factory):
 
 def test_empty_scene_is_an_error(scene_factory):
     s = scene_factory([[0, 0]])
-    empty = s.replace(**{k: v[:0] for k, v in s.arrays().items() if k.startswith("agent_")})
+    empty = s.select_agents(np.zeros(0, np.int64))
     with pytest.raises(SceneError, match="no agents"):
         empty.validate()
 
@@ -123,3 +123,10 @@ def test_meta_is_frozen(scene_factory):
     s = scene_factory([[0, 0]])
     with pytest.raises(dataclasses.FrozenInstanceError):
         s.meta.scene_id = "x"
+
+
+def test_select_agents_keeps_order_and_map(scene_factory):
+    s = scene_factory([[0, 0], [5, 0], [9, 9]])
+    sub = s.select_agents(np.array([2, 0]))
+    assert sub.agent_id.tolist() == [102, 100] and sub.agent_is_ego.tolist() == [False, True]
+    assert np.array_equal(sub.agent_history[0], s.agent_history[2]) and sub.road_points is s.road_points

@@ -69,16 +69,7 @@ def test_agent_permutation_permutes_trajectories():
     model = _model(cfg).eval()
     s = make_scene(5, num_agents=7)
     perm = torch.randperm(7, generator=torch.Generator().manual_seed(0)).numpy()
-    fields = (
-        "agent_history",
-        "agent_history_valid",
-        "agent_future",
-        "agent_future_valid",
-        "agent_type",
-        "agent_is_ego",
-        "agent_id",
-    )
-    sp = s.replace(**{f: getattr(s, f)[perm] for f in fields})
+    sp = s.select_agents(perm)
     a, b = model(collate_scenes([s])), model(collate_scenes([sp]))
     torch.testing.assert_close(b.trajectories[0], a.trajectories[0, perm], atol=1e-5, rtol=1e-4)
     torch.testing.assert_close(b.anchor_logits[0], a.anchor_logits[0, perm], atol=1e-5, rtol=1e-4)
