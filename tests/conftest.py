@@ -62,6 +62,23 @@ def scene_factory():
 
 
 @pytest.fixture
+def crossing_scene():
+    """Factory of a three-agent constant-velocity scene: the ego driving +x at 2 m/s, a vehicle
+    heading -y, a pedestrian walking diagonally; ``crossing_scene(future_times)``."""
+
+    def build(future_times: tuple[float, ...] = (1.0, 2.0)) -> Scene:
+        return make_scene(
+            positions=[[0.0, 0.0], [5.0, 3.0], [-6.0, -2.0]],
+            velocities=[[2.0, 0.0], [0.0, -1.5], [1.0, 1.0]],
+            headings=[0.0, -np.pi / 2, np.pi / 4],
+            types=[AgentType.VEHICLE, AgentType.VEHICLE, AgentType.PEDESTRIAN],
+            future_times=future_times,
+        )
+
+    return build
+
+
+@pytest.fixture
 def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip(f"shared data folder {SHARED_DATA} not present (set STOPNET_SHARED_DATA)")

@@ -13,22 +13,12 @@ from stopnet.metrics import trajectory_metrics
 from stopnet.occupancy import future_occupancy
 from stopnet.prediction import Prediction, make_predictor
 from stopnet.predictors.constant_velocity import constant_velocity_positions
-from stopnet.types import AgentType
 
 CFG = DataConfig(fov_m=40.0, num_pillars=10, occupancy_size=40, future_times=(1.0, 2.0))
 
 
-def _scene(scene_factory):
-    return scene_factory(
-        positions=[[0.0, 0.0], [5.0, 3.0], [-6.0, -2.0]],
-        velocities=[[2.0, 0.0], [0.0, -1.5], [1.0, 1.0]],
-        headings=[0.0, -np.pi / 2, np.pi / 4],
-        types=[AgentType.VEHICLE, AgentType.VEHICLE, AgentType.PEDESTRIAN],
-    )
-
-
-def test_constant_velocity_is_exact_on_a_constant_velocity_scene(scene_factory):
-    scene = _scene(scene_factory)
+def test_constant_velocity_is_exact_on_a_constant_velocity_scene(crossing_scene):
+    scene = crossing_scene(CFG.future_times)
     pred = make_predictor("constant_velocity", data_config=CFG).predict(scene)
     pred.validate(scene, occupancy_shape=(2, 2, 40, 40))
     m = trajectory_metrics(pred.trajectories, pred.probabilities, scene.agent_future[..., :2], scene.agent_future_valid)
@@ -39,8 +29,8 @@ def test_constant_velocity_is_exact_on_a_constant_velocity_scene(scene_factory):
     assert {"trajectories", "occupancy", "total"} <= set(pred.timing)
 
 
-def test_constant_velocity_occupancy_is_the_rendered_future_boxes(scene_factory):
-    scene = _scene(scene_factory)
+def test_constant_velocity_occupancy_is_the_rendered_future_boxes(crossing_scene):
+    scene = crossing_scene(CFG.future_times)
     pred = make_predictor("constant_velocity", data_config=CFG).predict(scene)
     gt = future_occupancy(scene, CFG)
     # Same boxes (headings here are along the motion) -> the same cells, probability ~1.
@@ -57,8 +47,8 @@ def test_constant_velocity_uses_the_last_valid_observation(scene_factory):
     np.testing.assert_allclose(xy[1, :, 0], [9.7 + 3.0 * 1.1, 9.7 + 3.0 * 2.1], rtol=1e-6)
 
 
-def test_oracle_reproduces_the_future_and_falls_back_to_constant_velocity(scene_factory):
-    scene = _scene(scene_factory)
+def test_oracle_reproduces_the_future_and_falls_back_to_constant_velocity(crossing_scene):
+    scene = crossing_scene(CFG.future_times)
     fut = scene.agent_future.copy()
     fut[1, :, :2] += [[0.0, 1.0], [2.0, 2.0]]  # not constant velocity any more
     fvalid = scene.agent_future_valid.copy()
@@ -73,8 +63,8 @@ def test_oracle_reproduces_the_future_and_falls_back_to_constant_velocity(scene_
     assert pred.occupancy.dtype == np.float32
 
 
-def test_predictors_accept_preset_names_and_refuse_world_frames(scene_factory):
-    scene = _scene(scene_factory)
+def test_predictors_accept_preset_names_and_refuse_world_frames(crossing_scene):
+    scene = crossing_scene(CFG.future_times)
     p = make_predictor("constant_velocity", data_config="eth_ucy")
     assert p.data_config == data_preset("eth_ucy")
     world = scene.replace(meta=dataclasses.replace(scene.meta, frame="world"))
@@ -82,8 +72,8 @@ def test_predictors_accept_preset_names_and_refuse_world_frames(scene_factory):
         p.predict(world)
 
 
-def test_prediction_validation_catches_nan(scene_factory):
-    scene = _scene(scene_factory)
+def test_prediction_validation_catches_nan(crossing_scene):
+    scene = crossing_scene(CFG.future_times)
     pred = make_predictor("constant_velocity", data_config=CFG).predict(scene)
     bad = pred.trajectories.copy()
     bad[0, 0, 1, 0] = np.nan

@@ -9,20 +9,9 @@ from matplotlib.figure import Figure
 from stopnet.config import DataConfig
 from stopnet.occupancy import future_occupancy
 from stopnet.prediction import make_predictor
-from stopnet.types import AgentType
 from stopnet.viz import box_corners, plot_scene, save_scene_png
 
 CFG = DataConfig(fov_m=40.0, num_pillars=10, occupancy_size=40, future_times=(1.0, 2.0, 3.0))
-
-
-def _scene(scene_factory):
-    return scene_factory(
-        positions=[[0.0, 0.0], [5.0, 3.0], [-6.0, -2.0]],
-        velocities=[[2.0, 0.0], [0.0, -1.5], [1.0, 1.0]],
-        headings=[0.0, -np.pi / 2, np.pi / 4],
-        types=[AgentType.VEHICLE, AgentType.VEHICLE, AgentType.PEDESTRIAN],
-        future_times=CFG.future_times,
-    )
 
 
 def test_box_corners_of_a_rotated_box():
@@ -31,8 +20,8 @@ def test_box_corners_of_a_rotated_box():
     np.testing.assert_allclose(c, [[0.0, 4.0], [0.0, 0.0], [2.0, 0.0], [2.0, 4.0]], atol=1e-12)
 
 
-def test_plot_scene_panels_and_artists(scene_factory):
-    scene = _scene(scene_factory)
+def test_plot_scene_panels_and_artists(crossing_scene):
+    scene = crossing_scene(CFG.future_times)
     pred = make_predictor("constant_velocity", data_config=CFG).predict(scene)
     gt = future_occupancy(scene, CFG)
     fig = plot_scene(scene, prediction=pred, gt_occupancy=gt, config=CFG, crop_m=30.0)
@@ -55,23 +44,23 @@ def test_plot_scene_panels_and_artists(scene_factory):
     assert len(lines) == 2 and all(len(c.get_segments()) == 3 for c in lines)
 
 
-def test_plot_scene_overlay_on_given_axis(scene_factory):
-    scene = _scene(scene_factory)
+def test_plot_scene_overlay_on_given_axis(crossing_scene):
+    scene = crossing_scene(CFG.future_times)
     fig = Figure()
     ax = fig.subplots()
     out = plot_scene(scene, gt_occupancy=future_occupancy(scene, CFG), config=CFG, ax=ax)
     assert out is fig and len(fig.axes) == 1
 
 
-def test_save_scene_png(scene_factory, tmp_path):
-    scene = _scene(scene_factory)
+def test_save_scene_png(crossing_scene, tmp_path):
+    scene = crossing_scene(CFG.future_times)
     path = save_scene_png(tmp_path / "out" / "scene.png", scene, config=CFG)
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 @pytest.mark.parametrize("bad", ["no_such_preset"])
-def test_unknown_config_is_a_clear_error(scene_factory, bad):
+def test_unknown_config_is_a_clear_error(crossing_scene, bad):
     from stopnet.errors import ConfigError
 
     with pytest.raises(ConfigError):
-        plot_scene(_scene(scene_factory), config=bad)
+        plot_scene(crossing_scene(CFG.future_times), config=bad)

@@ -185,6 +185,22 @@ def neighbours(pose: AgentPose, k: int) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.cat([self_idx, idx], -1), torch.cat([pose.valid[..., None], torch.isfinite(dist)], -1)
 
 
+def neighbour_history_features(
+    batch: SceneBatch, pose: AgentPose, k: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """History features of each target and its k - 1 nearest agents, in the target's frame.
+
+    Returns:
+        feats [B, A, N, H, 14 + H] (``agent_state_features``), valid bool [B, A, N, H],
+        neighbour mask bool [B, A, N].
+    """
+    nb_idx, nb_mask = neighbours(pose, k)  # [B, A, N]
+    hist = gather_rows(batch.agent_history, nb_idx)  # [B, A, N, H, 9]
+    hvalid = gather_rows(batch.agent_history_valid, nb_idx) & nb_mask[..., None]  # [B, A, N, H]
+    feats = agent_state_features(hist, hvalid, gather_rows(batch.agent_type, nb_idx), pose)
+    return feats, hvalid, nb_mask
+
+
 @dataclass
 class PolylineChunks:
     """Road polylines cut into chunks of at most V points (scene frame, once per batch).

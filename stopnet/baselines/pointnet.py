@@ -15,13 +15,12 @@ from torch import nn
 
 from stopnet.baselines.agent_frame import (
     AgentPose,
-    agent_state_features,
     current_lights,
     gather_rows,
     light_state_one_hot,
     masked_max,
     nearest,
-    neighbours,
+    neighbour_history_features,
     road_type_one_hot,
     to_agent_frame,
 )
@@ -48,11 +47,8 @@ class PointNetEncoder(nn.Module):
         B, A, H, _ = batch.agent_history.shape
         ac = self.ac
         # Agents: the target and its neighbours, every history step, in the target frame.
-        nb_idx, nb_mask = neighbours(pose, ac.num_neighbours)  # [B, A, N]
-        hist = gather_rows(batch.agent_history, nb_idx)  # [B, A, N, H, 9]
-        hvalid = gather_rows(batch.agent_history_valid, nb_idx) & nb_mask[..., None]  # [B, A, N, H]
-        atype = gather_rows(batch.agent_type, nb_idx)  # [B, A, N]
-        agent_x = self.agent_in(agent_state_features(hist, hvalid, atype, pose)).flatten(2, 3)  # [B, A, N*H, h]
+        feats, hvalid, _ = neighbour_history_features(batch, pose, ac.num_neighbours)  # [B, A, N, H, .]
+        agent_x = self.agent_in(feats).flatten(2, 3)  # [B, A, N*H, h]
         agent_m = hvalid.flatten(2, 3)
         # Road points nearest to each target.
         r_idx, r_mask = nearest(pose.xy, batch.road_points, batch.road_mask, ac.num_road_points)  # [B, A, Rk]

@@ -16,11 +16,10 @@ from torch import nn
 
 from stopnet.baselines.agent_frame import (
     AgentPose,
-    agent_state_features,
     gather_rows,
     masked_max,
     nearest,
-    neighbours,
+    neighbour_history_features,
     polyline_chunks,
     road_type_one_hot,
     to_agent_frame,
@@ -71,10 +70,7 @@ class VectorNetEncoder(nn.Module):
         B, A, H, _ = batch.agent_history.shape
         ac = self.ac
         # Agent history polylines of the target and its neighbours, target frame.
-        nb_idx, nb_mask = neighbours(pose, ac.num_neighbours)  # [B, A, N]
-        hist = gather_rows(batch.agent_history, nb_idx)  # [B, A, N, H, 9]
-        hvalid = gather_rows(batch.agent_history_valid, nb_idx) & nb_mask[..., None]  # [B, A, N, H]
-        feats = agent_state_features(hist, hvalid, gather_rows(batch.agent_type, nb_idx), pose)  # [B, A, N, H, 14+H]
+        feats, hvalid, nb_mask = neighbour_history_features(batch, pose, ac.num_neighbours)  # [B, A, N, H, 14+H]
         prev_ok = torch.cat([hvalid[..., :1], hvalid[..., :-1]], -1)
         prev = torch.cat([feats[..., :1, :2], feats[..., :-1, :2]], -2)  # position one step earlier
         prev = torch.where(prev_ok[..., None], prev, feats[..., :2])
