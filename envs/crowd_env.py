@@ -29,7 +29,7 @@ from envs.rendering import CrowdRenderer
 from envs.replay import LogReplay
 from envs.scene_builder import Snapshot, StaticMap, assemble_scene, ego_snapshot_row
 from envs.urban_map import SEG_ROAD, MapConfig, UrbanMap, build_map
-from envs.world import CrowdWorld, EgoObstacle, WorldConfig
+from envs.world import CROWD_REACTIONS, CrowdWorld, EgoObstacle, WorldConfig
 from stopnet.config import DataConfig, data_preset
 from stopnet.errors import ConfigError, StopNetError
 from stopnet.occupancy import trajectories_to_occupancy
@@ -115,7 +115,7 @@ class StopNetCrowdEnv(gym.Env):
         warmup: float = 3.0,
         reward_weights: dict[str, float] | None = None,
         timing_in_info: bool = True,
-        reactive_to_ego: bool = True,
+        crowd_reaction: str = "all",
     ) -> None:
         """
         Args:
@@ -141,10 +141,13 @@ class StopNetCrowdEnv(gym.Env):
             timing_in_info: put "predictor_latency_ms" into info (wall time, so two runs differ;
                 gymnasium's check_env determinism test needs False; ``env.unwrapped.predictor_latency_ms``
                 always has it).
-            reactive_to_ego: background agents see and avoid the ego (vehicles brake for it,
-                pedestrians step around it). False is the non-reactive mode of nuPlan / log replay:
-                after the warm-up the crowd ignores the ego, so the ego's own decisions decide
-                collisions (also in ``oracle_scene``'s rollout).
+            crowd_reaction: how the background agents react to the ego after the warm-up (also in
+                ``oracle_scene``'s rollout). "all": they see and avoid it (vehicles brake for it,
+                pedestrians step around it). "follow": vehicles behind it in its lane still follow
+                it as their IDM leader (no rear-ends), but nobody yields to it otherwise
+                (crossing / turning vehicles and pedestrians ignore it), so the ego's predictions
+                decide collisions. "none": the non-reactive mode of nuPlan / log replay, the crowd
+                ignores the ego entirely (followers too).
         """
         super().__init__()
         if observation not in OBSERVATIONS:
@@ -193,7 +196,9 @@ class StopNetCrowdEnv(gym.Env):
         self.warmup_steps = max(self.data_config.history_steps * self.record_every, int(round(warmup / self.sim_dt)))
         self.duration = float(duration)
         self.timing_in_info = bool(timing_in_info)
-        self.reactive_to_ego = bool(reactive_to_ego)
+        if crowd_reaction not in CROWD_REACTIONS:
+            raise ConfigError(f"crowd_reaction must be one of {list(CROWD_REACTIONS)}, got {crowd_reaction!r}")
+        self.crowd_reaction = crowd_reaction
         self.observation_mode = observation
         self.kinematics_agents = int(kinematics_agents)
         self.goal_distance = float(goal_distance)
@@ -411,7 +416,7 @@ class StopNetCrowdEnv(gym.Env):
         for k in range(1, max(self.future_steps_idx) + 1):
             box = box.copy()
             box[:2] += v * self.sim_dt
-            twin.step(self.sim_dt, EgoObstacle(box, v) if self.reactive_to_ego else None, spawn=False)
+            twin.step(self.sim_dt, self._ego_seen(EgoObstacle(box, v)), spawn=False)
             if k in wanted:
                 st = ego_state.copy()
                 st[:2] = box[:2]
@@ -530,9 +535,12 @@ class StopNetCrowdEnv(gym.Env):
     def _ego_obstacle(self) -> EgoObstacle:
         return EgoObstacle(self._ego_box(), self.ego.velocity.copy())
 
-    def _ego_seen(self) -> EgoObstacle | None:
-        """The ego as the crowd sees it while the episode runs (None when not reactive to it)."""
-        return self._ego_obstacle() if self.reactive_to_ego else None
+    def _ego_seen(self, ego: EgoObstacle | None = None) -> EgoObstacle | None:
+        """The ego (now, or the given obstacle) as the crowd sees it under ``crowd_reaction`` (None for "none")."""
+        if self.crowd_reaction == "none":
+            return None
+        ego = ego or self._ego_obstacle()
+        return EgoObstacle(ego.box, ego.velocity, self.crowd_reaction)
 
     def _ego_state(self) -> np.ndarray:
         h = float(hw_utils.wrap_to_pi(self.ego.heading))

@@ -42,6 +42,7 @@ class IDMConfig:
     headway: float = 1.2  # [s] time headway T
     delta: float = 4.0  # acceleration exponent
     look_ahead: float = 20.0  # [m] corridor search reach beyond the front bumper
+    follow_max_heading_diff: float = np.pi / 3  # [rad] who follows the ego in "follow" mode (crossing: pi / 2)
 
 
 @dataclass(frozen=True)
@@ -115,12 +116,30 @@ _SIZE = {VEH: ((4.2, 5.2), (1.8, 2.1)), CYC: ((1.7, 1.9), (0.6, 0.8)), PED: ((0.
 _V0 = {VEH: (9.0, 13.0), CYC: (4.0, 6.0), PED: (1.0, 1.5)}
 
 
+CROWD_REACTIONS = ("all", "follow", "none")
+
+
 @dataclass
 class EgoObstacle:
-    """The ego as the crowd sees it: a box and a velocity."""
+    """The ego as the crowd sees it: a box, a velocity and who reacts to it.
 
-    box: np.ndarray  # [5] x, y, heading, length, width
-    velocity: np.ndarray  # [2]
+    Attributes:
+        box: [5] x, y, heading, length, width.
+        velocity: [2].
+        reaction: "all": every lane agent with the ego in its corridor brakes for it and
+            pedestrians step around it; "follow": only lane agents heading the ego's way (within
+            ``IDMConfig.follow_max_heading_diff``, i.e. followers behind it in its lane) keep it as
+            an IDM obstacle, while crossing / turning / oncoming vehicles and pedestrians ignore it.
+            (The env passes no EgoObstacle at all for "none".)
+    """
+
+    box: np.ndarray
+    velocity: np.ndarray
+    reaction: str = "all"
+
+    def __post_init__(self) -> None:
+        if self.reaction not in CROWD_REACTIONS[:2]:
+            raise ConfigError(f"EgoObstacle.reaction must be 'all' or 'follow', got {self.reaction!r}")
 
 
 class CrowdWorld:
@@ -377,7 +396,10 @@ class CrowdWorld:
 
     # ------------------------------------------------------------------ dynamics
     def step(self, dt: float, ego: EgoObstacle | None = None, spawn: bool = True) -> None:
-        """Advance every agent by ``dt`` [s]; ``ego`` is an obstacle for everyone."""
+        """Advance every agent by ``dt`` [s]; ``ego`` is an obstacle for those its ``reaction`` names (None: nobody).
+
+        Spawning keeps clear of the ego whenever it is given.
+        """
         old_vel = self.vel.copy()
         lane = np.flatnonzero(self.alive & (self.kind != PED))
         peds = np.flatnonzero(self.alive & (self.kind == PED))
@@ -406,6 +428,15 @@ class CrowdWorld:
             box = np.where(is_ego, ego.box, box)
             vel = np.where(is_ego, ego.velocity, vel)
         return box, vel, self.kind[safe], j == -1
+
+    def _sees_ego(self, heading: np.ndarray, ego: EgoObstacle | None) -> np.ndarray:
+        """bool [n]: lane agents with these headings [n] keep the ego as an obstacle (see ``EgoObstacle.reaction``)."""
+        if ego is None:
+            return np.zeros(heading.shape, bool)
+        if ego.reaction == "all":
+            return np.ones(heading.shape, bool)
+        dh = np.abs(np.mod(heading - ego.box[2] + np.pi, 2 * np.pi) - np.pi)
+        return dh <= self.config.idm.follow_max_heading_diff
 
     def _near(
         self, tree_slots: tuple[cKDTree | None, np.ndarray], xy: np.ndarray, k: int, reach: float
@@ -474,7 +505,7 @@ class CrowdWorld:
         jl, fl = self._near(lanes, probe, 5, reach + 3.0)
         jp, fp = self._near(peds, probe, 5, reach + 3.0)
         j = np.concatenate([jl, jp, np.full((n, 1), -1)], axis=1)  # the ego is always a candidate
-        found = np.concatenate([fl, fp, np.full((n, 1), ego is not None)], axis=1)
+        found = np.concatenate([fl, fp, self._sees_ego(h, ego)[:, None]], axis=1)
         j = np.where(found, j, idx[:, None])
         box, vel, kind, _ = self._obstacle(j, ego)
         rel = box[..., :2] - self.pos[idx, None]
@@ -601,7 +632,7 @@ class CrowdWorld:
         # Repulsion from the nearest vehicle boxes and the ego (closest point of each box).
         jv, found = self._near(lanes, pos, 4, 12.0)
         b = self.boxes()[jv]  # [n, kv, 5]
-        if ego is not None:
+        if ego is not None and ego.reaction == "all":
             b = np.concatenate([b, np.broadcast_to(ego.box, (n, 1, 5))], axis=1)
             found = np.concatenate([found, np.ones((n, 1), bool)], axis=1)
         if b.shape[1]:

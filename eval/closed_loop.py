@@ -31,6 +31,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from envs.world import CROWD_REACTIONS
 from eval.closed_loop_bench import benchmark_summary, latency_benchmark
 from eval.closed_loop_episode import PLANNER_FACTORIES, EpisodeSpec, build_predictor, run_episode
 from eval.closed_loop_report import benchmark_table, plot_latency, plot_outcomes, summarise, table, write_csv
@@ -130,9 +131,18 @@ def build_parser() -> argparse.ArgumentParser:
         help="replay a logged scene (Waymo Scenario TFRecord or AV2 folder) around the ego instead of the simulated crowd: non-reactive agents",
     )
     p.add_argument(
+        "--crowd-reaction",
+        choices=CROWD_REACTIONS,
+        default="all",
+        help="how the background agents react to the ego: all (vehicles brake for it, pedestrians avoid it; default), "
+        "follow (only vehicles behind it in its lane follow it, nobody yields to it), none (nuPlan-style non-reactive)",
+    )
+    p.add_argument(
         "--non-reactive",
-        action="store_true",
-        help="background agents do not see the ego (nuPlan-style non-reactive agents; by default they yield to it)",
+        dest="crowd_reaction",
+        action="store_const",
+        const="none",
+        help="alias of --crowd-reaction none",
     )
     p.add_argument(
         "--jaywalker-share",
@@ -220,7 +230,7 @@ def _settings(args: argparse.Namespace, cfg: DataConfig) -> dict:
         "goal_m": args.goal_m,
         "map_grid": args.map_grid,
         "scenario": args.scenario,
-        "non_reactive": args.non_reactive,
+        "crowd_reaction": args.crowd_reaction,
         "jaywalker_share": args.jaywalker_share,
         "pedestrian_share": args.pedestrian_share,
         "model": args.model,
@@ -367,7 +377,7 @@ def main(argv: list[str] | None = None) -> int:
                     rerun=str(args.rerun) if args.rerun and not specs and not episodes else "",
                     rerun_steps=args.rerun_steps,
                     env_kwargs=env_kwargs,
-                    non_reactive=args.non_reactive,
+                    crowd_reaction=args.crowd_reaction,
                 )
                 if spec.key not in done:
                     specs.append(spec)

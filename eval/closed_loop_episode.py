@@ -65,7 +65,9 @@ class EpisodeSpec:
         policy_frequency: planner / action rate [Hz].
         goal_m: route distance to the goal [m].
         map_grid: intersections per side of the env map (fixed, so more agents = denser).
-        non_reactive: the background agents ignore the ego after the warm-up (env ``reactive_to_ego=False``).
+        crowd_reaction: how the background agents react to the ego after the warm-up, the env's
+            ``crowd_reaction``: "all" (they yield to it), "follow" (only followers in its lane see
+            it), "none" (nobody does).
         rerun: write a rerun recording of this episode to this path ("" = none).
         rerun_steps: log at most this many steps to the recording.
         env_kwargs: extra StopNetCrowd-v0 keyword arguments.
@@ -82,7 +84,7 @@ class EpisodeSpec:
     policy_frequency: int = 10
     goal_m: float = 120.0
     map_grid: int = 3
-    non_reactive: bool = False
+    crowd_reaction: str = "all"
     rerun: str = ""
     rerun_steps: int = 100
     env_kwargs: dict = field(default_factory=dict)
@@ -135,7 +137,7 @@ def make_env(
         map_grid=(spec.map_grid, spec.map_grid),
         observation=observation,
         predictor=predictor,
-        reactive_to_ego=not spec.non_reactive,
+        crowd_reaction=spec.crowd_reaction,
     )
     kwargs.update(spec.env_kwargs)
     return gym.make("StopNetCrowd-v0", **kwargs)

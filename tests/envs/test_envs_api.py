@@ -215,8 +215,8 @@ def test_occupancy_observation_marks_the_ego_and_the_road():
 def test_non_reactive_crowd_ignores_the_ego():
     """A braking ego: the reactive crowd brakes/steps around it, the non-reactive one does not."""
 
-    def run(reactive: bool) -> tuple[np.ndarray, bool]:  # (agent positions at the end, ego hit)
-        env = make(agents=120, reactive_to_ego=reactive, map_grid=(2, 2))
+    def run(reaction: str) -> tuple[np.ndarray, bool]:  # (agent positions at the end, ego hit)
+        env = make(agents=120, crowd_reaction=reaction, map_grid=(2, 2))
         env.reset(seed=4)
         u = env.unwrapped
         hit = False
@@ -227,7 +227,7 @@ def test_non_reactive_crowd_ignores_the_ego():
                 break
         return u.world.snapshot().states[:, :2].copy(), hit
 
-    xy_r, hit_r = run(True)
-    xy_n, _ = run(False)
+    xy_r, hit_r = run("all")
+    xy_n, _ = run("none")
     assert not hit_r
     assert xy_r.shape != xy_n.shape or not np.allclose(xy_r, xy_n)

@@ -7,7 +7,8 @@ import pytest
 
 from envs.lights import LightConfig, group_states
 from envs.urban_map import SEG_ROAD, MapConfig, build_map
-from envs.world import PED, VEH, CrowdWorld, WorldConfig
+from envs.collision import boxes_overlap
+from envs.world import PED, VEH, CrowdWorld, EgoObstacle, WorldConfig
 from stopnet.types import LightState
 
 
@@ -117,3 +118,48 @@ def test_jaywalkers_cross_mid_block_and_others_wait_for_the_walk_phase(umap):
         waited += int(wait.sum())
         assert (np.linalg.norm(w2.pos[wait] - umap.node_xy[w2.prev_node[wait]], axis=1) < 1.5).all()
     assert waited > 0
+
+
+def _drive_at_standing_ego(umap, reaction: str | None, ego_heading_offset: float = 0.0) -> bool:
+    """One vehicle approaching a standing ego 40 m ahead in its lane; True if it ran into it.
+
+    ``reaction`` None is the non-reactive crowd (no EgoObstacle); ``ego_heading_offset`` turns the
+    ego's box across the lane (pi / 2: the ego stands crossing the vehicle's path).
+    """
+    w = CrowdWorld(umap, WorldConfig(agents=1, pedestrian_share=0.0, cyclist_share=0.0), seed=0)
+    seg = int(np.flatnonzero((umap.seg_kind == SEG_ROAD) & (umap.seg_light >= 0) & ~umap.seg_is_entry)[0])
+    s_ego = umap.seg_stop_s[seg] - 15.0
+    w._spawn_lane(VEH, np.array([seg]), np.array([s_ego - 40.0]), speed_frac=np.array([1.0]))
+    xy, h = umap.segment_pose(np.array([seg]), np.array([s_ego]))
+    box = np.array([*xy[0], h[0] + ego_heading_offset, 4.8, 2.0])
+    ego = None if reaction is None else EgoObstacle(box, np.zeros(2), reaction)
+    k = int(np.flatnonzero(w.alive)[0])
+    for _ in range(100):  # 10 s
+        w.step(0.1, ego, spawn=False)
+        if boxes_overlap(box[None], w.boxes()[k][None])[0]:
+            return True
+    return False
+
+
+def test_follow_mode_keeps_followers_behind_the_ego_but_nobody_yields_to_it(umap):
+    assert _drive_at_standing_ego(umap, None)  # non-reactive: the follower rear-ends the ego
+    assert not _drive_at_standing_ego(umap, "follow")  # follow: normal car following
+    assert not _drive_at_standing_ego(umap, "all")
+    # The ego standing across the lane: "all" brakes for it, "follow" does not (crossing traffic ignores it).
+    assert not _drive_at_standing_ego(umap, "all", np.pi / 2)
+    assert _drive_at_standing_ego(umap, "follow", np.pi / 2)
+
+
+def test_follow_mode_pedestrians_ignore_the_ego(umap):
+    def walk(reaction: str | None) -> np.ndarray:
+        w = CrowdWorld(umap, WorldConfig(agents=30, pedestrian_share=1.0, cyclist_share=0.0), seed=2)
+        w.populate()
+        peds = np.flatnonzero(w.alive)
+        box = np.array([*w.pos[peds[0]] + [1.0, 0.0], 0.0, 4.8, 2.0])  # the ego right next to one of them
+        ego = None if reaction is None else EgoObstacle(box, np.zeros(2), reaction)
+        for _ in range(20):
+            w.step(0.1, ego, spawn=False)
+        return w.pos[peds].copy()
+
+    np.testing.assert_array_equal(walk("follow"), walk(None))
+    assert not np.allclose(walk("all"), walk(None))

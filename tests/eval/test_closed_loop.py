@@ -163,18 +163,21 @@ def test_rerun_recording_is_written(tmp_path):
     assert len(data) > 10_000 and data[:4] == b"RRF2"
 
 
-def test_non_reactive_mode_hides_the_ego_from_the_crowd(tmp_path):
+@pytest.mark.parametrize(
+    ("flags", "reaction"),
+    [(["--non-reactive"], "none"), (["--crowd-reaction", "follow"], "follow"), ([], "all")],
+)
+def test_crowd_reaction_reaches_the_env_and_the_results(tmp_path, flags, reaction):
     from eval.closed_loop_episode import EpisodeSpec, make_env
     from stopnet.config import data_preset
 
     cfg = data_preset("small")
-    spec = EpisodeSpec("no_prediction", "none", 30, 0, 10, cfg.to_dict(), non_reactive=True)
+    spec = EpisodeSpec("no_prediction", "none", 30, 0, 10, cfg.to_dict(), crowd_reaction=reaction)
     env = make_env(spec, cfg)
     env.reset(seed=0)
     u = env.unwrapped
-    assert not u.reactive_to_ego and u._ego_seen() is None  # the crowd steps without the ego
+    seen = u._ego_seen()  # what the crowd (and the oracle's rolled-forward copy) steps with
+    assert (seen is None) if reaction == "none" else (seen.reaction == reaction)
     assert u.oracle_scene().agent_future_valid.any()
-    closed_loop.main(
-        TINY + ["--configs", "no_prediction", "--episodes", "1", "--non-reactive", "--out", str(tmp_path / "cl")]
-    )
-    assert _read(tmp_path / "cl")["settings"]["non_reactive"] is True
+    closed_loop.main(TINY + ["--configs", "no_prediction", "--episodes", "1", *flags, "--out", str(tmp_path / "cl")])
+    assert _read(tmp_path / "cl")["settings"]["crowd_reaction"] == reaction
