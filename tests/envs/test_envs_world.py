@@ -1,13 +1,13 @@
-"""The vectorised crowd: IDM at a red light, pedestrians avoiding each other, density."""
+"""The vectorised crowd: IDM at a red light, pedestrians avoiding each other, density, reaction to the ego."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
+from envs.collision import boxes_overlap
 from envs.lights import LightConfig, group_states
 from envs.urban_map import SEG_ROAD, MapConfig, build_map
-from envs.collision import boxes_overlap
 from envs.world import PED, VEH, CrowdWorld, EgoObstacle, WorldConfig
 from stopnet.types import LightState
 
