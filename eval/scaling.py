@@ -337,11 +337,11 @@ def backbone_throughput(bench: Bench, batch: SceneBatch, repeats: int) -> dict[s
         if fast.fast_encoder is None:
             x = fast.model.encoder(x)
         flops = count_flops(bench.reference.backbone, x.float().contiguous())
-        fast.model.backbone(x)
+        fast.backbone(x)
         times = []
         for _ in range(repeats):
             t0 = time.perf_counter()
-            fast.model.backbone(x)
+            fast.backbone(x)
             times.append(time.perf_counter() - t0)
     t = float(np.median(times))
     return {"backbone_ms": 1000 * t, "backbone_gflops_per_s": flops / t / 1e9, "backbone_flops": flops}

@@ -17,14 +17,24 @@
    ``u_s + M xy`` is affine along each lattice axis: a point whose two neighbours along one axis lie
    in the same pillar never holds a strict maximum (the larger neighbour is at least as large), and
    following larger neighbours always ends at a kept point. Only the kept points (4 for a box inside
-   one pillar) enter the scatter-max; every point still counts for the pillar means. The result
-   equals the reference up to floating-point rounding.
+   one pillar) enter the scatter-max; every point still counts for the pillar means. A box-step
+   whose 4 lattice corners lie in one pillar has all its points there (pillars are convex): it adds
+   n^2 points at its centre to that pillar's mean and its corners' maximum, with no per-point work
+   (about half the box-steps of a pedestrian crowd). The result equals the reference up to
+   floating-point rounding. Positions are held as separate x and y planes at the lattice size.
 4. **Buffer reuse** for the scatter-max output, and ``mallopt`` thresholds so that glibc keeps large
    freed blocks instead of returning them to the OS and page-faulting them in again on every call.
 5. **bf16 weights and activations + channels_last** for the backbone and the occupancy head (the dense,
    GEMM-bound part; weights are converted once, unlike autocast which re-casts them on every call); the per-agent trajectory decoder stays fp32 (it is cheap, and waypoints need metres of
-   range at centimetre precision). ``tests/model/test_inference.py`` checks the tolerance below.
-6. Optional ``torch.compile`` of the dense part (``compile=True``; a cold compile takes tens of seconds).
+   range at centimetre precision). ``tests/baselines/test_inference.py`` checks the tolerance below.
+6. **Upsample-and-sum as two GEMMs.** The backbone upsamples every stage's lateral map bilinearly to
+   W x H and sums them. Bilinear interpolation is linear and separable (``U_y X U_x^T`` per channel),
+   so the sum over stages is ``[U_y1 U_y2 U_y3] @ vstack(X_k U_xk^T)``: one GEMM over the stacked rows
+   that writes the channels_last output once (paper preset, bf16, 2 threads: 4.3 ms instead of 21 ms
+   for three ``F.interpolate`` calls and two full-resolution adds). The occupancy head's per-step 1 x 1
+   conv is likewise one GEMM whose output is already in the [T * C, H * W] layout of the logits (the
+   conv's channels_last output needed a 6 ms transposing copy).
+7. Optional ``torch.compile`` of the dense part (``compile=True``; a cold compile takes tens of seconds).
 
 Stated tolerance of the bf16 path against fp32 (checked by the tests on random-weight models):
 occupancy probabilities within ``OCCUPANCY_TOLERANCE`` absolute, trajectories within
@@ -44,6 +54,7 @@ from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
 
 from stopnet.batch import SceneBatch
+from stopnet.model.backbone import ResNetBackbone
 from stopnet.model.config import ModelConfig
 from stopnet.model.frames import agent_pose
 from stopnet.model.output import ModelOutput
@@ -143,77 +154,148 @@ class FastPillarEncoder(nn.Module):
         self.register_buffer("v_centre", centres @ self.w_centre)  # [M*N, C]
         self._zmax: torch.Tensor | None = None  # reused scatter-max buffer [B*M*N, C]
 
-    def _keys(self, xy: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-        """Flat pillar keys b * M * N + i * N + j (as float, exact) of positions [B, ..., 2]; -1 where
-        invalid or outside the FOV. Same cells as ``Grid.cell_of``."""
+    def _keys(self, x: torch.Tensor, y: torch.Tensor, valid: torch.Tensor | bool, scene: torch.Tensor) -> torch.Tensor:
+        """Flat pillar keys b * M * N + i * N + j (as float, exact) of positions (x, y) [...] in scene
+        ``scene`` (broadcast to [...]); -1 where invalid or outside the FOV. Same cells as ``Grid.cell_of``."""
         g = self.grid
-        cell = ((xy + g.half_m) / g.cell_m).floor_()  # [..., 2] (col j, row i)
-        ok = valid & ((cell >= 0) & (cell < g.size)).all(-1)
-        b = torch.arange(xy.shape[0], device=xy.device, dtype=xy.dtype).view(-1, *([1] * (xy.dim() - 2)))
-        key = (cell[..., 1] * g.size + cell[..., 0]).add_(b * (g.size * g.size))
+        j = ((x + g.half_m) / g.cell_m).floor_()  # column, along +x
+        i = ((y + g.half_m) / g.cell_m).floor_()  # row, along +y
+        ok = (j >= 0) & (j < g.size) & (i >= 0) & (i < g.size) & valid
+        key = i.mul_(g.size).add_(j).add_(scene * (g.size * g.size))
         return key.masked_fill_(~ok, -1.0)
 
-    def _lattice(self, batch: SceneBatch) -> torch.Tensor:
-        """[B, A, H, n, n, 2] the points of ``stopnet.model.points.agent_box_points`` (length axis, width axis)."""
-        n = self.cfg.points_per_side
+    def _agent_pillars(self, batch: SceneBatch) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], list[tuple]]:
+        """The agents' part of the pillar maxima and means (module docstring, items 2 and 3).
+
+        Positions are kept as separate x and y planes (no [..., 2] tensors at the lattice size).
+
+        Returns:
+            maxima: (keys [K] int64, values [K, C]) pairs: candidates ``u_s + M xy`` for the scatter-max.
+            sums: (keys [P] int64, weight, x [P], y [P]) tuples: every point's share of the pillar counts
+                and position sums (key B * M * N: a point outside the FOV, counted in a discarded slot).
+        """
+        cfg, n = self.cfg, self.cfg.points_per_side
         hist = batch.agent_history  # [B, A, H, 9]
-        c, s = torch.cos(hist[..., HEADING]), torch.sin(hist[..., HEADING])
-        along = torch.stack([c, s], -1) * hist[..., LENGTH, None]  # [B, A, H, 2]
-        across = torch.stack([-s, c], -1) * hist[..., WIDTH, None]
-        g = (torch.arange(n, device=hist.device, dtype=hist.dtype) + 0.5) / n - 0.5  # [n]
-        u = g[:, None, None] * along[..., None, None, :]  # [B, A, H, n, 1, 2]
-        v = g[None, :, None] * across[..., None, None, :]  # [B, A, H, 1, n, 2]
-        return (hist[..., None, None, [X, Y]] + u) + v  # [B, A, H, n, n, 2]
+        B, A, H, D = hist.shape
+        steps = (batch.agent_history_valid & batch.agent_mask[..., None]).view(-1).nonzero().squeeze(1)  # [V] box-steps
+        state = hist.reshape(-1, D).index_select(0, steps)  # [V, 9]
+        source = agent_source_features(batch, cfg).flatten(0, 2).index_select(0, steps)  # [V, F - 2]
+        u = torch.addmm(self.bias, source, self.w_src)  # [V, C]
+        c, s = torch.cos(state[:, HEADING]), torch.sin(state[:, HEADING])
+        # Per box-step: scene, centre, box length axis (along) and width axis (across) [m], each [V].
+        box = {"scene": (steps // (A * H)).to(hist.dtype), "cx": state[:, X], "cy": state[:, Y]}
+        box.update(ax=c * state[:, LENGTH], ay=s * state[:, LENGTH], bx=-s * state[:, WIDTH], by=c * state[:, WIDTH])
+        g = (torch.arange(n, device=hist.device, dtype=hist.dtype) + 0.5) / n - 0.5  # [n] lattice offsets
+
+        def lattice(rows: torch.Tensor, cols: torch.Tensor, part: dict) -> tuple[torch.Tensor, ...]:
+            """x, y [V', r, c] of the points of ``agent_box_points``, (centre + g_a along) + g_b across, and their keys."""
+            p = {k: v[:, None, None] for k, v in part.items()}  # [V', 1, 1]
+            x = (p["cx"] + rows[:, None] * p["ax"]) + cols * p["bx"]
+            y = (p["cy"] + rows[:, None] * p["ay"]) + cols * p["by"]
+            return x, y, self._keys(x, y, True, p["scene"])
+
+        # A box-step whose 4 lattice corners share one pillar has all n x n points in it (pillars are
+        # convex): it adds n^2 to the count, n^2 x centre to the sum, and its maximum is at a corner.
+        ends = g[[0, -1]]
+        corner_x, corner_y, corner_key = (t.reshape(-1, 4) for t in lattice(ends, ends, box))  # [V, 4]
+        single = (corner_key[:, 0] >= 0) & (corner_key == corner_key[:, :1]).all(1)
+        one, many = single.nonzero().squeeze(1), (~single).nonzero().squeeze(1)  # [V1], [V2]
+        one_key = corner_key[:, 0].index_select(0, one).long()
+        corners = torch.stack([corner_x.index_select(0, one), corner_y.index_select(0, one)], -1)  # [V1, 4, 2]
+        maxima = [(one_key, torch.matmul(corners, self.m_xy).amax(1) + u.index_select(0, one))]
+        area = float(n * n)
+        sums = [(one_key, area, area * box["cx"].index_select(0, one), area * box["cy"].index_select(0, one))]
+        # The others: every lattice point, pruned for the maximum (item 3).
+        x, y, lat = lattice(g, g, {k: v.index_select(0, many) for k, v in box.items()})  # [V2, n, n]
+        keep = lat >= 0
+        if n >= 3:
+            mid_u = lat[:, 1:-1, :]
+            keep[:, 1:-1, :] &= (mid_u != lat[:, :-2, :]) | (mid_u != lat[:, 2:, :])
+            mid_v = lat[:, :, 1:-1]
+            keep[:, :, 1:-1] &= (mid_v != lat[:, :, :-2]) | (mid_v != lat[:, :, 2:])
+        # NB: the two prunings read `lat`, not `keep`, so each uses the full lattice (as the proof needs).
+        x, y, lat = x.view(-1), y.view(-1), lat.view(-1)
+        idx = keep.view(-1).nonzero().squeeze(1)  # kept points, flat over [V2, n, n]
+        kept_xy = torch.stack([x.index_select(0, idx), y.index_select(0, idx)], -1)  # [K, 2]
+        z = u.index_select(0, many.index_select(0, idx // (n * n))).addmm_(kept_xy, self.m_xy)  # [K, C], in place
+        maxima.append((lat.index_select(0, idx).long(), z))
+        outside = B * self.grid.size * self.grid.size  # the discarded slot after the last pillar (see forward)
+        sums.append((lat.masked_fill(lat < 0, outside).long(), 1.0, x, y))
+        return maxima, sums
 
     @torch.inference_mode()
     def forward(self, batch: SceneBatch) -> torch.Tensor:
         cfg, g = self.cfg, self.grid
         B = batch.batch_size
-        n, C, Q = cfg.points_per_side, self.bias.shape[0], g.size * g.size
-        dump = B * Q  # count/sum slot of points without a pillar
-        # Agents: every lattice point counts for the pillar means; only unpruned ones enter the max.
-        axy = self._lattice(batch)  # [B, A, H, n, n, 2]
-        valid = (batch.agent_history_valid & batch.agent_mask[..., None])[..., None, None]
-        lat = self._keys(axy, valid)  # [B, A, H, n, n] float keys, -1 = none
-        keep = lat >= 0
-        if n >= 3:
-            mid_u = lat[..., 1:-1, :]
-            keep[..., 1:-1, :] &= (mid_u != lat[..., :-2, :]) | (mid_u != lat[..., 2:, :])
-            mid_v = lat[..., :, 1:-1]
-            keep[..., :, 1:-1] &= (mid_v != lat[..., :, :-2]) | (mid_v != lat[..., :, 2:])
-        # NB: the two prunings read `lat`, not `keep`, so each uses the full lattice (as the proof needs).
-        idx = keep.view(-1).nonzero().squeeze(1)  # kept points, flat over [B, A, H, n, n]
-        step = idx // (n * n)  # their agent step (flat over [B, A, H])
-        kxy = axy.view(-1, 2).index_select(0, idx)  # [P', 2]
-        u_agent = torch.addmm(self.bias, agent_source_features(batch, cfg).flatten(0, 2), self.w_src)  # [B*A*H, C]
-        z_agent = torch.addmm(u_agent.index_select(0, step), kxy, self.m_xy)  # [P', C]
-        key_agent = lat.view(-1).index_select(0, idx).long()
+        C, Q = self.bias.shape[0], g.size * g.size
+        maxima, sums = self._agent_pillars(batch)
         # Road and light points: one point per source.
-        rkey = self._keys(batch.road_points, batch.road_mask)  # [B, R]
-        lkey = self._keys(batch.light_points, batch.light_valid)  # [B, L, H]
-        rsel, lsel = rkey >= 0, lkey >= 0
-        u_road = torch.addmm(self.bias, road_source_features(batch, cfg)[rsel], self.w_src)
-        u_light = torch.addmm(self.bias, light_source_features(batch, cfg)[lsel], self.w_src)
-        z_road = torch.addmm(u_road, batch.road_points[rsel], self.m_xy)
-        z_light = torch.addmm(u_light, batch.light_points[lsel], self.m_xy)
-        # Pillar counts and means over every point (points without a pillar go to the `dump` slot).
-        count = torch.zeros(dump + 1, device=axy.device)
-        total = torch.zeros(dump + 1, 2, device=axy.device)
-        for k, xy in ((lat, axy), (rkey, batch.road_points), (lkey, batch.light_points)):
-            k = k.reshape(-1).masked_fill(k.reshape(-1) < 0, dump).long()
-            count += torch.bincount(k, minlength=dump + 1)
-            total.index_add_(0, k, xy.reshape(-1, 2))
-        mean = total[:dump] / count[:dump].clamp(min=1)[:, None]  # [B*Q, 2]
-        count = count[:dump]
-        v = torch.addmm(self.v_centre.repeat(B, 1), mean, self.w_mean)  # [B*Q, C]
-        # Scatter-max of u + M xy into a reused buffer, then ReLU(max - v) where a pillar has points.
+        scenes = torch.arange(B, device=batch.road_points.device, dtype=batch.road_points.dtype)
+        road = (batch.road_points, batch.road_mask, scenes[:, None], road_source_features(batch, cfg))  # [B, R, ...]
+        lights = (batch.light_points, batch.light_valid, scenes[:, None, None], light_source_features(batch, cfg))
+        for xy, valid, scene, source in (road, lights):  # lights: [B, L, H, ...]
+            key = self._keys(xy[..., 0], xy[..., 1], valid, scene)
+            sel = key >= 0
+            k, p = key[sel].long(), xy[sel]
+            maxima.append((k, torch.addmm(self.bias, source[sel], self.w_src).addmm_(p, self.m_xy)))
+            sums.append((k, 1.0, p[:, 0], p[:, 1]))
+        # Pillar counts and means over every point (points outside the FOV land in the last, discarded slot).
+        count, total_x, total_y = torch.zeros(3, B * Q + 1, device=self.bias.device)
+        for key, weight, x, y in sums:
+            count.index_add_(0, key, count.new_full(key.shape, weight))
+            total_x.index_add_(0, key, x)
+            total_y.index_add_(0, key, y)
+        count = count[:-1]
+        mean = torch.stack([total_x[:-1], total_y[:-1]], -1) / count.clamp(min=1)[:, None]  # [B*Q, 2]
+        v = torch.mm(mean, self.w_mean).view(B, Q, C).add_(self.v_centre).view(B * Q, C)  # [B*Q, C]
+        # Scatter-max of u + M xy into a reused buffer, then ReLU(max - v) (0 in empty pillars, whose max is -inf).
         if self._zmax is None or self._zmax.shape != (B * Q, C) or self._zmax.device != v.device:
             self._zmax = torch.empty(B * Q, C, device=v.device)
         zmax = self._zmax.fill_(float("-inf"))
-        for keys, z in ((key_agent, z_agent), (rkey[rsel].long(), z_road), (lkey[lsel].long(), z_light)):
+        for keys, z in maxima:
             zmax.scatter_reduce_(0, keys[:, None].expand(-1, C), z, reduce="amax", include_self=True)  # no concat copy
-        out = torch.where(count[:, None] > 0, torch.relu(zmax - v), torch.zeros((), device=v.device))
+        out = torch.sub(zmax, v).relu_()
         return out.view(B, g.size, g.size, C).permute(0, 3, 1, 2)  # [B, C, M, N], channels_last in memory
+
+
+def interpolation_matrix(n_in: int, n_out: int) -> torch.Tensor:
+    """[n_out, n_in] weights of ``F.interpolate(mode="linear", align_corners=False)`` from n_in to n_out
+    samples (taken from F.interpolate itself, so they equal its weights exactly)."""
+    eye = torch.eye(n_in)[None]  # [1, n_in (as channels), n_in]
+    return F.interpolate(eye, size=n_out, mode="linear", align_corners=False)[0].t().contiguous()
+
+
+class FastBackbone(nn.Module):
+    """``ResNetBackbone.forward`` with the lateral upsample-and-sum as two GEMMs (module docstring, item 6).
+
+    Output [B, D, H, W] in channels_last memory (a permuted view of [B, H, W, D]).
+    """
+
+    def __init__(self, backbone: ResNetBackbone) -> None:
+        super().__init__()
+        self.stages, self.laterals, self.out_size = backbone.stages, backbone.laterals, backbone.out_size
+        self._weights: dict[tuple, tuple[list[torch.Tensor], torch.Tensor]] = {}  # per stage shapes and dtype
+
+    def _interpolation(self, shapes: list, like: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor]:
+        """Column matrices [W, w_k] per stage and the stacked row matrix [H, sum h_k] (cached)."""
+        key = (tuple(shapes), like.dtype, like.device)
+        if key not in self._weights:
+            S = self.out_size
+            cols = [interpolation_matrix(w, S).to(like) for _, w in shapes]
+            rows = torch.cat([interpolation_matrix(h, S) for h, _ in shapes], 1).to(like)
+            self._weights[key] = (cols, rows)
+        return self._weights[key]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        lateral_maps = []
+        for stage, lateral in zip(self.stages, self.laterals):
+            x = stage(x)
+            lateral_maps.append(lateral(x).permute(0, 2, 3, 1))  # [B, h_k, w_k, D] (a view when channels_last)
+        cols, rows = self._interpolation([m.shape[1:3] for m in lateral_maps], lateral_maps[0])
+        B, D, S = x.shape[0], lateral_maps[0].shape[-1], self.out_size
+        along_x = torch.cat([torch.matmul(c, m) for c, m in zip(cols, lateral_maps)], 1)  # [B, sum h_k, W, D]
+        out = torch.matmul(rows, along_x.reshape(B, -1, S * D))  # [B, H, W * D]
+        return out.view(B, S, S, D).permute(0, 3, 1, 2).relu_()  # [B, D, H, W], channels_last
 
 
 class InferenceStopNet(nn.Module):
@@ -228,6 +310,7 @@ class InferenceStopNet(nn.Module):
         self.fast_encoder = (
             FastPillarEncoder(model.encoder, model.cfg) if isinstance(model.encoder, PillarEncoder) else None
         )
+        self.backbone = FastBackbone(model.backbone)
         self._dense = torch.compile(self._dense_impl, dynamic=False) if compile else self._dense_impl
 
     def encode_input(self, batch: SceneBatch) -> torch.Tensor:
@@ -251,7 +334,7 @@ class InferenceStopNet(nn.Module):
             x = x.contiguous(memory_format=torch.channels_last)
         if self.fast_encoder is None:
             x = model.encoder(x)  # raster stem
-        features = model.backbone(x)  # [B, D, H, W]
+        features = self.backbone(x)  # [B, D, H, W]
         occ_now = current_occupancy(batch, self.cfg.data).to(dtype)  # [B, C, H, W]
         if self.channels_last:
             occ_now = occ_now.contiguous(memory_format=torch.channels_last)
@@ -260,31 +343,35 @@ class InferenceStopNet(nn.Module):
 
     def _occupancy(self, features: torch.Tensor, occ_now: torch.Tensor) -> torch.Tensor:
         """``OccupancyHead`` on ``cat([features, occ_now])`` with its first conv split by input channel
-        (no concatenated full-resolution copy) -> fp32 [B, C, T, H, W]."""
+        (no concatenated full-resolution copy) and its per-step 1 x 1 conv as a GEMM -> fp32 [B, C, T, H, W]."""
         head = self.model.occupancy_head
         first = head.shared[0]  # Conv2d, BatchNorm folded into it
         D = features.shape[1]
         pad = first.padding
         h = F.conv2d(features, first.weight[:, :D], first.bias, first.stride, pad)
         h = h + F.conv2d(occ_now, first.weight[:, D:], None, first.stride, pad)
-        logits = head.per_step(head.shared[1:](h))  # [B, T * C, H, W]
-        B, _, H, W = logits.shape
-        return logits.float().contiguous().view(B, head.future_steps, head.num_classes, H, W).transpose(1, 2)
+        h = head.shared[1:](h)  # [B, hidden, H, W]
+        B, hidden, H, W = h.shape
+        weight = head.per_step.weight.view(1, -1, hidden).expand(B, -1, -1)  # [B, T * C, hidden]
+        pixels = h.permute(0, 2, 3, 1).reshape(B, H * W, hidden)  # a view when channels_last
+        logits = torch.baddbmm(head.per_step.bias.view(1, -1, 1), weight, pixels.transpose(1, 2))  # [B, T * C, H * W]
+        return logits.float().view(B, head.future_steps, head.num_classes, H, W).transpose(1, 2)
 
     def _agent_features(self, features: torch.Tensor, occ_now: torch.Tensor, batch: SceneBatch) -> torch.Tensor:
         """``AgentPatchEncoder`` on ``cat([features, occ_now])``: patches sampled from each map separately
-        (fp32 channels_last, where ``grid_sample`` is fastest on CPU), then its convs and FC in fp32 -> [B, A, F]."""
+        (fp32 channels_last, where ``grid_sample`` is fastest on CPU) and joined channels-last (the
+        layout its first conv is fastest in), then its convs and FC in fp32 -> [B, A, F]."""
         enc = self.model.patch_encoder
         B, A = batch.agent_mask.shape
         origin, heading = agent_pose(batch.agent_history)  # [B, A, 2], [B, A]
         patches = torch.cat(
             [
-                sample_patches(m.float(), enc.grid, origin, heading, enc.size, enc.spacing_m)
+                sample_patches(m.float(), enc.grid, origin, heading, enc.size, enc.spacing_m).permute(0, 1, 3, 4, 2)
                 for m in (features, occ_now)
             ],
-            2,
-        )  # [B, A, D + C, P, P]
-        z = enc.convs(patches.flatten(0, 1)).reshape(B, A, -1)  # [B, A, ch * p * p]
+            -1,
+        )  # [B, A, P, P, D + C]
+        z = enc.convs(patches.flatten(0, 1).permute(0, 3, 1, 2)).reshape(B, A, -1)  # [B, A, ch * p * p]
         if enc.with_state:
             z = torch.cat([z, agent_state_features(batch)], -1)
         return enc.fc(z)

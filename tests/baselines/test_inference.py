@@ -9,12 +9,15 @@ import torch
 from torch import nn
 
 from stopnet.batch import collate_scenes
+from stopnet.model.backbone import ResNetBackbone
 from stopnet.model.config import model_preset
 from stopnet.model.inference import (
     OCCUPANCY_TOLERANCE,
     PROBABILITY_TOLERANCE,
     TRAJECTORY_TOLERANCE_M,
+    FastBackbone,
     fold_batchnorm,
+    interpolation_matrix,
     optimize_for_inference,
     tune_malloc,
 )
@@ -43,9 +46,11 @@ def _scene_batch(scene_maker, cfg, agents, seed, fov_scale=1.0):
     return collate_scenes([scene], min_agents=agents + 3)
 
 
-@pytest.mark.parametrize("seed,fov_scale", [(0, 1.0), (1, 1.3), (2, 0.2)])
-def test_fast_pillars_equal_reference(scene_maker, seed, fov_scale):
-    model = _trained_like("stopnet", "small", seed)
+@pytest.mark.parametrize(
+    "seed,fov_scale,preset", [(0, 1.0, "small"), (1, 1.3, "small"), (2, 0.2, "small"), (3, 1.0, "paper")]
+)
+def test_fast_pillars_equal_reference(scene_maker, seed, fov_scale, preset):
+    model = _trained_like("stopnet", preset, seed)
     fast = optimize_for_inference(model, dtype=None)
     batch = _scene_batch(scene_maker, model.cfg, 40, seed, fov_scale)
     with torch.no_grad():
@@ -93,7 +98,9 @@ def _compare(out, ref, batch, occ_tol, traj_tol, prob_tol):
         assert d <= prob_tol, f"mode probabilities differ by {d}"
 
 
-@pytest.mark.parametrize("name,preset", [("stopnet", "small"), ("stopnet", "tiny"), ("raster", "tiny")])
+@pytest.mark.parametrize(
+    "name,preset", [("stopnet", "paper"), ("stopnet", "small"), ("stopnet", "tiny"), ("raster", "tiny")]
+)
 def test_fast_model_fp32_equals_reference(scene_maker, name, preset):
     model = _trained_like(name, preset, 7)
     batch = _scene_batch(scene_maker, model.cfg, 30, 8)
@@ -102,7 +109,7 @@ def test_fast_model_fp32_equals_reference(scene_maker, name, preset):
     _compare(optimize_for_inference(model, dtype=None)(batch), ref, batch, 1e-5, 1e-3, 1e-5)
 
 
-@pytest.mark.parametrize("name,preset", [("stopnet", "small"), ("raster", "tiny")])
+@pytest.mark.parametrize("name,preset", [("stopnet", "paper"), ("stopnet", "small"), ("raster", "tiny")])
 def test_fast_model_bf16_within_tolerance(scene_maker, name, preset):
     model = _trained_like(name, preset, 9)
     batch = _scene_batch(scene_maker, model.cfg, 30, 10)
@@ -114,6 +121,18 @@ def test_fast_model_bf16_within_tolerance(scene_maker, name, preset):
     _compare(out, ref, batch, OCCUPANCY_TOLERANCE, TRAJECTORY_TOLERANCE_M, PROBABILITY_TOLERANCE)
     # The tolerance is not vacuous: bf16 really changes the numbers.
     assert not torch.equal(out.occupancy_logits, ref.occupancy_logits)
+
+
+def test_fast_backbone_equals_interpolating_backbone():
+    """The two-GEMM upsample-and-sum equals F.interpolate + sum, also for non-square stage maps."""
+    torch.manual_seed(0)
+    backbone = ResNetBackbone(8, (8, 16, 16), (1, 1, 1), (1, 2, 2), out_channels=6, out_size=37).eval()
+    x = torch.randn(2, 8, 12, 9)
+    with torch.no_grad():
+        torch.testing.assert_close(FastBackbone(backbone)(x), backbone(x), atol=1e-5, rtol=1e-5)
+    weights = interpolation_matrix(5, 13)
+    assert weights.shape == (13, 5)
+    torch.testing.assert_close(weights.sum(1), torch.ones(13))  # rows are convex combinations
 
 
 def test_original_model_untouched_and_malloc(scene_maker):
