@@ -6,6 +6,7 @@
 #
 # Environment (defaults in brackets):
 #   TABLES_STEPS [300]          optimizer steps per model
+#   TABLES_AC_STEPS [TABLES_STEPS] steps of the agent-centric baselines (VectorNet is ~10x slower per step)
 #   TABLES_PRESET [tiny]        model preset of every sim model (tiny | small | paper)
 #   TABLES_TRAIN_SCENES [256]   simulated training scenes;  TABLES_TEST_SCENES [64] test scenes
 #   TABLES_AGENTS [50:250]      background agents per simulated rollout
@@ -15,11 +16,14 @@
 #   TABLES_SKIP_ETH [0]         1 skips the ETH/UCY folds
 #   TABLES_RESULT [eval/results/tables.md]  the Markdown tables (JSON beside it)
 # Each training is resumable (--resume): rerunning the script continues unfinished runs and skips
-# finished ones (a run is finished when RUN_DIR/model.safetensors exists).
+# finished ones (a run is finished when RUN_DIR/model.json records at least the requested steps), so
+# rerunning with a larger TABLES_STEPS continues every run from its last checkpoint.
+# Models are trained in the order of the tables' goals (M_T, M_TO; raster vs sparse 160; ETH/UCY), then the rest.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-.venv/bin/python}
 STEPS=${TABLES_STEPS:-300}
+AC_STEPS=${TABLES_AC_STEPS:-$STEPS}
 PRESET=${TABLES_PRESET:-tiny}
 OUT=${TABLES_OUT:-runs/tables}
 AGENTS=${TABLES_AGENTS:-50:250}
@@ -36,11 +40,15 @@ print(next(n for n, c in DATA_PRESETS.items() if c == model_preset('$PRESET').da
 [ -f "$OUT/sim-train/manifest.json" ] || $PY -m envs.generate --agents "$AGENTS" --scenes "${TABLES_TRAIN_SCENES:-256}" --seed 1 --data-config "$DATA_CFG" --out "$OUT/sim-train"
 [ -f "$OUT/sim-test/manifest.json" ] || $PY -m envs.generate --agents "$AGENTS" --scenes "${TABLES_TEST_SCENES:-64}" --seed 999 --data-config "$DATA_CFG" --out "$OUT/sim-test"
 
-train() {  # train NAME DATA ARGS...
-  local name=$1 data=$2; shift 2
-  if [ -f "$OUT/$name/model.safetensors" ]; then echo "== $name: done"; return; fi
-  echo "== $name"
-  $PY -m stopnet.train --data "$data" --out "$OUT/$name" --steps "$STEPS" --threads "$THREADS" --resume --quiet "$@"
+trained_steps() {  # steps recorded in RUN_DIR/model.json (0 if none)
+  $PY -c "import json, sys; print(json.load(open(sys.argv[1]))['meta']['steps'])" "$1/model.json" 2>/dev/null || echo 0
+}
+
+train() {  # train NAME STEPS DATA ARGS...
+  local name=$1 steps=$2 data=$3; shift 3
+  if [ "$(trained_steps "$OUT/$name")" -ge "$steps" ]; then echo "== $name: done ($steps steps)"; return; fi
+  echo "== $name ($steps steps)"
+  $PY -m stopnet.train --data "$data" --out "$OUT/$name" --steps "$steps" --threads "$THREADS" --resume --quiet "$@"
 }
 
 # Table II configs: the preset's occupancy variant with 20/40/80/160 pillars over the same FOV.
@@ -53,24 +61,26 @@ print(json.dumps(c.replace(data=dataclasses.replace(c.data, num_pillars=$P)).to_
 done
 
 SIM="sim:$OUT/sim-train"
-# Table I: M_T, M_TO, the raster (MultiPath), VectorNet and PointNet encoders with the same decoder.
-train m_t "$SIM" --preset "$PRESET" --variant T
-train m_to "$SIM" --preset "$PRESET" --variant TO
-train raster_t "$SIM" --preset "$PRESET" --variant T --model-type raster
-train vectornet_t "$SIM" --preset "$PRESET" --variant T --model-type vectornet
-train pointnet_t "$SIM" --preset "$PRESET" --variant T --model-type pointnet
-# Table II: raster vs sparse occupancy models (M_O).
-train raster_o "$SIM" --preset "$PRESET" --variant O --model-type raster
-for P in 20 40 80 160; do train "sparse${P}_o" "$SIM" --config "$OUT/configs/sparse$P.json" --variant O; done
-# ETH/UCY leave-one-out: one model per held-out scene, trained on the other scenes' train/val files.
 ETH_FOLDS=""
 if [ "${TABLES_SKIP_ETH:-0}" != 1 ]; then
   for S in eth hotel univ zara1 zara2; do
-    [ -d "$ETH_DIR/$S" ] || continue
-    train "eth_$S" "eth_ucy:$ETH_DIR:$S" --preset "$ETH_PRESET" --variant TO --augment-rotation
-    ETH_FOLDS="$ETH_FOLDS$S "
+    if [ -d "$ETH_DIR/$S" ]; then ETH_FOLDS="$ETH_FOLDS$S "; fi
   done
 fi
+# Table I (M_T, M_TO) and Table II (raster vs sparse at 160 pillars) goal rows first.
+train m_t "$STEPS" "$SIM" --preset "$PRESET" --variant T
+train m_to "$STEPS" "$SIM" --preset "$PRESET" --variant TO
+train raster_o "$STEPS" "$SIM" --preset "$PRESET" --variant O --model-type raster
+train sparse160_o "$STEPS" "$SIM" --config "$OUT/configs/sparse160.json" --variant O
+# ETH/UCY leave-one-out: one model per held-out scene, trained on the other scenes' train/val files.
+for S in $ETH_FOLDS; do
+  train "eth_$S" "$STEPS" "eth_ucy:$ETH_DIR:$S" --preset "$ETH_PRESET" --variant TO --augment-rotation
+done
+# The rest of Table II (sparse at 20/40/80 pillars) and Table I's baselines with the same decoder.
+for P in 80 40 20; do train "sparse${P}_o" "$STEPS" "$SIM" --config "$OUT/configs/sparse$P.json" --variant O; done
+train raster_t "$STEPS" "$SIM" --preset "$PRESET" --variant T --model-type raster
+train pointnet_t "$AC_STEPS" "$SIM" --preset "$PRESET" --variant T --model-type pointnet
+train vectornet_t "$AC_STEPS" "$SIM" --preset "$PRESET" --variant T --model-type vectornet
 
 # RUNS.json for eval.tables.
 $PY - "$OUT" "$ETH_DIR" $ETH_FOLDS <<'PYEOF'
