@@ -51,7 +51,7 @@ from stopnet.cli import run_main
 from stopnet.config import DataConfig  # noqa: E402
 from stopnet.errors import ConfigError  # noqa: E402
 from stopnet.model.config import ModelConfig, model_preset  # noqa: E402
-from stopnet.model.inference import optimize_for_inference, tune_malloc  # noqa: E402
+from stopnet.model.inference import InferenceStopNet, optimize_for_inference, tune_malloc  # noqa: E402
 from stopnet.model.points import build_points  # noqa: E402
 from stopnet.model.registry import build_model  # noqa: E402
 from stopnet.scene import Scene, SceneMeta  # noqa: E402
@@ -356,25 +356,31 @@ def loadavg() -> list[float] | None:
 
 def measure(
     benches: list[Bench], scenes: dict[DataConfig, list[Scene]], warmup: int, repeats: int
-) -> dict[str, tuple[list[float], list[float]]]:
+) -> tuple[dict[str, tuple[list[float], list[float]]], dict[str, dict[str, list[float]]]]:
     """Interleaved timing: each round calls every model once on the next scene.
 
     Returns:
         name -> (wall times [s], process CPU times [s]); CPU time (all threads) is less sensitive to
         other processes competing for the cores than wall time.
+        name -> stage -> wall times [s], for the fast-path models (``InferenceStopNet`` stages).
     """
     times: dict[str, tuple[list[float], list[float]]] = {b.name: ([], []) for b in benches}
+    stages: dict[str, dict[str, list[float]]] = {}
     for r in range(warmup + repeats):
         for b in benches:
             pool = scenes[b.cfg.data]
             scene = pool[r % len(pool)]
+            timing: dict[str, float] = {}
+            kwargs = {"timing": timing} if isinstance(b.run, InferenceStopNet) else {}
             t0, c0 = time.perf_counter(), time.process_time()
-            b.run(collate_scenes([scene]))
+            b.run(collate_scenes([scene]), **kwargs)
             dt, dc = time.perf_counter() - t0, time.process_time() - c0
             if r >= warmup:
                 times[b.name][0].append(dt)
                 times[b.name][1].append(dc)
-    return times
+                for stage, t in timing.items():
+                    stages.setdefault(b.name, {}).setdefault(stage, []).append(t)
+    return times, stages
 
 
 # ---------------------------------------------------------------------- plots
@@ -477,6 +483,14 @@ def format_table(rows: list[dict]) -> str:
             f"| {r['model']} | {r['agents']} | {r['latency_ms_p50']:.1f} | {r['latency_ms_p99']:.1f} | "
             f"{r['flops'] / 1e9:.3f} | {r['params']:,} |"
         )
+    staged = [r for r in rows if "stage_ms_p50" in r]
+    if staged:
+        names = list(staged[0]["stage_ms_p50"])
+        lines += ["", "Fast-path stages, p50 wall [ms]:", ""]
+        lines += ["| model | agents | " + " | ".join(names) + " |", "|---|---:|" + "---:|" * len(names)]
+        for r in staged:
+            cells = " | ".join(f"{r['stage_ms_p50'].get(n, float('nan')):.1f}" for n in names)
+            lines.append(f"| {r['model']} | {r['agents']} | {cells} |")
     return "\n".join(lines)
 
 
@@ -552,7 +566,7 @@ def main(argv: list[str] | None = None) -> int:
     backbone: dict = {}
     for A in tqdm(agents, desc="agent counts"):
         scenes = {c: make_scenes(args.scenes, args.seed + A, args.num_scenes, A, c) for c in configs}
-        times = measure(benches, scenes, args.warmup, args.repeats)
+        times, stage_times = measure(benches, scenes, args.warmup, args.repeats)
         for b in benches:
             scene = scenes[b.cfg.data][0]
             batch = collate_scenes([scene])
@@ -572,6 +586,8 @@ def main(argv: list[str] | None = None) -> int:
                     (p for p in ("paper", "small", "tiny", "eth_ucy") if model_preset(p) == b.cfg), "custom"
                 ),
             }
+            if b.name in stage_times:
+                row["stage_ms_p50"] = {k: 1000 * float(np.median(v)) for k, v in stage_times[b.name].items()}
             row.update(encoder_cost(b, batch))
             rows.append(row)
         if not backbone and A == min(agents):

@@ -47,6 +47,7 @@ import copy
 import ctypes
 import ctypes.util
 import logging
+import time
 
 import torch
 import torch.nn.functional as F
@@ -377,8 +378,15 @@ class InferenceStopNet(nn.Module):
         return enc.fc(z)
 
     @torch.inference_mode()
-    def forward(self, batch: SceneBatch) -> ModelOutput:
-        features, occ_now, logits = self._dense(self.encode_input(batch), batch)
+    def forward(self, batch: SceneBatch, timing: dict[str, float] | None = None) -> ModelOutput:
+        """Batch -> ModelOutput; ``timing``, when given, receives the wall time [s] of each stage:
+        "encoder" (pillars, or the raster render), "dense" (backbone, current occupancy, occupancy head)
+        and "agents" (patches and trajectory decoder)."""
+        clock = _StageClock(timing, batch.agent_history.device)
+        x = self.encode_input(batch)
+        clock("encoder")
+        features, occ_now, logits = self._dense(x, batch)
+        clock("dense")
         model = self.model
         out = ModelOutput(occupancy_logits=logits)
         if model.trajectory_head is not None:  # per-agent part in fp32, as in StopNet.heads
@@ -387,7 +395,25 @@ class InferenceStopNet(nn.Module):
             origin, heading = agent_pose(batch.agent_history)
             out.anchor_logits = logits
             out.trajectories, out.log_std = decode_to_scene(model.anchors, deltas, log_std, origin, heading)
+        clock("agents")
         return out
+
+
+class _StageClock:
+    """Records the wall time since the previous call under a stage name (no-op without a dict)."""
+
+    def __init__(self, timing: dict[str, float] | None, device: torch.device) -> None:
+        self.timing, self.cuda = timing, device.type == "cuda"
+        self.last = time.perf_counter()
+
+    def __call__(self, stage: str) -> None:
+        if self.timing is None:
+            return
+        if self.cuda:
+            torch.cuda.synchronize()
+        now = time.perf_counter()
+        self.timing[stage] = now - self.last
+        self.last = now
 
 
 def optimize_for_inference(
