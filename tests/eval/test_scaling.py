@@ -50,7 +50,7 @@ def test_quick_run_writes_json(tmp_path):
     assert by[("agent_centric_pointnet", 12)]["flops"] > 2 * by[("agent_centric_pointnet", 4)]["flops"]
     assert by[("raster", 12)]["flops"] == by[("raster", 4)]["flops"]
     assert result["backbone"]["backbone_gflops_per_s"] > 0
-    # The fast-path rows carry their stage times, which add up to at most the end-to-end latency.
+    # The fast-path rows (only they) carry their stage times.
     stages = by[("stopnet", 12)]["stage_ms_p50"]
     assert set(stages) == {"encoder", "dense", "agents"} and all(v > 0 for v in stages.values())
     assert "agent_centric_pointnet" not in {r["model"] for r in rows if "stage_ms_p50" in r}
