@@ -240,24 +240,50 @@ def markdown_table2(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _ade_fde(cell: str) -> tuple[float, float] | None:
+    """'0.64/1.11' -> (0.64, 1.11); None for 'n/a' or anything else."""
+    try:
+        ade, fde = (float(v) for v in cell.split("(")[0].strip().split("/"))
+    except ValueError:
+        return None
+    return ade, fde
+
+
 def markdown_eth_ucy(rows: list[dict], published: list[list[str]]) -> str:
+    """Our rows, then the published ones; the last column averages every row over the scenes our rows
+    cover (published rows with per-scene numbers only), so rows missing a scene compare like for like."""
+    ours = sorted({s for r in rows for s in r["mean_over"]}, key=ETH_UCY_SCENES.index)
+    same = f"AVG over {'/'.join(s.upper() for s in ours)} (c)"
     lines = [
-        "| method | ETH | HOTEL | UNIV | ZARA1 | ZARA2 | AVG | source |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        f"| method | ETH | HOTEL | UNIV | ZARA1 | ZARA2 | AVG | {same} | source |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
+
+    def mean_over_ours(per_scene: dict[str, tuple[float, float] | None]) -> str:
+        values = [per_scene.get(s) for s in ours]
+        if not ours or any(v is None for v in values):
+            return "n/a"
+        return f"{_f(sum(v[0] for v in values) / len(values))}/{_f(sum(v[1] for v in values) / len(values))}"
+
     for r in rows:
-        cells = []
+        cells, per_scene = [], {}
         for s in ETH_UCY_SCENES:
             c = r["scenes"].get(s)
             cells.append(f"{_f(c['minADE'])}/{_f(c['minFDE'])}" if c else "n/a")
+            per_scene[s] = (c["minADE"], c["minFDE"]) if c and _finite(c["minADE"]) else None
         avg = (
             "n/a"
             if r["mean"] is None
             else f"{_f(r['mean']['minADE'])}/{_f(r['mean']['minFDE'])} ({len(r['mean_over'])} scenes)"
         )
-        lines.append(f"| {r['label']} | " + " | ".join(cells) + f" | {avg} | this repo, eval.tables |")
+        lines.append(
+            f"| {r['label']} | "
+            + " | ".join(cells)
+            + f" | {avg} | {mean_over_ours(per_scene)} | this repo, eval.tables |"
+        )
     for p in published:
-        lines.append("| " + " | ".join(p) + " |")
+        per_scene = {s: _ade_fde(c) for s, c in zip(ETH_UCY_SCENES, p[1:6])}
+        lines.append("| " + " | ".join(p[:7]) + f" | {mean_over_ours(per_scene)} | {p[7]} |")
     return "\n".join(lines)
 
 
@@ -283,7 +309,8 @@ def render(result: dict) -> str:
         parts += [
             "## ETH/UCY leave-one-out (best-of-20 ADE/FDE [m])",
             "",
-            "Published rows are copied from PUBLISHED_RESULTS.md (read its caveats); our AVG is over the scenes we have.",
+            "Published rows are copied from PUBLISHED_RESULTS.md (read its caveats); our AVG is over the scenes we have,"
+            " and the (c) column recomputes every row's average over those same scenes.",
             "",
             markdown_eth_ucy(result["eth_ucy"], published_rows()),
             "",

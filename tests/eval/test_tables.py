@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from eval.scaling import synthetic_scenes
-from eval.tables import main, published_rows
+from eval.tables import main, markdown_eth_ucy, published_rows
 from stopnet.checkpoint import save_checkpoint
 from stopnet.model.config import model_preset
 from stopnet.model.registry import build_model
@@ -91,3 +91,22 @@ def test_missing_checkpoint_is_an_error(tmp_path):
 def test_published_rows_parse(n, shared_data):
     rows = published_rows(shared_data / "eth_ucy" / "PUBLISHED_RESULTS.md")
     assert any(r[0].startswith("Social-STGCNN") and r[6] == "0.44/0.75" for r in rows)
+
+
+def test_eth_ucy_same_scene_average(shared_data):
+    """The (c) column averages a published row over exactly the scenes our rows cover."""
+    ours = [
+        {
+            "label": "ours",
+            "scenes": {s: {"minADE": 0.5, "minFDE": 1.0} for s in ("eth", "hotel")},
+            "mean": {"minADE": 0.5, "minFDE": 1.0},
+            "mean_over": ["eth", "hotel"],
+        }
+    ]
+    rows = published_rows(shared_data / "eth_ucy" / "PUBLISHED_RESULTS.md")
+    table = markdown_eth_ucy(ours, rows).splitlines()
+    assert "AVG over ETH/HOTEL (c)" in table[0]
+    stgcnn = next(line for line in table if line.startswith("| Social-STGCNN"))
+    assert "| 0.56/0.98 |" in stgcnn  # (0.64 + 0.49) / 2 = 0.565 (0.56499.. in binary), (1.11 + 0.85) / 2
+    cvm = next(line for line in table if line.startswith("| CVM, deterministic"))
+    assert cvm.split("|")[8].strip() == "n/a"  # no per-scene numbers published
