@@ -35,6 +35,7 @@ import sys
 from pathlib import Path
 
 from eval.open_loop import MISS_THRESHOLDS, _json_safe, evaluate
+from stopnet.checkpoint import json_path
 from stopnet.cli import run_main
 from stopnet.config import DataConfig, data_preset
 from stopnet.errors import ConfigError, StopNetError
@@ -68,6 +69,15 @@ def row_predictor(row: dict, default_config: DataConfig, checkpoint: str | None 
         raise ConfigError(f"row {row.get('label')!r} needs a 'checkpoint' or a 'predictor'")
     config = data_preset(row["config"]) if "config" in row else default_config
     return make_predictor(name, data_config=config), config
+
+
+def trained_steps(row: dict) -> int | None:
+    """Optimizer steps recorded in a row's checkpoint (None for predictors without one)."""
+    path = row.get("checkpoint")
+    if path is None:
+        return None
+    meta = json.loads(json_path(path).read_text()).get("meta", {})
+    return meta.get("steps")
 
 
 class SimTestSet:
@@ -123,7 +133,14 @@ def table1(rows: list[dict], test: SimTestSet, default_config: DataConfig) -> li
         predictor, config = row_predictor(row, default_config)
         configs.append(config)
         result = evaluate(test.scenes(config), predictor, config, TABLE1_K, progress=False)
-        out.append({"label": row["label"], **_trajectory_part(result), "num_scenes": result["num_scenes"]})
+        out.append(
+            {
+                "label": row["label"],
+                **_trajectory_part(result),
+                "num_scenes": result["num_scenes"],
+                "steps": trained_steps(row),
+            }
+        )
         log.info("table1 %s: %s", row["label"], out[-1])
     _check_same(configs, "table1", ("future_times", "history_steps"))
     return out
@@ -149,6 +166,7 @@ def table2(rows: list[dict], test: SimTestSet, default_config: DataConfig) -> li
             "label": row["label"],
             "pillars": row.get("pillars", config.num_pillars),
             "CE": sum(ce) / len(ce) if ce else None,
+            "steps": trained_steps(row),
         }
         for c in occ:
             for h in HORIZONS:
@@ -211,14 +229,19 @@ def _f(v, digits: int = 2) -> str:
     return f"{v:.{digits}f}" if _finite(v) else "n/a"
 
 
+def _steps(row: dict) -> str:
+    return "-" if row.get("steps") is None else f"{row['steps']:,}"
+
+
 def markdown_table1(rows: list[dict]) -> str:
     lines = [
-        "| Simulated crowds | minADE6 ↓ | minFDE6 ↓ | MR @ 1m, 2m ↓ | agents |",
-        "| --- | ---: | ---: | ---: | ---: |",
+        "| Simulated crowds | minADE6 ↓ | minFDE6 ↓ | MR @ 1m, 2m ↓ | agents | training steps |",
+        "| --- | ---: | ---: | ---: | ---: | ---: |",
     ]
     for r in rows:
         lines.append(
-            f"| {r['label']} | {_f(r['minADE'])} | {_f(r['minFDE'])} | {_f(r['MR@1m'], 3)}, {_f(r['MR@2m'], 3)} | {r['num_agents']} |"
+            f"| {r['label']} | {_f(r['minADE'])} | {_f(r['minFDE'])} | {_f(r['MR@1m'], 3)}, {_f(r['MR@2m'], 3)} "
+            f"| {r['num_agents']} | {_steps(r)} |"
         )
     return "\n".join(lines)
 
@@ -230,13 +253,13 @@ def markdown_table2(rows: list[dict]) -> str:
     head = (
         "| Input | # of pillars | CE ↓ | "
         + " | ".join(f"{c} AUC {h} ↑ | {c} IoU {h} ↑" for c in classes for h in HORIZONS)
-        + " |"
+        + " | training steps |"
     )
-    lines = [head, "| --- | --- | ---: |" + " ---: |" * (4 * len(classes))]
+    lines = [head, "| --- | --- | ---: |" + " ---: |" * (4 * len(classes) + 1)]
     for r in rows:
         pillars = "-" if r["pillars"] is None else f"{r['pillars']}x{r['pillars']}"
         cells = [f"{_f(r[f'{c}_AUC_{h}'])} | {_f(r[f'{c}_IoU_{h}'])}" for c in classes for h in HORIZONS]
-        lines.append(f"| {r['label']} | {pillars} | {_f(r['CE'], 4)} | " + " | ".join(cells) + " |")
+        lines.append(f"| {r['label']} | {pillars} | {_f(r['CE'], 4)} | " + " | ".join(cells) + f" | {_steps(r)} |")
     return "\n".join(lines)
 
 

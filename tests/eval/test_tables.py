@@ -21,7 +21,7 @@ def _checkpoint(tmp_path, name: str, model_type: str, preset: str, **overrides) 
     anchors = torch.randn(cfg.num_anchors, cfg.data.future_steps, 2)
     model = build_model(model_type, cfg, anchors)
     path = tmp_path / f"{name}.safetensors"
-    save_checkpoint(path, model, cfg, anchors, {"trained": "untrained test model"}, model_type=model_type)
+    save_checkpoint(path, model, cfg, anchors, {"trained": "untrained test model", "steps": 7}, model_type=model_type)
     return str(path)
 
 
@@ -71,6 +71,8 @@ def test_tables_from_tiny_checkpoints(tmp_path, shared_data):
         t1["Constant velocity"]["minADE"] > 0
         and t1["M_T (ours)"]["num_agents"] == t1["Constant velocity"]["num_agents"]
     )
+    assert t1["M_T (ours)"]["steps"] == 7 and t1["Constant velocity"]["steps"] is None  # from the checkpoint
+    assert "training steps" in text
     for r in result["table2"]:
         assert r["CE"] > 0 and 0 <= r["vehicle_AUC_3s"] <= 1 and 0 <= r["pedestrian_IoU_6s"] <= 1
     eth = {r["label"]: r for r in result["eth_ucy"]}
