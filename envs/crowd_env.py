@@ -326,6 +326,10 @@ class StopNetCrowdEnv(gym.Env):
         warm = self.warmup_steps if self.log is None else 0
         for k in range(warm):
             self.world.step(self.sim_dt, self._ego_obstacle())
+            if k == warm - 1:
+                # A vehicle turning into the standing ego's lane can end the warm-up inside it: a
+                # collision nobody caused at t = 0. It leaves before the last history record.
+                self.world.clear_box(self._ego_box())
             if (warm - 1 - k) % self.record_every == 0:
                 self._record()
         if self.log is not None:

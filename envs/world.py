@@ -260,6 +260,13 @@ class CrowdWorld:
         self._place_lane_agents(CYC, tg[CYC], keep_clear)
         self._place_pedestrians(tg[PED], keep_clear)
 
+    def clear_box(self, box: np.ndarray) -> int:
+        """Despawn the agents whose boxes overlap ``box`` [5] (the ego's at the start of an episode); how many."""
+        a = np.flatnonzero(self.alive)
+        hit = a[boxes_overlap(np.broadcast_to(box, (a.size, 5)), self.boxes()[a])] if a.size else a
+        self._despawn(hit)
+        return int(hit.size)
+
     def _new_slots(self, n: int) -> np.ndarray:
         free = np.flatnonzero(~self.alive)[:n]
         self.aid[free] = self.next_id + np.arange(free.size)
