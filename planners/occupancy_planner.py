@@ -4,9 +4,17 @@ At each check time the ego box (grown by safety margins) of every candidate is c
 points no farther apart than one occupancy cell; every point looks up, through
 ``stopnet.grid.Grid``, the predicted occupancy of each class at the prediction step nearest in
 time. A candidate's risk at that time is the largest class-weighted occupancy under its
-footprint (pedestrians weigh more). The work is M candidates x S check times x P footprint
-points x C classes lookups: it reads only the grids, never the agents, so its cost does not
-depend on how many agents the scene holds.
+footprint (pedestrians weigh more), each probability first passed through the scoring config's
+soft threshold (``ScoringConfig.calibrated``: low, diffuse probabilities count as none). The
+footprint starts just behind the ego's centre (``ScoringConfig.rear_margin``). The work is M
+candidates x S check times x P footprint points x C classes lookups: it reads only the grids,
+never the agents, so its cost does not depend on how many agents the scene holds.
+
+Cells under the ego's current box are never counted (``ScoringConfig.ignore_own_box``): the
+output grids are ego-free by contract, but a learned model can still put mass on the ego itself
+(the bundled ``crowd`` model gives p ~ 0.9 there when the ego is slow or standing), and nothing
+else can be there now; an agent that enters them later drives into a standing ego from the side
+or behind (the ego's check of the footprint ahead of it is unaffected).
 
 Predictions without occupancy (trajectory-only models) are first rendered into grids with
 ``stopnet.occupancy.trajectories_to_occupancy`` (the ego's own modes left out); that step does
@@ -43,6 +51,14 @@ def prediction_occupancy(scene: Scene, prediction: Prediction, data_config) -> n
     return trajectories_to_occupancy(scene, prediction.trajectories, probs, data_config, stddevs=prediction.stddevs)
 
 
+def within_box(xy: np.ndarray, state: EgoState) -> np.ndarray:
+    """bool [...]: scene-frame points [..., 2] inside the ego's box now."""
+    c, s = np.float32(np.cos(state.heading)), np.float32(np.sin(state.heading))
+    d = xy - state.xy.astype(np.float32)
+    lon, lat = d[..., 0] * c + d[..., 1] * s, d[..., 1] * c - d[..., 0] * s
+    return (np.abs(lon) <= state.length / 2) & (np.abs(lat) <= state.width / 2)
+
+
 class OccupancyPlanner(CandidatePlanner):
     """Scores candidates by the predicted occupancy under the ego footprint (see the module docstring)."""
 
@@ -70,11 +86,13 @@ class OccupancyPlanner(CandidatePlanner):
         )  # [P, 2]
         xy = place_points(pts.astype(np.float32), cands.poses[:, self.check_index].astype(np.float32))  # [M, S, P, 2]
         flat, inside = grid.flat_index(xy)  # [M, S, P]
+        if w.ignore_own_box:
+            inside &= ~within_box(xy, state)
         step = self.prediction_step_of(scene.meta.future_times)  # [S]
         idx = step[None, :, None] * (H * W) + flat  # [M, S, P] into one class's [T * H * W]
         flat_occ = occ.reshape(C, T * H * W)
         weighted = np.zeros(idx.shape, np.float32)
         for c in range(C):  # C is 2 or 3: one gather per class
-            weighted += np.float32(self.class_weights[c]) * np.take(flat_occ[c], idx)
+            weighted += w.calibrated(np.take(flat_occ[c], idx), self.class_weights[c])
         risk = np.where(inside, weighted, 0.0).max(-1)  # [M, S]
         return risk.astype(np.float64), {"convert": t1 - t0, "lookup": time.perf_counter() - t1}

@@ -10,6 +10,7 @@ footprint). The total cost of candidate m is
   + accel * mean((a / max_accel)^2) + jerk * mean((j / max_jerk)^2)
   + lateral * mean((kappa v^2 / max_lateral_accel)^2)
   + lane * mean((d / lane_width)^2) + switch * |d* - previous d*| / lane_width
+  + speed_switch * |v_1s - previous v_1s| / max_speed   (hysteresis; v_1s: mean speed over the first second)
   + infeasible * [not feasible] + red_light * [crosses a red stop line within the horizon]
   + off_lane * [lateral target off the lanes that run the route's way]
 
@@ -43,35 +44,62 @@ class ScoringConfig:
         accel, jerk, lateral: comfort weights.
         lane: weight of the mean squared offset from the route [in lane widths].
         switch: weight of changing the lateral target from the previous plan.
+        speed_switch: weight of changing the speed profile from the previous plan, measured as
+            the mean speed over the first ``switch_horizon`` seconds (hysteresis against flipping
+            between profiles from one replan to the next, e.g. between the stop-at-line profile,
+            which creeps up to the line, and the comfortable stop).
+        switch_horizon: [s] see ``speed_switch``.
         infeasible: cost added to candidates beyond the steering / lateral-acceleration limits.
         off_lane: cost added to candidates whose lateral target leaves the lanes that run the
             route's way (``planners.rules.lane_offsets_allowed``: oncoming lane, sidewalk).
         red_light: cost added to candidates whose front bumper passes a stop line at red
             (``planners.rules.stop_line_gap``); 0 disables the light rule.
-        discount: gamma per second of the risk term (far predictions count less).
+        discount: gamma per second of the risk term (far predictions count less: the planner
+            replans at the policy rate, so far-future uncertainty can still be reacted to).
+        occupancy_floor, occupancy_full: soft threshold on class-weighted occupancy
+            probabilities before they become risk (``calibrated``): below the floor they count as
+            0, above ``full`` as 1, linear between. A probabilistic predictor spreads low probabilities around every
+            agent (neighbouring lanes, intersections far ahead); these should not brake the ego,
+            while confident occupancy still does. Binary grids (constant velocity, oracle) are
+            unchanged where they are 0 or 1.
+        ignore_own_box: the occupancy planner leaves out the cells under the ego's current box
+            (self-occupancy of a learned model; ``planners.occupancy_planner``).
         check_stride: check the footprint every this many candidate steps (2 x 0.1 s = 0.2 s).
         lane_width: [m].
         class_weights: risk weight per occupancy class name (others weigh ``default_class_weight``).
         front_margin, rear_margin, side_margin: growth of the ego box for collision checks [m].
+            A negative ``rear_margin`` shrinks the box from the back: the default checks from
+            0.4 m behind the centre forward, because occupancy arriving from behind is the
+            followers' to avoid (braking cannot escape it, and counting it made the planner
+            accelerate into the car ahead and brake again).
+        The defaults of the risk and comfort terms (soft threshold 0.5 -> 0.9, discount 0.5 per
+        second, speed_switch 1, jerk 2, rear_margin -2) were chosen on seeds 100-111 of the
+        ``follow`` crowd at 200 agents with the bundled ``crowd`` model, never on the evaluation
+        seeds 0-9 (eval/results/closed_loop.md).
     """
 
     collision: float = 40.0
     progress: float = 2.0
     accel: float = 0.2
-    jerk: float = 0.2
+    jerk: float = 2.0
     lateral: float = 0.3
     lane: float = 0.6
     switch: float = 0.3
+    speed_switch: float = 1.0
+    switch_horizon: float = 1.0  # [s]
     infeasible: float = 1000.0
     red_light: float = 100.0
     off_lane: float = 20.0
-    discount: float = 0.8  # [1/s]
+    discount: float = 0.5  # [1/s]
+    occupancy_floor: float = 0.5
+    occupancy_full: float = 0.9
+    ignore_own_box: bool = True
     check_stride: int = 2
     lane_width: float = 3.5  # [m]
     class_weights: dict[str, float] = field(default_factory=lambda: {"vehicle": 1.0, "pedestrian": 3.0})
     default_class_weight: float = 1.0
     front_margin: float = 1.0  # [m]
-    rear_margin: float = 0.0  # [m]
+    rear_margin: float = -2.0  # [m] < 0: the rear of the box is left out (see the docstring)
     side_margin: float = 0.4  # [m]
 
     def __post_init__(self) -> None:
@@ -79,6 +107,23 @@ class ScoringConfig:
             raise ConfigError(f"ScoringConfig.check_stride must be >= 1, got {self.check_stride}")
         if not 0 < self.discount <= 1:
             raise ConfigError(f"ScoringConfig.discount must be in (0, 1], got {self.discount}")
+        if not 0 <= self.occupancy_floor < self.occupancy_full <= 1:
+            raise ConfigError(
+                "ScoringConfig needs 0 <= occupancy_floor < occupancy_full <= 1, "
+                f"got {self.occupancy_floor}, {self.occupancy_full}"
+            )
+
+    def calibrated(self, occupancy: np.ndarray, weight: float = 1.0) -> np.ndarray:
+        """Risk [...] of occupancy probabilities [...] of a class of this ``weight``: weight * soft_threshold(weight * p).
+
+        The threshold applies to the class-weighted probability, so a class that weighs more
+        also counts from lower probabilities (pedestrians, weight 3: from floor / 3).
+        """
+        w = np.float32(weight)
+        if self.occupancy_floor == 0 and self.occupancy_full == 1:
+            return w * occupancy
+        lo, span = np.float32(self.occupancy_floor), np.float32(self.occupancy_full - self.occupancy_floor)
+        return w * np.clip((w * occupancy - lo) / span, 0.0, 1.0).astype(occupancy.dtype, copy=False)
 
     def class_weight_vector(self, data_config: DataConfig) -> np.ndarray:
         """float64 [C] risk weight of each occupancy class of ``data_config``."""
@@ -108,10 +153,12 @@ class CandidatePlanner:
         self.check_index = np.arange(self.scoring.check_stride - 1, n, self.scoring.check_stride)  # [S]
         self.check_times = self.candidates.times[self.check_index]  # [S]
         self._last_lateral: float | None = None
+        self._last_speed: float | None = None
 
     def reset(self) -> None:
         """Forget the previous plan (call at the start of an episode)."""
         self._last_lateral = None
+        self._last_speed = None
 
     # -------------------------------------------------------------- subclass hook
     def collision_risk(
@@ -141,9 +188,14 @@ class CandidatePlanner:
             "red_light": np.where(cands.progress[:, -1] > stop_gap, w.red_light, 0.0),
             "off_lane": np.zeros(cands.num) if lane_ok is None else np.where(lane_ok, 0.0, w.off_lane),
         }
-        prev = self._last_lateral
+        prev, prev_v = self._last_lateral, self._last_speed
         terms["switch"] = (
             np.zeros(cands.num) if prev is None else w.switch * np.abs(cands.lateral_target - prev) / w.lane_width
+        )
+        terms["speed_switch"] = (
+            np.zeros(cands.num)
+            if prev_v is None
+            else w.speed_switch * np.abs(self.early_speed(cands) - prev_v) / cc.max_speed
         )
         return terms
 
@@ -165,6 +217,7 @@ class CandidatePlanner:
         total = sum(terms.values())
         best = int(np.argmin(total))
         self._last_lateral = float(cands.lateral_target[best])
+        self._last_speed = float(self.early_speed(cands)[best])
         traj, speeds = cands.poses[best].astype(np.float32), cands.speeds[best].astype(np.float32)
         control = self.controller.control(state, cands.poses[best], cands.speeds[best], cands.times)
         t3 = time.perf_counter()
@@ -187,6 +240,11 @@ class CandidatePlanner:
                 "stop_line_gap": gap,
             },
         )
+
+    def early_speed(self, cands: Candidates) -> np.ndarray:
+        """float64 [M] mean speed of each candidate over its first ``switch_horizon`` seconds [m/s]."""
+        n = max(1, int(round(self.scoring.switch_horizon / self.candidates.dt)))
+        return cands.speeds[:, :n].mean(1)
 
     def prediction_step_of(self, future_times: tuple[float, ...]) -> np.ndarray:
         """int [S]: for each check time, the prediction step nearest in time (the first before it starts)."""

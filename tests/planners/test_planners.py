@@ -5,6 +5,7 @@ from planner_scenes import CFG, cv_prediction, grid_prediction, make_scene, occu
 from planners.geometry import boxes_overlap
 from planners.no_prediction import NoPredictionPlanner
 from planners.occupancy_planner import OccupancyPlanner
+from planners.scoring import ScoringConfig
 from planners.trajectory_planner import TrajectoryPlanner
 from stopnet.errors import PredictionError
 from stopnet.types import AgentType
@@ -70,6 +71,53 @@ def test_occupancy_planner_renders_trajectory_only_predictions_without_the_ego()
     assert plan.timing["convert"] > 0
     with pytest.raises(PredictionError, match="needs a prediction"):
         OccupancyPlanner(CFG).plan(scene, None, ROUTE)
+
+
+def test_occupancy_planner_ignores_diffuse_occupancy_but_not_confident_occupancy():
+    # The whole road 25-31 m ahead, at every step: at p = 0.4 (a probabilistic predictor's
+    # spread) the ego keeps full speed; at p = 0.95 it does not drive into it.
+    wall = occupancy_block(25.0, 31.0, -15.0, 15.0)
+    diffuse = OccupancyPlanner(CFG).plan(make_scene(8.0), grid_prediction(0.4 * wall), ROUTE)
+    assert diffuse.info["speed_target"] == 10.0 and diffuse.cost["collision"] == 0.0
+    confident = OccupancyPlanner(CFG).plan(make_scene(8.0), grid_prediction(0.95 * wall), ROUTE)
+    assert confident.trajectory[:, 0].max() + 2.4 < 25.0
+    # The soft threshold is on the class-weighted probability: a pedestrian (weight 3) at p = 0.4 counts.
+    ped = OccupancyPlanner(CFG).plan(
+        make_scene(8.0), grid_prediction(0.4 * occupancy_block(25.0, 31.0, -15.0, 15.0, cls=1)), ROUTE
+    )
+    assert ped.trajectory[:, 0].max() + 2.4 < 25.0
+
+
+def test_occupancy_planner_leaves_occupancy_behind_the_ego_to_the_followers():
+    # A follower's occupancy over the ego's rear half (x < -0.4 m) neither brakes nor speeds the ego.
+    rear = occupancy_block(-6.0, -0.8, -1.5, 1.5)
+    plan = OccupancyPlanner(CFG).plan(make_scene(8.0), grid_prediction(rear), ROUTE)
+    free = OccupancyPlanner(CFG).plan(make_scene(8.0), grid_prediction(0 * rear), ROUTE)
+    assert plan.cost["collision"] == 0.0 and plan.info["speed_target"] == free.info["speed_target"]
+
+
+def test_occupancy_planner_ignores_self_occupancy_under_the_ego_box():
+    own = grid_prediction(occupancy_block(-1.6, 1.6, -0.6, 0.6))  # mass on the ego itself, every step
+    plan = OccupancyPlanner(CFG).plan(make_scene(0.0), own, ROUTE)
+    assert plan.cost["collision"] == 0.0 and plan.info["speed_target"] == 10.0
+    strict = OccupancyPlanner(CFG, ScoringConfig(ignore_own_box=False)).plan(make_scene(0.0), own, ROUTE)
+    assert strict.cost["collision"] > 0.0
+
+
+def test_occupancy_planner_speed_hysteresis_costs_a_change_of_profile():
+    planner = OccupancyPlanner(CFG)
+    empty = grid_prediction(occupancy_block(1e3, 1e3, 1e3, 1e3))
+    first = planner.plan(make_scene(8.0), empty, ROUTE)
+    assert first.cost["speed_switch"] == 0.0  # no previous plan
+    again = planner.plan(make_scene(8.0), empty, ROUTE)
+    assert again.info["speed_target"] == first.info["speed_target"] and again.cost["speed_switch"] == 0.0
+    # A block that forces a slower profile pays for the change against the previous plan.
+    block = grid_prediction(occupancy_block(30.0, 40.0, -15.0, 15.0))
+    slower = planner.plan(make_scene(8.0), block, ROUTE)
+    assert max(slower.info["speed_target"], 0.0) < first.info["speed_target"]
+    assert slower.cost["speed_switch"] > 0.0
+    planner.reset()
+    assert planner.plan(make_scene(8.0), block, ROUTE).cost["speed_switch"] == 0.0
 
 
 def test_trajectory_planner_avoids_an_oncoming_agent():
