@@ -90,6 +90,14 @@ def build_parser() -> argparse.ArgumentParser:
         default="crowd",
         help="StopNet model for the stopnet predictor: bundled name or checkpoint path (default crowd)",
     )
+    p.add_argument(
+        "--trajectory-classes",
+        type=lambda t: tuple(v.strip() for v in t.split(",") if v.strip()),
+        default=("pedestrian",),
+        help="comma list of occupancy classes the stopnet predictor also renders from its own trajectory head "
+        "(default pedestrian: the bundled crowd model's pedestrian occupancy is not learnt, max p ~ 0.02; "
+        "'' = the occupancy head alone)",
+    )
     p.add_argument("--out", type=Path, default=Path("out/closed_loop"), help="output folder (default out/closed_loop)")
     p.add_argument(
         "--rerun",
@@ -234,6 +242,7 @@ def _settings(args: argparse.Namespace, cfg: DataConfig) -> dict:
         "jaywalker_share": args.jaywalker_share,
         "pedestrian_share": args.pedestrian_share,
         "model": args.model,
+        "trajectory_classes": list(args.trajectory_classes),
         "data_config": cfg.to_dict(),
     }
 
@@ -370,6 +379,7 @@ def main(argv: list[str] | None = None) -> int:
                     max_steps=args.max_steps,
                     data_config=cfg.to_dict(),
                     model=args.model,
+                    trajectory_classes=args.trajectory_classes,
                     device=args.device,
                     policy_frequency=args.policy_frequency,
                     goal_m=args.goal_m,
@@ -402,7 +412,14 @@ def main(argv: list[str] | None = None) -> int:
         main_pred = "stopnet" if any(p == "stopnet" for _, p in configs) else "constant_velocity"
         bench.extend(
             latency_benchmark(
-                args.benchmark_agents, cfg, main_pred, args.model, args.device, args.benchmark_steps, args.seed
+                args.benchmark_agents,
+                cfg,
+                main_pred,
+                args.model,
+                args.device,
+                args.benchmark_steps,
+                args.seed,
+                trajectory_classes=args.trajectory_classes,
             )
         )
     runs = _write(out, settings, episodes, bench, command)

@@ -95,13 +95,16 @@ def latency_benchmark(
     steps: int = 20,
     seed: int = 0,
     map_grid: int = 2,
+    trajectory_classes: tuple[str, ...] = (),
 ) -> list[dict]:
     """Rows {kind, name, agents, scene_agents, p50_ms, p99_ms} (see the module docstring).
 
     Timing is interleaved: round i times scene i of every agent count with every predictor and
     planner, so a change in machine load during the run hits every row alike.
     """
-    predictors: dict[str, Predictor] = {main_predictor: build_predictor(main_predictor, data_config, model, device)}
+    predictors: dict[str, Predictor] = {
+        main_predictor: build_predictor(main_predictor, data_config, model, device, trajectory_classes)
+    }
     if "constant_velocity" not in predictors:
         predictors["constant_velocity"] = build_predictor("constant_velocity", data_config)
     pn = pointnet_predictor(data_config, device)

@@ -61,6 +61,8 @@ class EpisodeSpec:
         max_steps: policy steps at most (the episode's time budget).
         data_config: DataConfig.to_dict() shared by env, predictor and planner.
         model: StopNet model name or path (for predictor "stopnet").
+        trajectory_classes: occupancy classes the "stopnet" predictor also renders from its
+            trajectory head (``stopnet.predictors.stopnet_model``), e.g. ("pedestrian",).
         device: torch device for learned predictors.
         policy_frequency: planner / action rate [Hz].
         goal_m: route distance to the goal [m].
@@ -80,6 +82,7 @@ class EpisodeSpec:
     max_steps: int
     data_config: dict
     model: str = "crowd"
+    trajectory_classes: tuple[str, ...] = ()
     device: str = "cpu"
     policy_frequency: int = 10
     goal_m: float = 120.0
@@ -98,12 +101,20 @@ class EpisodeSpec:
 _PREDICTORS: dict[tuple, Predictor] = {}
 
 
-def build_predictor(name: str, data_config: DataConfig, model: str = "crowd", device: str = "cpu") -> Predictor:
+def build_predictor(
+    name: str,
+    data_config: DataConfig,
+    model: str = "crowd",
+    device: str = "cpu",
+    trajectory_classes: tuple[str, ...] = (),
+) -> Predictor:
     """A predictor by name, cached per process (loading a model once per worker)."""
-    key = (name, model, device, data_config)
+    key = (name, model, device, data_config, tuple(trajectory_classes))
     if key not in _PREDICTORS:
         if name == "stopnet":
-            _PREDICTORS[key] = make_predictor("stopnet", model=model, device=device, data_config=data_config)
+            _PREDICTORS[key] = make_predictor(
+                "stopnet", model=model, device=device, data_config=data_config, trajectory_classes=trajectory_classes
+            )
         elif name in ("constant_velocity", "oracle"):
             _PREDICTORS[key] = make_predictor(name, data_config=data_config)
         else:
@@ -220,7 +231,11 @@ def run_episode(spec: EpisodeSpec) -> dict:
 def _run(spec: EpisodeSpec) -> dict:
     cfg = DataConfig.from_dict(spec.data_config)
     sb3 = spec.planner.startswith("sb3:")
-    predictor = None if spec.predictor == "none" else build_predictor(spec.predictor, cfg, spec.model, spec.device)
+    predictor = (
+        None
+        if spec.predictor == "none"
+        else build_predictor(spec.predictor, cfg, spec.model, spec.device, spec.trajectory_classes)
+    )
     if sb3:
         from planners.sb3_policy import SB3Policy
 

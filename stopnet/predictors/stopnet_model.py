@@ -9,6 +9,12 @@ sorted by probability (renormalised to sum to 1), waypoint standard deviations e
 wall times per stage: "points", "encode", "decode", "postprocess", "total" [s] (with ``fast=True``
 the network is one stage, "network"). Trajectory-only models (M_T) render their occupancy with
 ``stopnet.occupancy.trajectories_to_occupancy``; occupancy-only models (M_O) return no trajectories.
+
+``trajectory_classes`` (M_TO models) names occupancy classes whose grids also get the model's
+own trajectory modes of that class rendered in (the cell-wise max of both heads): for a class the
+occupancy head has not learnt, e.g. the bundled ``crowd`` model's pedestrians (its pedestrian
+occupancy stays below p = 0.02 while its trajectory head predicts them). The rendering is
+O(agents of those classes), timed as "render".
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ from stopnet.config import DataConfig
 from stopnet.errors import CheckpointError, SceneError
 from stopnet.model.points import build_points
 from stopnet.model.stopnet import StopNet
-from stopnet.occupancy import trajectories_to_occupancy
+from stopnet.occupancy import output_occupancy_class, trajectories_to_occupancy
 from stopnet.prediction import Prediction, register_predictor
 from stopnet.scene import Scene
 
@@ -71,9 +77,17 @@ class StopNetPredictor:
         k: int | None = None,
         convolve_stddev: bool = False,
         fast: bool = False,
+        trajectory_classes: tuple[str, ...] = (),
     ) -> None:
         self.checkpoint = checkpoint
         self.cfg = checkpoint.config
+        names = self.cfg.data.occupancy_class_names
+        unknown = sorted(set(trajectory_classes) - set(names))
+        if unknown:
+            raise CheckpointError(
+                f"trajectory_classes {unknown} are not occupancy classes of this model ({list(names)})"
+            )
+        self.trajectory_class_ids = np.array([names.index(n) for n in trajectory_classes], np.int64)
         self.device = torch.device(device)
         self.k = k
         self.convolve_stddev = convolve_stddev
@@ -134,6 +148,10 @@ class StopNetPredictor:
             prob = (prob_k / prob_k.sum(-1, keepdim=True).clamp(min=1e-12)).cpu().numpy()
         if out.occupancy_logits is not None:
             occ = torch.sigmoid(out.occupancy_logits[0].float()).cpu().numpy()
+            if traj is not None and self.trajectory_class_ids.size:
+                t5 = time.perf_counter()
+                occ = self._render_classes(scene, occ, traj, prob, std)
+                timing["render"] = time.perf_counter() - t5
         else:
             occ = trajectories_to_occupancy(
                 scene, traj, prob, self.cfg.data, stddevs=std if self.convolve_stddev else None
@@ -148,6 +166,21 @@ class StopNetPredictor:
             timing=timing,
         )
 
+    def _render_classes(
+        self, scene: Scene, occ: np.ndarray, traj: np.ndarray, prob: np.ndarray, std: np.ndarray
+    ) -> np.ndarray:
+        """occ [C, T, H, W] with the ``trajectory_classes`` grids maxed with their agents' rendered modes [A, K, T, 2]."""
+        d = self.cfg.data
+        rows = np.isin(output_occupancy_class(scene, d), self.trajectory_class_ids) & scene.current_valid
+        if not rows.any():
+            return occ
+        drawn = trajectories_to_occupancy(
+            scene.select_agents(rows), traj[rows], prob[rows], d, stddevs=std[rows] if self.convolve_stddev else None
+        )
+        c = self.trajectory_class_ids
+        occ[c] = np.maximum(occ[c], drawn[c])
+        return occ
+
 
 @register_predictor("stopnet")
 def make_stopnet_predictor(
@@ -157,6 +190,7 @@ def make_stopnet_predictor(
     convolve_stddev: bool = False,
     fast: bool = False,
     data_config: DataConfig | None = None,
+    trajectory_classes: tuple[str, ...] = (),
 ) -> StopNetPredictor:
     """Load a StopNet checkpoint as a Predictor.
 
@@ -167,9 +201,18 @@ def make_stopnet_predictor(
         convolve_stddev: M_T models: convolve the rendered boxes with the waypoint Gaussians (paper Fig. 7).
         fast: use ``stopnet.model.inference.optimize_for_inference`` (bf16 dense part, folded BN).
         data_config: if given, must equal the checkpoint's data config (else CheckpointError).
+        trajectory_classes: occupancy class names also rendered from the trajectory head (module docstring).
     """
     path = resolve_model_path(model)
     net, ckpt = load_model(path, device=device)
     if data_config is not None and data_config != ckpt.config.data:
         raise CheckpointError(f"{path}: trained for data config {ckpt.config.data}, the caller needs {data_config}")
-    return StopNetPredictor(net, ckpt, device=device, k=k, convolve_stddev=convolve_stddev, fast=fast)
+    return StopNetPredictor(
+        net,
+        ckpt,
+        device=device,
+        k=k,
+        convolve_stddev=convolve_stddev,
+        fast=fast,
+        trajectory_classes=tuple(trajectory_classes),
+    )

@@ -55,3 +55,16 @@ def test_clear_errors(runs):
     other = make_scene(9, cfg=tiny_config().data.__class__(history_steps=5, future_times=(1.0, 2.0, 3.0)))
     with pytest.raises(SceneError, match="needs H=3"):
         pred.predict(other)
+
+
+def test_trajectory_classes_render_the_trajectory_head_into_those_grids(runs):
+    plain = make_predictor("stopnet", model=str(runs["TO"]))
+    hybrid = make_predictor("stopnet", model=str(runs["TO"]), trajectory_classes=("pedestrian",))
+    s = make_scene(11, num_agents=12)
+    assert (s.agent_type == 1).any()  # pedestrians to render
+    a, b = plain.predict(s), hybrid.predict(s).validate(s, name="stopnet")
+    np.testing.assert_array_equal(b.occupancy[0], a.occupancy[0])  # vehicles: the occupancy head alone
+    assert (b.occupancy[1] >= a.occupancy[1]).all() and b.occupancy[1].max() > a.occupancy[1].max()
+    assert "render" in b.timing
+    with pytest.raises(CheckpointError, match="not occupancy classes"):
+        make_predictor("stopnet", model=str(runs["TO"]), trajectory_classes=("bicycle",))
