@@ -98,18 +98,19 @@ def test_resume_refuses_other_config(setup, tmp_path):
 def test_sigkill_then_resume_matches_uninterrupted_run(setup, tmp_path):
     data, cfg = setup
     full, cut = tmp_path / "full", tmp_path / "cut"
-    steps = ["--steps", "30", "--ckpt-every", "3", "--no-eval"]
+    steps = ["--steps", "90", "--ckpt-every", "3", "--no-eval"]
     train.main(_args(data, cfg, full, *steps))
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     proc = subprocess.Popen([sys.executable, "-m", "stopnet.train", *_args(data, cfg, cut, *steps)], env=env, cwd=REPO)
     deadline = time.time() + 120
     while not (cut / "last.json").exists() and time.time() < deadline:
         time.sleep(0.05)
-    time.sleep(0.5)
+    # Kill as soon as the first checkpoint exists (on a loaded machine a fixed extra wait let the
+    # run finish before the signal landed).
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     killed_at = load_checkpoint(cut / "last.safetensors").train_state["step"]
-    assert 0 < killed_at < 30
+    assert 0 < killed_at < 90
     assert train.main(_args(data, cfg, cut, *steps, "--resume")) == 0
     _assert_same_state(full / "last.safetensors", cut / "last.safetensors")
 
