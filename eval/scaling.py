@@ -423,21 +423,11 @@ def plot(rows: list[dict], out_dir: Path) -> list[Path]:
             x, [r["latency_ms_p50"] for r in rs], [r["latency_ms_p99"] for r in rs], color=line.get_color(), alpha=0.15
         )
         ax_cpu.plot(x, [r["cpu_ms_p50"] for r in rs], style, marker="o", color=line.get_color(), label=name)
-    ax.set(
-        xscale="log",
-        yscale="log",
-        xlabel="agents in the scene",
-        ylabel="wall latency [ms] (p50, band to p99)",
-        title="(a) end-to-end latency vs agents (batch 1, CPU)",
-    )
-    ax_cpu.set(
-        xscale="log",
-        yscale="log",
-        xlabel="agents in the scene",
-        ylabel="process CPU time per call [ms] (p50)",
-        title="(b) CPU time per call (less sensitive to load)",
-    )
-    for a in (ax, ax_cpu):
+    for a, ylabel, title in (
+        (ax, "wall latency [ms] (p50, band to p99)", "(a) end-to-end latency vs agents (batch 1, CPU)"),
+        (ax_cpu, "process CPU time per call [ms] (p50)", "(b) CPU time per call (less sensitive to load)"),
+    ):
+        a.set(xscale="log", yscale="log", xlabel="agents in the scene", ylabel=ylabel, title=title)
         a.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()

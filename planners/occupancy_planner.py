@@ -12,7 +12,7 @@ never the agents, so its cost does not depend on how many agents the scene holds
 
 Cells under the ego's current box are never counted (``ScoringConfig.ignore_own_box``): the
 output grids are ego-free by contract, but a learned model can still put mass on the ego itself
-(the bundled ``crowd`` model gives p ~ 0.9 there when the ego is slow or standing), and nothing
+(the 1,500-step ``crowd`` model gave p ~ 0.9 there when the ego was slow or standing), and nothing
 else can be there now; an agent that enters them later drives into a standing ego from the side
 or behind (the ego's check of the footprint ahead of it is unaffected).
 
@@ -29,7 +29,7 @@ import numpy as np
 
 from planners.base import EgoState
 from planners.candidates import Candidates
-from planners.geometry import footprint_points, place_points
+from planners.geometry import footprint_points, place_points, point_box_distance
 from planners.scoring import CandidatePlanner
 from stopnet.errors import PredictionError
 from stopnet.occupancy import trajectories_to_occupancy
@@ -49,14 +49,6 @@ def prediction_occupancy(scene: Scene, prediction: Prediction, data_config) -> n
     probs = prediction.probabilities.copy()
     probs[scene.agent_is_ego] = 0.0
     return trajectories_to_occupancy(scene, prediction.trajectories, probs, data_config, stddevs=prediction.stddevs)
-
-
-def within_box(xy: np.ndarray, state: EgoState) -> np.ndarray:
-    """bool [...]: scene-frame points [..., 2] inside the ego's box now."""
-    c, s = np.float32(np.cos(state.heading)), np.float32(np.sin(state.heading))
-    d = xy - state.xy.astype(np.float32)
-    lon, lat = d[..., 0] * c + d[..., 1] * s, d[..., 1] * c - d[..., 0] * s
-    return (np.abs(lon) <= state.length / 2) & (np.abs(lat) <= state.width / 2)
 
 
 class OccupancyPlanner(CandidatePlanner):
@@ -87,7 +79,8 @@ class OccupancyPlanner(CandidatePlanner):
         xy = place_points(pts.astype(np.float32), cands.poses[:, self.check_index].astype(np.float32))  # [M, S, P, 2]
         flat, inside = grid.flat_index(xy)  # [M, S, P]
         if w.ignore_own_box:
-            inside &= ~within_box(xy, state)
+            own_box = np.array([*state.xy, state.heading, state.length, state.width])
+            inside &= point_box_distance(xy, own_box) > 0
         step = self.prediction_step_of(scene.meta.future_times)  # [S]
         idx = step[None, :, None] * (H * W) + flat  # [M, S, P] into one class's [T * H * W]
         flat_occ = occ.reshape(C, T * H * W)

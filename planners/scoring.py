@@ -74,7 +74,7 @@ class ScoringConfig:
             accelerate into the car ahead and brake again).
         The defaults of the risk and comfort terms (soft threshold 0.5 -> 0.9, discount 0.5 per
         second, speed_switch 1, jerk 2, rear_margin -2) were chosen on seeds 100-111 of the
-        ``follow`` crowd at 200 agents with the bundled ``crowd`` model, never on the evaluation
+        ``follow`` crowd at 200 agents with the 1,500-step ``crowd`` model, never on the evaluation
         seeds 0-9 (eval/results/closed_loop.md).
     """
 

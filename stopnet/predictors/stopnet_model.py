@@ -12,8 +12,9 @@ the network is one stage, "network"). Trajectory-only models (M_T) render their 
 
 ``trajectory_classes`` (M_TO models) names occupancy classes whose grids also get the model's
 own trajectory modes of that class rendered in (the cell-wise max of both heads): for a class the
-occupancy head has not learnt, e.g. the bundled ``crowd`` model's pedestrians (its pedestrian
-occupancy stays below p = 0.02 while its trajectory head predicts them). The rendering is
+occupancy head has learnt poorly, e.g. pedestrians (the 1,500-step ``crowd`` model's pedestrian
+occupancy stayed below p = 0.02 while its trajectory head predicted them; the 8,000-step one
+still collides less with them rendered in, eval/results/closed_loop.md). The rendering is
 O(agents of those classes), timed as "render".
 """
 
