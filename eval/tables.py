@@ -35,7 +35,7 @@ import sys
 from pathlib import Path
 
 from eval.open_loop import MISS_THRESHOLDS, _json_safe, evaluate
-from stopnet.checkpoint import json_path
+from stopnet.checkpoint import read_header
 from stopnet.cli import run_main
 from stopnet.config import DataConfig, data_preset
 from stopnet.errors import ConfigError, StopNetError
@@ -76,8 +76,7 @@ def trained_steps(row: dict) -> int | None:
     path = row.get("checkpoint")
     if path is None:
         return None
-    meta = json.loads(json_path(path).read_text()).get("meta", {})
-    return meta.get("steps")
+    return read_header(path).get("meta", {}).get("steps")
 
 
 class SimTestSet:

@@ -7,9 +7,15 @@ A checkpoint ``NAME.safetensors`` has a sibling ``NAME.json``:
      "optimizer": {...param groups...} | null, "train_state": {...step, seed...} | null}
 
 Tensors are stored under "model/<state-dict key>", and for training checkpoints also
-"optim/<param index>/<name>" (Adam moments and steps) and "rng/torch". Both files are written
-atomically (weights first; the JSON carries the weights' SHA-256, so a pair torn by a crash, a
-truncated file or a foreign file is a ``CheckpointError``, never a silent half-load).
+"optim/<param index>/<name>" (Adam moments and steps) and "rng/torch".
+
+The weights file is the single commit point: its safetensors metadata carries the whole header
+(key ``"stopnet"``), so one atomic rename publishes a checkpoint and a kill at any moment leaves
+either the old or the new one, never a torn pair. The ``.json`` sibling is a readable copy written
+atomically after the weights (with their SHA-256); when it is missing or stale (a kill between the
+two writes), loading warns and uses the embedded header. Checkpoints written before the header was
+embedded are read from the JSON, whose SHA-256 must match the weights. A truncated, foreign or
+mismatched file is a ``CheckpointError``, never a silent half-load.
 """
 
 from __future__ import annotations
@@ -17,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -32,6 +39,7 @@ from stopnet.scene_io import atomic_write_bytes, atomic_write_text
 
 log = logging.getLogger(__name__)
 FORMAT = "stopnet-checkpoint-v1"
+HEADER_KEY = "stopnet"  # safetensors metadata key holding the JSON header
 
 
 @dataclass
@@ -105,20 +113,95 @@ def save_checkpoint(
         opt_json = {"param_groups": sd["param_groups"], "scalars": scalars}
     if train_state is not None:
         tensors["rng/torch"] = torch.get_rng_state()
-    blob = st_save(tensors)
     header = {
         "format": FORMAT,
         "model_type": model_type,
         "config": cfg.to_dict(),
         "anchors": torch.as_tensor(anchors, dtype=torch.float32).tolist(),
         "meta": meta,
-        "weights_sha256": hashlib.sha256(blob).hexdigest(),
         "optimizer": opt_json,
         "train_state": train_state,
     }
-    text = json.dumps(header, indent=1)
+    _write(path, st_save(tensors, metadata={HEADER_KEY: json.dumps(header)}), header)
+
+
+def _write(path: Path, blob: bytes, header: dict) -> None:
+    """Publish the weights ``blob`` at ``path`` (the commit point), then its readable JSON copy."""
     atomic_write_bytes(path, blob)
-    atomic_write_text(json_path(path), text)
+    readable = {**header, "weights_sha256": hashlib.sha256(blob).hexdigest()}
+    atomic_write_text(json_path(path), json.dumps(readable, indent=1))
+
+
+def copy_checkpoint(src: str | Path, dst: str | Path) -> None:
+    """Copy a valid checkpoint to ``dst`` (.safetensors) with the same atomic writes as a save."""
+    src = Path(src).with_suffix(".safetensors")
+    load_checkpoint(src)  # refuse to copy a broken checkpoint
+    blob = src.read_bytes()
+    _write(Path(dst), blob, _header(src, blob))
+
+
+def _embedded_header(path: Path, blob: bytes) -> dict | None:
+    """The header in the weights' safetensors metadata, or None for checkpoints saved without one.
+
+    Reads the safetensors preamble (u64 little-endian header length, then the JSON header) directly:
+    safetensors' ``load`` returns the tensors only.
+    """
+    if len(blob) < 8:
+        raise CheckpointError(f"{path}: truncated weights file ({len(blob)} bytes)")
+    (n,) = struct.unpack("<Q", blob[:8])
+    try:
+        st_header = json.loads(blob[8 : 8 + n].decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{path}: not a safetensors file, or truncated (unreadable header: {e})") from e
+    text = (st_header.get("__metadata__") or {}).get(HEADER_KEY) if isinstance(st_header, dict) else None
+    if text is None:
+        return None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{path}: embedded checkpoint header is not JSON ({e})") from e
+
+
+def _json_header(jpath: Path) -> dict:
+    """The header in the ``.json`` sibling (CheckpointError if missing or not JSON)."""
+    if not jpath.is_file():
+        raise CheckpointError(f"checkpoint file {jpath} does not exist")
+    try:
+        return json.loads(jpath.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{jpath}: not a StopNet checkpoint header (invalid JSON: {e})") from e
+
+
+def _header(path: Path, blob: bytes) -> dict:
+    """The authoritative header of the checkpoint ``path`` whose bytes are ``blob``."""
+    jpath = json_path(path)
+    sha = hashlib.sha256(blob).hexdigest()
+    embedded = _embedded_header(path, blob)
+    header = _json_header(jpath) if embedded is None else embedded
+    if not isinstance(header, dict) or header.get("format") != FORMAT:
+        got = header.get("format") if isinstance(header, dict) else type(header).__name__
+        raise CheckpointError(f"{path}: not a {FORMAT} checkpoint (format {got!r})")
+    if embedded is None:  # saved before headers were embedded: the JSON must match the weights
+        if header.get("weights_sha256") != sha:
+            raise CheckpointError(
+                f"{path}: weights do not match {jpath.name} (truncated, modified or from another save)"
+            )
+    else:
+        try:
+            stale = json.loads(jpath.read_text(encoding="utf-8")).get("weights_sha256") != sha
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+            stale = True
+        if stale:
+            log.warning("%s is missing or stale (interrupted save?); using the header embedded in %s", jpath, path)
+    return header
+
+
+def read_header(path: str | Path) -> dict:
+    """The header (format, model_type, config, anchors, meta, ...) of a checkpoint, without building tensors."""
+    path = Path(path).with_suffix(".safetensors")
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint file {path} does not exist")
+    return _header(path, path.read_bytes())
 
 
 def load_checkpoint(path: str | Path, expected_config: ModelConfig | None = None) -> Checkpoint:
@@ -129,28 +212,18 @@ def load_checkpoint(path: str | Path, expected_config: ModelConfig | None = None
         expected_config: when given, the stored config must equal it.
     """
     path = Path(path).with_suffix(".safetensors")
-    jpath = json_path(path)
-    for p in (path, jpath):
-        if not p.is_file():
-            raise CheckpointError(f"checkpoint file {p} does not exist")
-    try:
-        header = json.loads(jpath.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise CheckpointError(f"{jpath}: not a StopNet checkpoint header (invalid JSON: {e})") from e
-    if not isinstance(header, dict) or header.get("format") != FORMAT:
-        got = header.get("format") if isinstance(header, dict) else type(header).__name__
-        raise CheckpointError(f"{jpath}: not a {FORMAT} checkpoint (format {got!r})")
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint file {path} does not exist")
     blob = path.read_bytes()
-    if hashlib.sha256(blob).hexdigest() != header.get("weights_sha256"):
-        raise CheckpointError(f"{path}: weights do not match {jpath.name} (truncated, modified or from another save)")
     try:
         tensors = st_load(blob)
     except (SafetensorError, ValueError, RuntimeError) as e:
-        raise CheckpointError(f"{path}: cannot read safetensors weights ({e})") from e
+        raise CheckpointError(f"{path}: cannot read safetensors weights, truncated or corrupt ({e})") from e
+    header = _header(path, blob)
     try:
         cfg = ModelConfig.from_dict(header["config"])
     except (KeyError, TypeError, StopNetError) as e:
-        raise CheckpointError(f"{jpath}: invalid model config ({e})") from e
+        raise CheckpointError(f"{path}: invalid model config ({e})") from e
     if expected_config is not None and cfg != expected_config:
         diff = {
             k: (v, expected_config.to_dict()[k]) for k, v in cfg.to_dict().items() if expected_config.to_dict()[k] != v
@@ -159,7 +232,7 @@ def load_checkpoint(path: str | Path, expected_config: ModelConfig | None = None
     anchors = torch.tensor(header["anchors"], dtype=torch.float32)
     expected = (cfg.num_anchors, cfg.data.future_steps, 2)
     if tuple(anchors.shape) != expected:
-        raise CheckpointError(f"{jpath}: anchors have shape {tuple(anchors.shape)}, the config needs {expected}")
+        raise CheckpointError(f"{path}: anchors have shape {tuple(anchors.shape)}, the config needs {expected}")
     state = {k[len("model/") :]: v for k, v in tensors.items() if k.startswith("model/")}
     opt_state = None
     if header.get("optimizer") is not None:

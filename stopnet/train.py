@@ -24,7 +24,6 @@ import logging
 import math
 import os
 import shlex
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -35,7 +34,7 @@ import torch.distributed as dist
 from torch import nn
 from tqdm import tqdm
 
-from stopnet.checkpoint import Checkpoint, json_path, load_checkpoint, save_checkpoint
+from stopnet.checkpoint import Checkpoint, copy_checkpoint, load_checkpoint, save_checkpoint
 from stopnet.cli import run_main
 from stopnet.errors import ConfigError
 from stopnet.metrics import summarize_trajectory_errors, trajectory_errors
@@ -243,11 +242,8 @@ def train(args: argparse.Namespace) -> dict:
 def export(checkpoint_path: str | Path, name: str, models_dir: Path = MODELS_DIR) -> Path:
     """Copy a finished run's checkpoint pair to ``models_dir/NAME.safetensors`` + ``NAME.json``; returns the path."""
     src = Path(checkpoint_path)
-    load_checkpoint(src)  # refuse to export a broken checkpoint
     dst = models_dir / f"{name}.safetensors"
-    models_dir.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(src, dst)
-    shutil.copyfile(json_path(src), json_path(dst))
+    copy_checkpoint(src, dst)
     log.info("exported %s -> %s", src, dst)
     return dst
 
