@@ -6,9 +6,11 @@ Measured side by side in one process (every timed round calls every model once, 
 hit all models alike), batch 1, after warm-up: the end-to-end latency from a Scene to a ModelOutput
 (collation, point building or rendering, encoder, backbone, heads) of
 
-* ``stopnet`` / ``stopnet_small``: StopNet at the ``paper`` / ``small`` presets, the inference fast
-  path (``stopnet.model.inference.optimize_for_inference``); rows ``*_reference`` are the plain fp32
-  model;
+* ``stopnet`` / ``stopnet_small``: StopNet (M_TO) at the ``paper`` / ``small`` presets, the inference
+  fast path (``stopnet.model.inference.optimize_for_inference``); rows ``*_reference`` are the plain
+  fp32 model;
+* ``stopnet_occupancy``: M_O at the ``paper`` preset, the whole-scene part alone (pillar encoder,
+  backbone, occupancy head; no per-agent trajectory decoder), fast path;
 * ``agent_centric_pointnet`` / ``agent_centric_vectornet``: the agent-centric baselines (same
   decoder, bf16 autocast for fairness);
 * ``raster``: the raster baseline, rendering included, with the same fast-path treatment as StopNet.
@@ -60,7 +62,14 @@ from stopnet.types import AgentType  # noqa: E402
 
 log = logging.getLogger("eval.scaling")
 
-MODELS = ("stopnet", "stopnet_small", "agent_centric_pointnet", "agent_centric_vectornet", "raster")
+MODELS = (
+    "stopnet",
+    "stopnet_small",
+    "stopnet_occupancy",
+    "agent_centric_pointnet",
+    "agent_centric_vectornet",
+    "raster",
+)
 DEFAULT_AGENTS = (10, 50, 100, 200, 500, 1000)
 QUICK_AGENTS = (10, 50)
 
@@ -238,7 +247,7 @@ def random_init(model: nn.Module, seed: int) -> nn.Module:
 
 
 def build_benches(
-    stopnet_presets: dict[str, str],
+    stopnet_configs: dict[str, ModelConfig],
     baseline_preset: str,
     models: list[str],
     dtype: torch.dtype | None,
@@ -248,8 +257,8 @@ def build_benches(
     """The benchmarked models (random weights: latency and FLOPs do not depend on the values)."""
     benches = []
     for i, name in enumerate(models):
-        if name in stopnet_presets:
-            cfg = model_preset(stopnet_presets[name])
+        if name in stopnet_configs:
+            cfg = stopnet_configs[name]
             ref = random_init(build_model("stopnet", cfg), i)
             benches.append(
                 Bench(name, "stopnet", cfg, ref, optimize_for_inference(ref, dtype=dtype, compile=compile), "optimized")
@@ -499,7 +508,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--plot-dir", type=Path, default=None, help="folder for the PNGs (default: the JSON's folder)")
     p.add_argument("--models", default=",".join(MODELS), help="comma-separated subset of %(default)s")
-    p.add_argument("--stopnet-preset", default="paper", help="model preset of the 'stopnet' row (default %(default)s)")
+    p.add_argument(
+        "--stopnet-preset",
+        default="paper",
+        help="model preset of the 'stopnet' and 'stopnet_occupancy' rows (default %(default)s)",
+    )
     p.add_argument(
         "--small-preset", default="small", help="model preset of the 'stopnet_small' row (default %(default)s)"
     )
@@ -543,8 +556,12 @@ def main(argv: list[str] | None = None) -> int:
     dtype = torch.bfloat16 if args.dtype == "bf16" else None
     load_before = loadavg()
 
-    presets = {"stopnet": args.stopnet_preset, "stopnet_small": args.small_preset}
-    benches = build_benches(presets, args.baseline_preset, models, dtype, not args.no_reference, args.compile)
+    stopnet_configs = {
+        "stopnet": model_preset(args.stopnet_preset),
+        "stopnet_small": model_preset(args.small_preset),
+        "stopnet_occupancy": model_preset(args.stopnet_preset, variant="O"),
+    }
+    benches = build_benches(stopnet_configs, args.baseline_preset, models, dtype, not args.no_reference, args.compile)
     configs = {b.cfg.data for b in benches}
     peaks = {
         "fp32_gflops_per_s": gemm_peak(torch.float32, args.gemm_size),
@@ -573,7 +590,12 @@ def main(argv: list[str] | None = None) -> int:
                 "repeats": int(t.size),
                 "path": b.path,
                 "preset": next(
-                    (p for p in ("paper", "small", "tiny", "eth_ucy") if model_preset(p) == b.cfg), "custom"
+                    (
+                        p
+                        for p in ("paper", "small", "tiny", "eth_ucy")
+                        if model_preset(p, variant=b.cfg.variant) == b.cfg
+                    ),
+                    "custom",
                 ),
             }
             if b.name in stage_times:

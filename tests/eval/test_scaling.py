@@ -53,6 +53,9 @@ def test_quick_run_writes_json(tmp_path):
     # The fast-path rows (only they) carry their stage times.
     stages = by[("stopnet", 12)]["stage_ms_p50"]
     assert set(stages) == {"encoder", "dense", "agents"} and all(v > 0 for v in stages.values())
+    # M_O: the whole-scene part alone, at the same preset (its FLOPs are the same encoder's).
+    assert by[("stopnet_occupancy", 12)]["preset"] == "tiny" and "stage_ms_p50" in by[("stopnet_occupancy", 12)]
+    assert by[("stopnet_occupancy", 12)]["flops"] == by[("stopnet", 12)]["flops"]
     assert "agent_centric_pointnet" not in {r["model"] for r in rows if "stage_ms_p50" in r}
     assert "Fast-path stages" in out.with_suffix(".md").read_text()
     assert (tmp_path / "scaling_latency.png").stat().st_size > 0
