@@ -39,6 +39,11 @@ def sample_patches(
     """Bilinear patches [B, A, D, size, size] of features [B, D, H, W] around agents (origin [B, A, 2], heading [B, A]).
 
     Patch row r runs along the agent's left (+y of its frame), column c along its heading.
+
+    ATen's CPU ``grid_sample`` parallelises over the batch only, so one scene ran on one thread. For a
+    single scene on CPU the agents are split into one chunk per thread, every chunk reading the same
+    map through a stride-0 ``expand`` (no copy): the same values, 2.3x faster on this 2-core CPU
+    (500 agents x 11 x 11 points x 32 channels: 3.4 -> 1.5 ms).
     """
     B, D, _, _ = features.shape
     A = origin.shape[1]
@@ -48,11 +53,18 @@ def sample_patches(
     c, s = torch.cos(heading)[..., None, None], torch.sin(heading)[..., None, None]  # [B, A, 1, 1]
     xy = rotate(local, c, s) + origin[:, :, None, None]  # [B, A, size, size, 2] scene frame
     # grid_sample: x -> columns (+x), y -> rows (row 0 = -y = normalised -1), align_corners=False matches Grid.
-    norm = (xy / grid.half_m).reshape(B, A * size, size, 2)  # [B, A * size, size, 2]
+    norm = xy / grid.half_m  # [B, A, size, size, 2]
+    chunks = torch.get_num_threads() if (B == 1 and features.device.type == "cpu") else 1
+    chunks = max(1, min(chunks, A))
+    per = -(-A // chunks)  # agents per chunk (the last one padded)
+    norm = F.pad(norm, (0, 0, 0, 0, 0, 0, 0, per * chunks - A)).reshape(B * chunks, per * size, size, 2)
     out = F.grid_sample(
-        features, norm, mode="bilinear", padding_mode="zeros", align_corners=False
-    )  # [B, D, A*size, size]
-    return out.reshape(B, D, A, size, size).transpose(1, 2)  # [B, A, D, size, size]
+        features.expand(B * chunks, -1, -1, -1), norm, mode="bilinear", padding_mode="zeros", align_corners=False
+    )  # [B * chunks, D, per * size, size]
+    out = out.view(B * chunks, D, per, size, size).transpose(1, 2)  # [B * chunks, per, D, size, size]
+    if chunks == 1:
+        return out  # a view
+    return out.reshape(B, chunks * per, D, size, size)[:, :A]
 
 
 class AgentPatchEncoder(nn.Module):
