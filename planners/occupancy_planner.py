@@ -10,11 +10,12 @@ footprint starts just behind the ego's centre (``ScoringConfig.rear_margin``). T
 candidates x S check times x P footprint points x C classes lookups: it reads only the grids,
 never the agents, so its cost does not depend on how many agents the scene holds.
 
-Cells under the ego's current box are never counted (``ScoringConfig.ignore_own_box``): the
-output grids are ego-free by contract, but a learned model can still put mass on the ego itself
-(the 1,500-step ``crowd`` model gave p ~ 0.9 there when the ego was slow or standing), and nothing
-else can be there now; an agent that enters them later drives into a standing ego from the side
-or behind (the ego's check of the footprint ahead of it is unaffected).
+Cells that the ego's current box touches are never counted (``ScoringConfig.ignore_own_box``):
+the output grids are ego-free by contract, but a learned model can still put mass on the ego
+itself (the ``crowd`` models give p ~ 0.9 there when the ego is slow or standing, spilling into
+the cells along the box's edges, which the side and front margins of a standing ego reach), and
+nothing else can be there now; an agent that enters them later drives into a standing ego from
+the side or behind (the ego's check of the footprint ahead of it is unaffected).
 
 Predictions without occupancy (trajectory-only models) are first rendered into grids with
 ``stopnet.occupancy.trajectories_to_occupancy`` (the ego's own modes left out); that step does
@@ -55,6 +56,7 @@ class OccupancyPlanner(CandidatePlanner):
     """Scores candidates by the predicted occupancy under the ego footprint (see the module docstring)."""
 
     name = "occupancy"
+    emergency_fallback = True
 
     def collision_risk(
         self, scene: Scene, prediction: Prediction | None, cands: Candidates, state: EgoState
@@ -78,9 +80,10 @@ class OccupancyPlanner(CandidatePlanner):
         )  # [P, 2]
         xy = place_points(pts.astype(np.float32), cands.poses[:, self.check_index].astype(np.float32))  # [M, S, P, 2]
         flat, inside = grid.flat_index(xy)  # [M, S, P]
-        if w.ignore_own_box:
+        if w.ignore_own_box:  # every cell the ego's current box touches (centre within half a cell diagonal)
             own_box = np.array([*state.xy, state.heading, state.length, state.width])
-            inside &= point_box_distance(xy, own_box) > 0
+            centres = grid.center_of(flat // grid.size, flat % grid.size)
+            inside &= point_box_distance(centres, own_box) > grid.cell_m * np.sqrt(0.5)
         step = self.prediction_step_of(scene.meta.future_times)  # [S]
         idx = step[None, :, None] * (H * W) + flat  # [M, S, P] into one class's [T * H * W]
         flat_occ = occ.reshape(C, T * H * W)

@@ -14,6 +14,14 @@ footprint). The total cost of candidate m is
   + infeasible * [not feasible] + red_light * [crosses a red stop line within the horizon]
   + off_lane * [lateral target off the lanes that run the route's way]
 
+The occupancy planner also has a hard safety fallback that no comfort or progress term can
+outweigh (``CandidatePlanner.select``, ``emergency_fallback``): when even the least risky feasible
+candidate has a mean risk of at least ``emergency_risk`` over the first ``emergency_horizon``
+seconds, only the candidates within ``emergency_tolerance`` of that least near-term risk are
+kept, and of those the one that travels least (the hard stop where it is among them). Without it
+a saturated risk (1.0 on every candidate) leaves progress to decide, and the planner crept on
+into what it had predicted (the stop-at-line profile, a few risk-seconds cheaper).
+
 Dimension letters: M candidates, N candidate steps, S check times, C occupancy classes.
 """
 
@@ -62,7 +70,7 @@ class ScoringConfig:
             agent (neighbouring lanes, intersections far ahead); these should not brake the ego,
             while confident occupancy still does. Binary grids (constant velocity, oracle) are
             unchanged where they are 0 or 1.
-        ignore_own_box: the occupancy planner leaves out the cells under the ego's current box
+        ignore_own_box: the occupancy planner leaves out the cells that the ego's current box touches
             (self-occupancy of a learned model; ``planners.occupancy_planner``).
         check_stride: check the footprint every this many candidate steps (2 x 0.1 s = 0.2 s).
         lane_width: [m].
@@ -72,10 +80,16 @@ class ScoringConfig:
             0.4 m behind the centre forward, because occupancy arriving from behind is the
             followers' to avoid (braking cannot escape it, and counting it made the planner
             accelerate into the car ahead and brake again).
+        emergency_horizon, emergency_risk, emergency_tolerance: the hard safety fallback of the
+            module docstring ([s], mean class-weighted risk, risk);
+            ``emergency_risk = inf`` disables it.
         The defaults of the risk and comfort terms (soft threshold 0.5 -> 0.9, discount 0.5 per
         second, speed_switch 1, jerk 2, rear_margin -2) were chosen on seeds 100-111 of the
         ``follow`` crowd at 200 agents with the 1,500-step ``crowd`` model, never on the evaluation
-        seeds 0-9 (eval/results/closed_loop.md).
+        seeds 0-9 (eval/results/closed_loop.md). The fallback's emergency_risk 0.9 (mean over the
+        first second) was chosen on seeds 100-129 of the same crowd with the 8,000-step model:
+        with 0.5 it braked hard for diffuse occupancy (progress 58.0 m, RMS jerk 10.3 against
+        67.6 m, 6.9 with 0.9 and 69.7 m, 5.5 without the fallback).
     """
 
     collision: float = 40.0
@@ -101,6 +115,9 @@ class ScoringConfig:
     front_margin: float = 1.0  # [m]
     rear_margin: float = -2.0  # [m] < 0: the rear of the box is left out (see the docstring)
     side_margin: float = 0.4  # [m]
+    emergency_horizon: float = 1.0  # [s]
+    emergency_risk: float = 0.9
+    emergency_tolerance: float = 0.1
 
     def __post_init__(self) -> None:
         if self.check_stride < 1:
@@ -111,6 +128,11 @@ class ScoringConfig:
             raise ConfigError(
                 "ScoringConfig needs 0 <= occupancy_floor < occupancy_full <= 1, "
                 f"got {self.occupancy_floor}, {self.occupancy_full}"
+            )
+        if self.emergency_horizon <= 0 or self.emergency_risk <= 0 or self.emergency_tolerance < 0:
+            raise ConfigError(
+                "ScoringConfig needs emergency_horizon > 0, emergency_risk > 0 and emergency_tolerance >= 0, got "
+                f"{self.emergency_horizon}, {self.emergency_risk}, {self.emergency_tolerance}"
             )
 
     def calibrated(self, occupancy: np.ndarray, weight: float = 1.0) -> np.ndarray:
@@ -136,6 +158,7 @@ class CandidatePlanner:
     """Base of the sampling planners: candidates -> risk (subclass) + motion costs -> best -> control."""
 
     name = "candidate"
+    emergency_fallback = False  # the hard safety fallback of ``select`` (the occupancy planner turns it on)
 
     def __init__(
         self,
@@ -215,7 +238,7 @@ class CandidatePlanner:
         terms = self.motion_costs(cands, gap, lane_ok)
         terms["collision"] = self.scoring.collision * (risk * weight).sum(1)
         total = sum(terms.values())
-        best = int(np.argmin(total))
+        best, emergency = self.select(total, risk, cands)
         self._last_lateral = float(cands.lateral_target[best])
         self._last_speed = float(self.early_speed(cands)[best])
         traj, speeds = cands.poses[best].astype(np.float32), cands.speeds[best].astype(np.float32)
@@ -238,8 +261,31 @@ class CandidatePlanner:
                 "candidates": cands.num,
                 "max_risk": float(risk[best].max()) if risk.size else 0.0,
                 "stop_line_gap": gap,
+                "emergency": int(emergency),
             },
         )
+
+    def select(self, total: np.ndarray, risk: np.ndarray, cands: Candidates) -> tuple[int, bool]:
+        """(index of the chosen candidate, whether the safety fallback chose it) from costs [M] and risk [M, S].
+
+        Normally the cheapest. With ``emergency_fallback`` on, when the least near-term risk (mean
+        over the check times up to ``emergency_horizon``) of the feasible candidates reaches
+        ``emergency_risk``: of the candidates within ``emergency_tolerance`` of it, those that
+        travel least (within 0.5 m of the shortest progress), and of these the cheapest.
+        """
+        w = self.scoring
+        if not self.emergency_fallback or not np.isfinite(w.emergency_risk) or risk.size == 0:
+            return int(np.argmin(total)), False
+        near = risk[:, self.check_times <= w.emergency_horizon + 1e-9]
+        near = near.mean(1) if near.shape[1] else risk[:, 0]  # [M]
+        pool = cands.feasible if cands.feasible.any() else np.ones(cands.num, bool)
+        least = near[pool].min()
+        if least < w.emergency_risk:
+            return int(np.argmin(total)), False
+        keep = pool & (near <= least + w.emergency_tolerance)
+        travel = cands.progress[:, -1]
+        keep &= travel <= travel[keep].min() + 0.5  # [m]: the hard stop and whatever stops as short
+        return int(np.argmin(np.where(keep, total, np.inf))), True
 
     def early_speed(self, cands: Candidates) -> np.ndarray:
         """float64 [M] mean speed of each candidate over its first ``switch_horizon`` seconds [m/s]."""

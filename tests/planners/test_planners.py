@@ -104,6 +104,28 @@ def test_occupancy_planner_ignores_self_occupancy_under_the_ego_box():
     assert strict.cost["collision"] > 0.0
 
 
+def test_occupancy_planner_ignores_self_occupancy_spilling_into_the_cells_along_the_ego_box():
+    # A learned model's mass on a standing ego spills into the cells its box edges touch (|y| up
+    # to 1.2 m for a 2 m wide ego on 0.8 m cells); the side margin reaches them, the planner must not.
+    ghost = grid_prediction(occupancy_block(-2.4, 2.4, -1.2, 1.2))
+    plan = OccupancyPlanner(CFG).plan(make_scene(0.0), ghost, ROUTE)
+    assert plan.cost["collision"] == 0.0 and plan.info["speed_target"] == 10.0 and not plan.info["emergency"]
+
+
+def test_occupancy_planner_brakes_hardest_when_every_candidate_is_risky():
+    # The whole road from 0.4 m past the front bumper on is occupied at every step: every candidate,
+    # the hard stop included, has risk 1 from the first check on, so the risk cannot tell them
+    # apart. Without the fallback progress decides (the planner drives on into it); with it the
+    # planner takes the hard stop.
+    wall = grid_prediction(occupancy_block(3.2, 40.0, -15.0, 15.0))
+    off = OccupancyPlanner(CFG, ScoringConfig(emergency_risk=np.inf)).plan(make_scene(5.0), wall, ROUTE)
+    assert off.info["speed_target"] > 0 and not off.info["emergency"]
+    plan = OccupancyPlanner(CFG).plan(make_scene(5.0), wall, ROUTE)
+    assert plan.info["emergency"] and plan.info["speed_target"] == -1.0  # the hard-stop profile
+    assert plan.control[0] <= -5.0  # the controller's brake limit
+    assert plan.cost["total"] > off.cost["total"]  # chosen against the costs
+
+
 def test_occupancy_planner_speed_hysteresis_costs_a_change_of_profile():
     planner = OccupancyPlanner(CFG)
     empty = grid_prediction(occupancy_block(1e3, 1e3, 1e3, 1e3))
