@@ -25,6 +25,10 @@ class ModelConfig:
         data: the DataConfig the model reads and predicts (FOV, grids, history, future).
         variant: "T" trajectory losses only (M_T), "O" occupancy only (M_O), "TO" both + consistency (M_TO).
         points_per_side: agent boxes are sampled with points_per_side x points_per_side interior points.
+        road_point_spacing_m: StopNet's sparse input resamples every road polyline to points this far
+            apart [m] (``stopnet.model.points.densify_roads``); None keeps the scene's road points (the
+            simulator's are 2 m apart, coarser than small pillars). The raster baseline always draws
+            its roads every half cell.
         pillar_channels: width of the per-point FC (Linear -> BatchNorm -> ReLU) and of the pillar map.
         backbone_channels: channels of each ResNet stage.
         backbone_blocks: BasicBlocks per stage (torchvision style, e.g. (2, 2, 2)).
@@ -45,6 +49,7 @@ class ModelConfig:
     data: DataConfig = field(default_factory=DataConfig)
     variant: str = "TO"
     points_per_side: int = 8
+    road_point_spacing_m: float | None = None  # [m]
     pillar_channels: int = 64
     backbone_channels: tuple[int, ...] = (64, 128, 256)
     backbone_blocks: tuple[int, ...] = (2, 2, 2)
@@ -89,6 +94,8 @@ class ModelConfig:
                 raise ConfigError(f"ModelConfig.{name} must be >= 1, got {getattr(self, name)}")
         if not self.patch_spacing_m > 0 or not self.consistency_softness_m > 0:
             raise ConfigError("ModelConfig.patch_spacing_m and consistency_softness_m must be > 0")
+        if self.road_point_spacing_m is not None and not self.road_point_spacing_m > 0:
+            raise ConfigError(f"ModelConfig.road_point_spacing_m must be > 0 or None, got {self.road_point_spacing_m}")
 
     @property
     def predicts_trajectories(self) -> bool:

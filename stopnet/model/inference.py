@@ -64,6 +64,7 @@ from stopnet.model.pillars import NUM_AUGMENT, PillarEncoder
 from stopnet.model.points import (
     POSITION_SCALE,
     agent_source_features,
+    densify_roads,
     light_source_features,
     road_source_features,
 )
@@ -227,6 +228,7 @@ class FastPillarEncoder(nn.Module):
     @torch.inference_mode()
     def forward(self, batch: SceneBatch) -> torch.Tensor:
         cfg, g = self.cfg, self.grid
+        batch = densify_roads(batch, cfg.road_point_spacing_m)
         B = batch.batch_size
         C, Q = self.bias.shape[0], g.size * g.size
         maxima, sums = self._agent_pillars(batch)

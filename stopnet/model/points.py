@@ -1,7 +1,8 @@
 """The sparse whole-scene input: agent, road and traffic-light points with their features.
 
 Every agent box contributes ``points_per_side x points_per_side`` points uniformly inside it at every
-valid history step; road points and light points contribute one point each. Points outside the
+valid history step; road points (resampled along their polylines when
+``ModelConfig.road_point_spacing_m`` is set, ``densify_roads``) and light points contribute one point each. Points outside the
 FOV are dropped and counted (never moved to a border pillar); padded entries never contribute.
 
 Per-point feature layout (``feature_layout``), in this order:
@@ -23,6 +24,7 @@ public for that reason.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
@@ -40,6 +42,7 @@ VELOCITY_SCALE = 10.0  # [m/s]
 ACCELERATION_SCALE = 5.0  # [m/s^2]
 NUM_AGENT_TYPES = len(AgentType)
 _KIND_AGENT, _KIND_ROAD, _KIND_LIGHT = 0, 1, 2
+_MAX_SAMPLES_PER_SEGMENT = 256
 
 
 def feature_layout(cfg: ModelConfig) -> dict[str, slice]:
@@ -170,8 +173,58 @@ def _flatten(xy: torch.Tensor, valid: torch.Tensor, source: torch.Tensor, cfg: M
     return pxy, torch.cat([pxy / POSITION_SCALE, src], -1), idx[0], dropped
 
 
+def road_samples(batch: SceneBatch, step_m: float) -> tuple[torch.Tensor, ...]:
+    """Points every ``step_m`` (or closer) along each road polyline, batch-major.
+
+    Returns:
+        xy [N, 2], road type [N], polyline id [N], batch index [N] (sorted); a polyline's points
+        include both its ends, and a lone point stays one point.
+    """
+    pts, pid, mask = batch.road_points, batch.road_polyline_id, batch.road_mask
+    B, R, _ = pts.shape
+    if R == 0:
+        z = torch.zeros(0, dtype=torch.long, device=pts.device)
+        return pts.new_zeros((0, 2)), z, z, z
+    b_idx = torch.arange(B, device=pts.device).view(B, 1).expand(B, R)
+    # Segment r -> r + 1 when both belong to the same polyline; the last point of a polyline is a 0-length segment.
+    same = torch.zeros_like(mask)
+    same[:, :-1] = (pid[:, 1:] == pid[:, :-1]) & mask[:, 1:] & mask[:, :-1]
+    nxt = torch.cat([pts[:, 1:], pts[:, -1:]], 1)
+    seg = torch.where(same[..., None], nxt, pts) - pts
+    n = (seg.norm(dim=-1) / step_m).ceil().long().clamp(1, _MAX_SAMPLES_PER_SEGMENT)  # [B, R]
+    keep = mask.reshape(-1)
+    start, seg, n = pts.reshape(-1, 2)[keep], seg.reshape(-1, 2)[keep], n.reshape(-1)[keep]
+    rtype, rpid, bb = batch.road_type.reshape(-1)[keep], pid.reshape(-1)[keep], b_idx.reshape(-1)[keep]
+    owner = torch.repeat_interleave(torch.arange(n.numel(), device=pts.device), n)  # [N] segment of each sample
+    first = torch.cumsum(n, 0) - n
+    frac = (torch.arange(owner.numel(), device=pts.device) - first[owner]).to(pts.dtype) / n[owner].to(pts.dtype)
+    return start[owner] + seg[owner] * frac[:, None], rtype[owner], rpid[owner], bb[owner]
+
+
+def densify_roads(batch: SceneBatch, step_m: float | None) -> SceneBatch:
+    """``batch`` with its road points resampled every ``step_m`` along each polyline (``road_samples``),
+    re-padded to the largest scene; the batch itself when ``step_m`` is None."""
+    if step_m is None or batch.road_points.shape[1] == 0:
+        return batch
+    xy, rtype, rpid, bb = road_samples(batch, step_m)
+    B = batch.batch_size
+    counts = torch.bincount(bb, minlength=B)  # [B]
+    slot = torch.arange(bb.numel(), device=bb.device) - (torch.cumsum(counts, 0) - counts)[bb]
+    R = int(counts.max())
+    out = {
+        "road_points": xy.new_zeros((B, R, 2)),
+        "road_type": rtype.new_zeros((B, R)),
+        "road_polyline_id": rpid.new_full((B, R), -1),
+        "road_mask": torch.zeros((B, R), dtype=torch.bool, device=bb.device),
+    }
+    for name, values in zip(out, (xy, rtype, rpid, True)):
+        out[name][bb, slot] = values
+    return dataclasses.replace(batch, **out)
+
+
 def build_points(batch: SceneBatch, cfg: ModelConfig) -> PointSet:
     """The whole-scene point set of a batch (agents at every valid step, road points, light points)."""
+    batch = densify_roads(batch, cfg.road_point_spacing_m)
     axy, avalid = agent_box_points(batch, cfg)  # [B, A, H, S, 2], [B, A, H, S]
     parts = [
         _flatten(axy, avalid, agent_source_features(batch, cfg), cfg),

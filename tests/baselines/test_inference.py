@@ -25,10 +25,10 @@ from stopnet.model.points import build_points
 from stopnet.model.registry import build_model
 
 
-def _trained_like(name: str, preset: str, seed: int = 0) -> nn.Module:
+def _trained_like(name: str, preset: str, seed: int = 0, **overrides) -> nn.Module:
     """A random-weight model whose BatchNorms have non-trivial statistics, like a trained one."""
     torch.manual_seed(seed)
-    cfg = model_preset(preset)
+    cfg = model_preset(preset, **overrides)
     m = build_model(name, cfg, anchors=torch.randn(cfg.num_anchors, cfg.data.future_steps, 2) * 5)
     for mod in m.modules():
         if isinstance(mod, nn.BatchNorm1d | nn.BatchNorm2d):
@@ -58,6 +58,17 @@ def test_fast_pillars_equal_reference(scene_maker, seed, fov_scale, preset):
     got = fast.fast_encoder(batch)
     torch.testing.assert_close(got, ref, atol=1e-4, rtol=1e-4)
     assert (ref > 0).any()
+
+
+def test_fast_pillars_with_densified_roads(scene_maker):
+    model = _trained_like("stopnet", "small", 6, road_point_spacing_m=0.5)
+    fast = optimize_for_inference(model, dtype=None)
+    batch = _scene_batch(scene_maker, model.cfg, 20, 6, 1.3)
+    with torch.no_grad():
+        ref = model.encoder(build_points(batch, model.cfg))
+    torch.testing.assert_close(fast.fast_encoder(batch), ref, atol=1e-4, rtol=1e-4)
+    plain = optimize_for_inference(_trained_like("stopnet", "small", 6), dtype=None)
+    assert not torch.allclose(plain.fast_encoder(batch), ref)  # the densified road points do change the input
 
 
 def test_fast_pillars_batch_of_two(scene_maker):

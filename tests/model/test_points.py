@@ -56,3 +56,31 @@ def test_padding_changes_no_point():
     b = build_points(collate_scenes(scenes, min_agents=20, min_road=40, min_lights=5), cfg)
     for name in ("xy", "features", "batch_index", "num_dropped"):
         assert torch.equal(getattr(a, name), getattr(b, name)), name
+
+
+def test_densify_roads_resamples_each_polyline():
+    """Two scenes: a 10 m polyline becomes points 1 m apart (both ends kept, type and id carried);
+    a lone point stays one point; the result is re-padded with road_mask False."""
+    from stopnet.model.points import densify_roads
+
+    a = make_scene(0, num_agents=2).replace(
+        road_points=np.array([[0, 0], [10, 0], [5, 5]], np.float32),
+        road_type=np.array([1, 1, 2], np.int8),
+        road_polyline_id=np.array([0, 0, 1], np.int32),
+    )
+    b = make_scene(1, num_agents=2).replace(
+        road_points=np.array([[0, 3]], np.float32),
+        road_type=np.array([3], np.int8),
+        road_polyline_id=np.array([0], np.int32),
+    )
+    batch = densify_roads(collate_scenes([a, b]), 1.0)
+    mask = batch.road_mask
+    assert mask.sum(1).tolist() == [12, 1] and batch.road_points.shape[1] == 12
+    line = batch.road_points[0, :11]
+    np.testing.assert_allclose(line[:, 0].numpy(), np.arange(11.0), atol=1e-5)
+    assert batch.road_polyline_id[0, :11].tolist() == [0] * 11 and batch.road_type[0, 11] == 2
+    assert batch.road_points[1, 0].tolist() == [0.0, 3.0] and not mask[1, 1:].any()
+    assert densify_roads(collate_scenes([a]), None).road_points.shape[1] == 3  # None: unchanged
+    pts = build_points(collate_scenes([a]), tiny_config(road_point_spacing_m=1.0))
+    kinds = pts.features[:, feature_layout(tiny_config())["kind"]].sum(0)
+    assert int(kinds[1]) == 12  # the model's input carries the densified road
