@@ -51,13 +51,20 @@ train() {  # train NAME STEPS DATA ARGS...
   $PY -m stopnet.train --data "$data" --out "$OUT/$name" --steps "$steps" --threads "$THREADS" --resume --quiet "$@"
 }
 
-# Table II configs: the preset's occupancy variant with 20/40/80/160 pillars over the same FOV.
+# Table II configs: the preset's occupancy variant with 20/40/80/160 pillars over the same FOV, its
+# road polylines resampled every half occupancy cell like the raster baseline draws them
+# (sparse$P_road.json), and, as an ablation, with the simulator's 2 m road points as given (sparse$P.json).
 for P in 20 40 80 160; do
-  $PY -c "
+  for ROAD in given road; do
+    $PY -c "
 import dataclasses, json
 from stopnet.model.config import model_preset
 c = model_preset('$PRESET', variant='O')
-print(json.dumps(c.replace(data=dataclasses.replace(c.data, num_pillars=$P)).to_dict()))" > "$OUT/configs/sparse$P.json"
+c = c.replace(data=dataclasses.replace(c.data, num_pillars=$P))
+if '$ROAD' == 'road':
+    c = c.replace(road_point_spacing_m=c.data.occupancy_grid.cell_m / 2)
+print(json.dumps(c.to_dict()))" > "$OUT/configs/sparse$P$([ $ROAD = road ] && echo _road).json"
+  done
 done
 
 SIM="sim:$OUT/sim-train"
@@ -71,13 +78,14 @@ fi
 train m_t "$STEPS" "$SIM" --preset "$PRESET" --variant T
 train m_to "$STEPS" "$SIM" --preset "$PRESET" --variant TO
 train raster_o "$STEPS" "$SIM" --preset "$PRESET" --variant O --model-type raster
-train sparse160_o "$STEPS" "$SIM" --config "$OUT/configs/sparse160.json" --variant O
+train sparse160_road_o "$STEPS" "$SIM" --config "$OUT/configs/sparse160_road.json" --variant O
 # ETH/UCY leave-one-out: one model per held-out scene, trained on the other scenes' train/val files.
 for S in $ETH_FOLDS; do
   train "eth_$S" "$STEPS" "eth_ucy:$ETH_DIR:$S" --preset "$ETH_PRESET" --variant TO --augment-rotation
 done
-# The rest of Table II (sparse at 20/40/80 pillars) and Table I's baselines with the same decoder.
-for P in 80 40 20; do train "sparse${P}_o" "$STEPS" "$SIM" --config "$OUT/configs/sparse$P.json" --variant O; done
+# The rest of Table II (sparse at 20/40/80 pillars; the road-as-given ablation) and Table I's baselines with the same decoder.
+for P in 80 40 20; do train "sparse${P}_road_o" "$STEPS" "$SIM" --config "$OUT/configs/sparse${P}_road.json" --variant O; done
+for P in 80 160; do train "sparse${P}_o" "$STEPS" "$SIM" --config "$OUT/configs/sparse$P.json" --variant O; done
 train raster_t "$STEPS" "$SIM" --preset "$PRESET" --variant T --model-type raster
 train pointnet_t "$AC_STEPS" "$SIM" --preset "$PRESET" --variant T --model-type pointnet
 train vectornet_t "$AC_STEPS" "$SIM" --preset "$PRESET" --variant T --model-type vectornet
@@ -98,7 +106,11 @@ runs = {
         {"label": "Constant velocity", "predictor": "constant_velocity"},
     ],
     "table2": [{"label": "Raster", "pillars": None, "checkpoint": ck("raster_o")}]
-    + [{"label": "Sparse", "pillars": p, "checkpoint": ck(f"sparse{p}_o")} for p in (20, 40, 80, 160)],
+    + [{"label": "Sparse", "pillars": p, "checkpoint": ck(f"sparse{p}_road_o")} for p in (20, 40, 80, 160)]
+    + [
+        {"label": "Sparse, road points as given (2 m)", "pillars": p, "checkpoint": ck(f"sparse{p}_o")}
+        for p in (80, 160)
+    ],
 }
 if folds:
     runs["eth_ucy"] = {"data_dir": eth_dir, "rows": [
