@@ -52,6 +52,24 @@ def prediction_occupancy(scene: Scene, prediction: Prediction, data_config) -> n
     return trajectories_to_occupancy(scene, prediction.trajectories, probs, data_config, stddevs=prediction.stddevs)
 
 
+def own_box_cells(grid, state: EgoState) -> np.ndarray:
+    """bool [H * W]: the cells the ego's current box touches (centre within half a cell diagonal of it).
+
+    Only a window of cells around the ego is measured, so the cost does not grow with the grid.
+    """
+    own_box = np.array([*state.xy, state.heading, state.length, state.width])
+    reach = 0.5 * np.hypot(state.length, state.width) + grid.cell_m
+    ci, cj, _ = grid.cell_of(np.asarray(state.xy, np.float64))
+    k = int(np.ceil(reach / grid.cell_m))
+    rows = np.clip(np.arange(ci - k, ci + k + 1), 0, grid.size - 1)
+    cols = np.clip(np.arange(cj - k, cj + k + 1), 0, grid.size - 1)
+    ii, jj = np.meshgrid(rows, cols, indexing="ij")
+    near = point_box_distance(grid.center_of(ii, jj), own_box) <= grid.cell_m * np.sqrt(0.5)
+    mask = np.zeros(grid.size * grid.size, bool)
+    mask[ii[near] * grid.size + jj[near]] = True
+    return mask
+
+
 class OccupancyPlanner(CandidatePlanner):
     """Scores candidates by the predicted occupancy under the ego footprint (see the module docstring)."""
 
@@ -80,10 +98,8 @@ class OccupancyPlanner(CandidatePlanner):
         )  # [P, 2]
         xy = place_points(pts.astype(np.float32), cands.poses[:, self.check_index].astype(np.float32))  # [M, S, P, 2]
         flat, inside = grid.flat_index(xy)  # [M, S, P]
-        if w.ignore_own_box:  # every cell the ego's current box touches (centre within half a cell diagonal)
-            own_box = np.array([*state.xy, state.heading, state.length, state.width])
-            centres = grid.center_of(flat // grid.size, flat % grid.size)
-            inside &= point_box_distance(centres, own_box) > grid.cell_m * np.sqrt(0.5)
+        if w.ignore_own_box:
+            inside &= ~own_box_cells(grid, state)[flat]
         step = self.prediction_step_of(scene.meta.future_times)  # [S]
         idx = step[None, :, None] * (H * W) + flat  # [M, S, P] into one class's [T * H * W]
         flat_occ = occ.reshape(C, T * H * W)
