@@ -94,7 +94,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--trajectory-classes",
         type=lambda t: tuple(v.strip() for v in t.split(",") if v.strip()),
         default=("pedestrian",),
-        help="comma list of occupancy classes the stopnet predictor also renders from its own trajectory head "
+        help="comma list of occupancy classes or agent types (e.g. cyclist) the stopnet predictor also renders "
+        "from its own trajectory head "
         "(default pedestrian: the bundled crowd model's pedestrian occupancy is not learnt, max p ~ 0.02; "
         "'' = the occupancy head alone)",
     )

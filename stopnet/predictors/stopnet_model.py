@@ -10,12 +10,13 @@ wall times per stage: "points", "encode", "decode", "postprocess", "total" [s] (
 the network is one stage, "network"). Trajectory-only models (M_T) render their occupancy with
 ``stopnet.occupancy.trajectories_to_occupancy``; occupancy-only models (M_O) return no trajectories.
 
-``trajectory_classes`` (M_TO models) names occupancy classes whose grids also get the model's
-own trajectory modes of that class rendered in (the cell-wise max of both heads): for a class the
-occupancy head has learnt poorly, e.g. pedestrians (the 1,500-step ``crowd`` model's pedestrian
-occupancy stayed below p = 0.02 while its trajectory head predicted them; the 8,000-step one
-still collides less with them rendered in, eval/results/closed_loop.md). The rendering is
-O(agents of those classes), timed as "render".
+``trajectory_classes`` (M_TO models) names occupancy classes, or agent types, whose agents get the
+model's own trajectory modes rendered into their occupancy class's grid (the cell-wise max of both
+heads): for what the occupancy head has learnt poorly, e.g. pedestrians (the 1,500-step ``crowd``
+model's pedestrian occupancy stayed below p = 0.02 while its trajectory head predicted them; the
+8,000-step one still collides less with them rendered in, eval/results/closed_loop.md) or cyclists
+(an agent type inside the vehicle class, which the occupancy head loses after about a second). The
+rendering is O(agents selected), timed as "render".
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from stopnet.model.stopnet import StopNet
 from stopnet.occupancy import output_occupancy_class, trajectories_to_occupancy
 from stopnet.prediction import Prediction, register_predictor
 from stopnet.scene import Scene
+from stopnet.types import AGENT_TYPE_NAMES
 
 MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
 RETRAIN = {
@@ -83,12 +85,15 @@ class StopNetPredictor:
         self.checkpoint = checkpoint
         self.cfg = checkpoint.config
         names = self.cfg.data.occupancy_class_names
-        unknown = sorted(set(trajectory_classes) - set(names))
+        in_a_class = {AGENT_TYPE_NAMES[t]: t for t in self.cfg.data.occupancy_class_of()}
+        unknown = sorted(set(trajectory_classes) - set(names) - set(in_a_class))
         if unknown:
             raise CheckpointError(
-                f"trajectory_classes {unknown} are not occupancy classes of this model ({list(names)})"
+                f"trajectory_classes {unknown} are neither occupancy classes ({list(names)}) nor agent types "
+                f"in one ({sorted(in_a_class)}) of this model"
             )
-        self.trajectory_class_ids = np.array([names.index(n) for n in trajectory_classes], np.int64)
+        self.trajectory_class_ids = np.array([names.index(n) for n in trajectory_classes if n in names], np.int64)
+        self.trajectory_type_ids = np.array([in_a_class[n] for n in trajectory_classes if n not in names], np.int64)
         self.device = torch.device(device)
         self.k = k
         self.convolve_stddev = convolve_stddev
@@ -149,7 +154,7 @@ class StopNetPredictor:
             prob = (prob_k / prob_k.sum(-1, keepdim=True).clamp(min=1e-12)).cpu().numpy()
         if out.occupancy_logits is not None:
             occ = torch.sigmoid(out.occupancy_logits[0].float()).cpu().numpy()
-            if traj is not None and self.trajectory_class_ids.size:
+            if traj is not None and (self.trajectory_class_ids.size or self.trajectory_type_ids.size):
                 t5 = time.perf_counter()
                 occ = self._render_classes(scene, occ, traj, prob, std)
                 timing["render"] = time.perf_counter() - t5
@@ -170,15 +175,17 @@ class StopNetPredictor:
     def _render_classes(
         self, scene: Scene, occ: np.ndarray, traj: np.ndarray, prob: np.ndarray, std: np.ndarray
     ) -> np.ndarray:
-        """occ [C, T, H, W] with the ``trajectory_classes`` grids maxed with their agents' rendered modes [A, K, T, 2]."""
+        """occ [C, T, H, W] with the grids of the ``trajectory_classes`` agents maxed with their rendered modes [A, K, T, 2]."""
         d = self.cfg.data
-        rows = np.isin(output_occupancy_class(scene, d), self.trajectory_class_ids) & scene.current_valid
+        cls = output_occupancy_class(scene, d)
+        chosen = np.isin(cls, self.trajectory_class_ids) | np.isin(scene.agent_type, self.trajectory_type_ids)
+        rows = chosen & (cls >= 0) & scene.current_valid
         if not rows.any():
             return occ
         drawn = trajectories_to_occupancy(
             scene.select_agents(rows), traj[rows], prob[rows], d, stddevs=std[rows] if self.convolve_stddev else None
         )
-        c = self.trajectory_class_ids
+        c = np.unique(cls[rows])
         occ[c] = np.maximum(occ[c], drawn[c])
         return occ
 
@@ -202,7 +209,8 @@ def make_stopnet_predictor(
         convolve_stddev: M_T models: convolve the rendered boxes with the waypoint Gaussians (paper Fig. 7).
         fast: use ``stopnet.model.inference.optimize_for_inference`` (bf16 dense part, folded BN).
         data_config: if given, must equal the checkpoint's data config (else CheckpointError).
-        trajectory_classes: occupancy class names also rendered from the trajectory head (module docstring).
+        trajectory_classes: occupancy class or agent type names also rendered from the trajectory head
+            (module docstring).
     """
     path = resolve_model_path(model)
     net, ckpt = load_model(path, device=device)

@@ -66,5 +66,18 @@ def test_trajectory_classes_render_the_trajectory_head_into_those_grids(runs):
     np.testing.assert_array_equal(b.occupancy[0], a.occupancy[0])  # vehicles: the occupancy head alone
     assert (b.occupancy[1] >= a.occupancy[1]).all() and b.occupancy[1].max() > a.occupancy[1].max()
     assert "render" in b.timing
-    with pytest.raises(CheckpointError, match="not occupancy classes"):
+    with pytest.raises(CheckpointError, match="neither occupancy classes"):
         make_predictor("stopnet", model=str(runs["TO"]), trajectory_classes=("bicycle",))
+
+
+def test_trajectory_classes_take_agent_types(runs):
+    """An agent type inside a class (cyclists, in the vehicle class) renders only those agents into that grid."""
+    plain = make_predictor("stopnet", model=str(runs["TO"]))
+    cyclists = make_predictor("stopnet", model=str(runs["TO"]), trajectory_classes=("cyclist",))
+    s = make_scene(11, num_agents=12)
+    s = s.replace(agent_type=np.where(np.arange(s.num_agents) % 3 == 0, 2, s.agent_type).astype(s.agent_type.dtype))
+    a, b = plain.predict(s), cyclists.predict(s).validate(s, name="stopnet")
+    np.testing.assert_array_equal(b.occupancy[1], a.occupancy[1])  # pedestrians: the occupancy head alone
+    assert (b.occupancy[0] >= a.occupancy[0]).all() and b.occupancy[0].max() > a.occupancy[0].max()
+    none = s.replace(agent_type=np.where(s.agent_type == 2, 0, s.agent_type).astype(s.agent_type.dtype))
+    np.testing.assert_array_equal(cyclists.predict(none).occupancy, plain.predict(none).occupancy)
