@@ -93,10 +93,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--trajectory-classes",
         type=lambda t: tuple(v.strip() for v in t.split(",") if v.strip()),
-        default=("pedestrian",),
-        help="comma list of occupancy classes or agent types (e.g. cyclist) the stopnet predictor also renders "
-        "from its own trajectory head "
-        "(default pedestrian: the bundled crowd model's pedestrian occupancy is not learnt, max p ~ 0.02; "
+        default=("pedestrian", "cyclist"),
+        help="comma list of occupancy classes or agent types the stopnet predictor also renders from its own "
+        "trajectory head (default pedestrian,cyclist: the bundled crowd model's occupancy head barely learns "
+        "pedestrians and loses cyclists, inside the vehicle class, after about a second; "
         "'' = the occupancy head alone)",
     )
     p.add_argument("--out", type=Path, default=Path("out/closed_loop"), help="output folder (default out/closed_loop)")
