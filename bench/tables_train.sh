@@ -86,6 +86,9 @@ done
 # The rest of Table II (sparse at 20/40/80 pillars; the road-as-given ablation) and Table I's baselines with the same decoder.
 for P in 80 40 20; do train "sparse${P}_road_o" "$STEPS" "$SIM" --config "$OUT/configs/sparse${P}_road.json" --variant O; done
 for P in 80 160; do train "sparse${P}_o" "$STEPS" "$SIM" --config "$OUT/configs/sparse$P.json" --variant O; done
+# A second seed of raster and sparse 40x40: the run-to-run spread behind Table II's comparison.
+train raster_o_seed1 "$STEPS" "$SIM" --preset "$PRESET" --variant O --model-type raster --seed 1
+train sparse40_road_o_seed1 "$STEPS" "$SIM" --config "$OUT/configs/sparse40_road.json" --variant O --seed 1
 train raster_t "$STEPS" "$SIM" --preset "$PRESET" --variant T --model-type raster
 train pointnet_t "$AC_STEPS" "$SIM" --preset "$PRESET" --variant T --model-type pointnet
 train vectornet_t "$AC_STEPS" "$SIM" --preset "$PRESET" --variant T --model-type vectornet
@@ -110,6 +113,10 @@ runs = {
     + [
         {"label": "Sparse, road points as given (2 m)", "pillars": p, "checkpoint": ck(f"sparse{p}_o")}
         for p in (80, 160)
+    ]
+    + [
+        {"label": "Raster, seed 1", "pillars": None, "checkpoint": ck("raster_o_seed1")},
+        {"label": "Sparse, seed 1", "pillars": 40, "checkpoint": ck("sparse40_road_o_seed1")},
     ],
 }
 if folds:
