@@ -61,8 +61,8 @@ class EpisodeSpec:
         max_steps: policy steps at most (the episode's time budget).
         data_config: DataConfig.to_dict() shared by env, predictor and planner.
         model: StopNet model name or path (for predictor "stopnet").
-        trajectory_classes: occupancy classes the "stopnet" predictor also renders from its
-            trajectory head (``stopnet.predictors.stopnet_model``), e.g. ("pedestrian",).
+        trajectory_classes: occupancy classes or agent types the "stopnet" predictor also renders
+            from its trajectory head (``stopnet.predictors.stopnet_model``), e.g. ("pedestrian", "cyclist").
         device: torch device for learned predictors.
         policy_frequency: planner / action rate [Hz].
         goal_m: route distance to the goal [m].

@@ -134,9 +134,8 @@ def _write(path: Path, blob: bytes, header: dict) -> None:
 
 def copy_checkpoint(src: str | Path, dst: str | Path) -> None:
     """Copy a valid checkpoint to ``dst`` (.safetensors) with the same atomic writes as a save."""
-    src = Path(src).with_suffix(".safetensors")
     load_checkpoint(src)  # refuse to copy a broken checkpoint
-    blob = src.read_bytes()
+    src, blob = _read_weights(src)
     _write(Path(dst), blob, _header(src, blob))
 
 
@@ -196,12 +195,17 @@ def _header(path: Path, blob: bytes) -> dict:
     return header
 
 
-def read_header(path: str | Path) -> dict:
-    """The header (format, model_type, config, anchors, meta, ...) of a checkpoint, without building tensors."""
+def _read_weights(path: str | Path) -> tuple[Path, bytes]:
+    """(the ``.safetensors`` path of a checkpoint named by either file, its bytes); CheckpointError if missing."""
     path = Path(path).with_suffix(".safetensors")
     if not path.is_file():
         raise CheckpointError(f"checkpoint file {path} does not exist")
-    return _header(path, path.read_bytes())
+    return path, path.read_bytes()
+
+
+def read_header(path: str | Path) -> dict:
+    """The header (format, model_type, config, anchors, meta, ...) of a checkpoint, without building tensors."""
+    return _header(*_read_weights(path))
 
 
 def load_checkpoint(path: str | Path, expected_config: ModelConfig | None = None) -> Checkpoint:
@@ -211,10 +215,7 @@ def load_checkpoint(path: str | Path, expected_config: ModelConfig | None = None
         path: ``NAME.safetensors`` (or ``NAME.json``).
         expected_config: when given, the stored config must equal it.
     """
-    path = Path(path).with_suffix(".safetensors")
-    if not path.is_file():
-        raise CheckpointError(f"checkpoint file {path} does not exist")
-    blob = path.read_bytes()
+    path, blob = _read_weights(path)
     try:
         tensors = st_load(blob)
     except (SafetensorError, ValueError, RuntimeError) as e:

@@ -85,15 +85,18 @@ class StopNetPredictor:
         self.checkpoint = checkpoint
         self.cfg = checkpoint.config
         names = self.cfg.data.occupancy_class_names
-        in_a_class = {AGENT_TYPE_NAMES[t]: t for t in self.cfg.data.occupancy_class_of()}
+        class_of = self.cfg.data.occupancy_class_of()  # AgentType id -> class index
+        in_a_class = {AGENT_TYPE_NAMES[t]: t for t in class_of}
         unknown = sorted(set(trajectory_classes) - set(names) - set(in_a_class))
         if unknown:
             raise CheckpointError(
                 f"trajectory_classes {unknown} are neither occupancy classes ({list(names)}) nor agent types "
                 f"in one ({sorted(in_a_class)}) of this model"
             )
-        self.trajectory_class_ids = np.array([names.index(n) for n in trajectory_classes if n in names], np.int64)
-        self.trajectory_type_ids = np.array([in_a_class[n] for n in trajectory_classes if n not in names], np.int64)
+        # A class name selects every agent type in it; an agent type name selects that type.
+        chosen = {t for n in trajectory_classes if n in names for t, c in class_of.items() if c == names.index(n)}
+        chosen |= {in_a_class[n] for n in trajectory_classes if n not in names}
+        self.trajectory_type_ids = np.array(sorted(chosen), np.int64)
         self.device = torch.device(device)
         self.k = k
         self.convolve_stddev = convolve_stddev
@@ -154,7 +157,7 @@ class StopNetPredictor:
             prob = (prob_k / prob_k.sum(-1, keepdim=True).clamp(min=1e-12)).cpu().numpy()
         if out.occupancy_logits is not None:
             occ = torch.sigmoid(out.occupancy_logits[0].float()).cpu().numpy()
-            if traj is not None and (self.trajectory_class_ids.size or self.trajectory_type_ids.size):
+            if traj is not None and self.trajectory_type_ids.size:
                 t5 = time.perf_counter()
                 occ = self._render_classes(scene, occ, traj, prob, std)
                 timing["render"] = time.perf_counter() - t5
@@ -177,9 +180,8 @@ class StopNetPredictor:
     ) -> np.ndarray:
         """occ [C, T, H, W] with the grids of the ``trajectory_classes`` agents maxed with their rendered modes [A, K, T, 2]."""
         d = self.cfg.data
-        cls = output_occupancy_class(scene, d)
-        chosen = np.isin(cls, self.trajectory_class_ids) | np.isin(scene.agent_type, self.trajectory_type_ids)
-        rows = chosen & (cls >= 0) & scene.current_valid
+        cls = output_occupancy_class(scene, d)  # -1 for the ego and types in no class
+        rows = np.isin(scene.agent_type, self.trajectory_type_ids) & (cls >= 0) & scene.current_valid
         if not rows.any():
             return occ
         drawn = trajectories_to_occupancy(
