@@ -11,6 +11,12 @@ a pure function of seed and step). At the end the model is evaluated on the held
 without optimizer state) records the metrics and how it was trained. ``--export NAME`` copies that
 into ``stopnet/models/NAME.*`` so ``make_predictor("stopnet", model=NAME)`` loads it.
 
+Model selection: with ``--eval-every N`` the held-out split is scored every N steps (TensorBoard
+``heldout/*``) and the best model so far, by held-out minADE@``--eval-k`` (occupancy CE for M_O), is
+kept in ``RUN_DIR/best.safetensors`` (its meta names the step and the score); a resumed run reads
+the score to beat from that file. The held-out split is never a test set (ETH/UCY: the other scenes'
+val files), so selecting on it is the usual early stopping.
+
 With P processes and ``--grad-accum G`` the global batch is split into P x G pieces, each with its
 own BatchNorm statistics; so DDP on 2 processes matches 1 process with ``--grad-accum 2``.
 """
@@ -34,7 +40,7 @@ import torch.distributed as dist
 from torch import nn
 from tqdm import tqdm
 
-from stopnet.checkpoint import Checkpoint, copy_checkpoint, load_checkpoint, save_checkpoint
+from stopnet.checkpoint import Checkpoint, copy_checkpoint, load_checkpoint, read_header, save_checkpoint
 from stopnet.cli import run_main
 from stopnet.errors import ConfigError
 from stopnet.metrics import summarize_trajectory_errors, trajectory_errors
@@ -113,6 +119,20 @@ def fit_dataset_anchors(data: TrainData, cfg: ModelConfig, seed: int) -> torch.T
     return torch.from_numpy(fit_anchors(futures, cfg.num_anchors, seed=seed))
 
 
+def selection_score(metrics: dict) -> float | None:
+    """The number ``--eval-every`` minimises: held-out minADE, or occupancy CE for occupancy-only models."""
+    if "model" in metrics:
+        return float(metrics["model"]["minADE"])
+    return metrics.get("occupancy_ce")
+
+
+def _best_score(path: Path) -> float:
+    """The selection score recorded in an existing ``best.safetensors`` (inf if there is none)."""
+    if not path.exists():
+        return math.inf
+    return float(read_header(path)["meta"]["selection"]["score"])
+
+
 def _restore(path: Path, cfg: ModelConfig, model_type: str) -> Checkpoint:
     ckpt = load_checkpoint(path, expected_config=cfg)
     if ckpt.model_type != model_type:
@@ -188,6 +208,26 @@ def train(args: argparse.Namespace) -> dict:
             train_state=state,
         )
 
+    best_path = out_dir / "best.safetensors"
+    select = bool(args.eval_every) and rank == 0 and bool(data.eval)
+    if args.eval_every and not data.eval:
+        raise ConfigError(f"--eval-every needs a held-out split; dataset {args.data!r} has none")
+    best = _best_score(best_path) if (select and ckpt is not None) else math.inf
+
+    def heldout_selection() -> None:
+        nonlocal best
+        metrics = evaluate(model, data.eval, cfg, k=args.eval_k)
+        for key, v in metrics.get("model", {}).items():
+            writer.add_scalar(f"heldout/{key}", v, step)
+        if "occupancy_ce" in metrics:
+            writer.add_scalar("heldout/occupancy_ce", metrics["occupancy_ce"], step)
+        score = selection_score(metrics)
+        if score is not None and score < best:
+            best = score
+            selection = {"step": step, "score": score, "by": "minADE" if "model" in metrics else "occupancy_ce"}
+            checkpoint(best_path, with_optimizer=False, extra={"metrics": metrics, "selection": selection})
+            log.info("step %d: new best held-out %s %.4f -> %s", step, selection["by"], score, best_path)
+
     n = len(data.train)
     bar = tqdm(total=args.steps, initial=step, disable=rank != 0 or args.quiet, desc="train", dynamic_ncols=True)
     t0 = time.time()
@@ -217,6 +257,8 @@ def train(args: argparse.Namespace) -> dict:
             writer.add_scalar("train/grad_norm", grad_norm, step)
             bar.set_postfix(loss=f"{totals['total']:.3g}", ade=f"{totals.get('ade', float('nan')):.2f}")
             bar.update(1)
+            if select and step % args.eval_every == 0:
+                heldout_selection()
             if step % args.ckpt_every == 0 or step == args.steps:
                 checkpoint(last, with_optimizer=True)
         if args.stop_after is not None and step >= args.stop_after:
@@ -283,6 +325,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--eval-fraction", type=float, default=0.1, help="held-out share of sim/womd/av2 scenes (default: 0.1)"
     )
     p.add_argument("--eval-k", type=int, default=6, help="modes scored by the held-out minADE/minFDE (default: 6)")
+    p.add_argument(
+        "--eval-every",
+        type=int,
+        default=0,
+        metavar="N",
+        help="score the held-out split every N steps and keep the best model in RUN_DIR/best.safetensors",
+    )
     p.add_argument("--augment-rotation", action="store_true", help="rotate each scene randomly about its origin")
     p.add_argument("--no-eval", action="store_true", help="skip the held-out evaluation at the end")
     p.add_argument("--export", metavar="NAME", help="copy the final checkpoint to stopnet/models/NAME.*")

@@ -21,12 +21,15 @@
    whose 4 lattice corners lie in one pillar has all its points there (pillars are convex): it adds
    n^2 points at its centre to that pillar's mean and its corners' maximum, with no per-point work
    (about half the box-steps of a pedestrian crowd). The result equals the reference up to
-   floating-point rounding. Positions are held as separate x and y planes at the lattice size.
+   floating-point rounding. On the CPU this whole item, with the pillar sums of item 2, is one numba
+   kernel (``stopnet.model.kernels.agent_pillar_max``; paper preset, 500 agents: the encoder 12.5 ->
+   5.8 ms); elsewhere it is torch ops (``FastPillarEncoder._agent_pillars``).
 4. **Buffer reuse** for the scatter-max output, and ``mallopt`` thresholds so that glibc keeps large
    freed blocks instead of returning them to the OS and page-faulting them in again on every call.
 5. **bf16 weights and activations + channels_last** for the backbone and the occupancy head (the dense,
-   GEMM-bound part; weights are converted once, unlike autocast which re-casts them on every call); the per-agent trajectory decoder stays fp32 (it is cheap, and waypoints need metres of
-   range at centimetre precision). ``tests/baselines/test_inference.py`` checks the tolerance below.
+   GEMM-bound part; weights are converted once, unlike autocast which re-casts them on every call), and
+   for the trajectory decoder's two patch convs (item 7); its FC and MLP stay fp32 (waypoints need
+   metres of range at centimetre precision). ``tests/baselines/test_inference.py`` checks the tolerance below.
 6. **Upsample-and-sum as two GEMMs.** The backbone upsamples every stage's lateral map bilinearly to
    W x H and sums them. Bilinear interpolation is linear and separable (``U_y X U_x^T`` per channel),
    so the sum over stages is ``[U_y1 U_y2 U_y3] @ vstack(X_k U_xk^T)``: one GEMM over the stacked rows
@@ -34,7 +37,11 @@
    for three ``F.interpolate`` calls and two full-resolution adds). The occupancy head's per-step 1 x 1
    conv is likewise one GEMM whose output is already in the [T * C, H * W] layout of the logits (the
    conv's channels_last output needed a 6 ms transposing copy).
-7. Optional ``torch.compile`` of the dense part (``compile=True``; a cold compile takes tens of seconds).
+7. **Patches by a numba kernel** (CPU): the trajectory decoder's bilinear patches are sampled from the
+   bf16 maps straight into the channels-last bf16 input of its first conv
+   (``stopnet.model.kernels.sample_patches_nhwc``), and its two convs run in bf16; ``grid_sample``
+   needed fp32 copies of both 400 x 400 maps and a transposing concatenation.
+8. Optional ``torch.compile`` of the dense part (``compile=True``; a cold compile takes tens of seconds).
 
 Stated tolerance of the bf16 path against fp32 (checked by the tests on random-weight models):
 occupancy probabilities within ``OCCUPANCY_TOLERANCE`` absolute, trajectories within
@@ -49,6 +56,7 @@ import ctypes.util
 import logging
 import time
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -58,6 +66,7 @@ from stopnet.batch import SceneBatch
 from stopnet.model.backbone import ResNetBackbone
 from stopnet.model.config import ModelConfig
 from stopnet.model.frames import agent_pose
+from stopnet.model.kernels import agent_pillar_max, bits_of, call_kernel, kernel_threads, sample_patches_nhwc
 from stopnet.model.output import ModelOutput
 from stopnet.model.patches import agent_state_features, sample_patches
 from stopnet.model.pillars import NUM_AUGMENT, PillarEncoder
@@ -133,11 +142,13 @@ class FastPillarEncoder(nn.Module):
     Args:
         encoder: the trained (eval-mode) PillarEncoder.
         cfg: the model config (point layout, points per side, grid).
+        kernels: on the CPU, compute the agents' part with the numba kernel ``agent_pillar_max``
+            (False: the torch ops of ``_agent_pillars``, which every device runs).
     """
 
-    def __init__(self, encoder: PillarEncoder, cfg: ModelConfig) -> None:
+    def __init__(self, encoder: PillarEncoder, cfg: ModelConfig, kernels: bool = True) -> None:
         super().__init__()
-        self.cfg, self.grid = cfg, encoder.grid
+        self.cfg, self.grid, self.kernels = cfg, encoder.grid, kernels
         fused = encoder.linear
         if isinstance(encoder.norm, nn.BatchNorm1d):
             fused = fuse_linear_bn_eval(encoder.linear, encoder.norm)  # W' [C, F + 4], b' [C]
@@ -166,8 +177,57 @@ class FastPillarEncoder(nn.Module):
         key = i.mul_(g.size).add_(j).add_(scene * (g.size * g.size))
         return key.masked_fill_(~ok, -1.0)
 
+    def _box_steps(self, batch: SceneBatch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Every valid box-step's part of the FC, ``u`` [V, C], and its box: scene, centre cx, cy, box
+        length axis (ax, ay) and width axis (bx, by) [m], each [V]."""
+        hist = batch.agent_history  # [B, A, H, 9]
+        B, A, H, D = hist.shape
+        steps = (batch.agent_history_valid & batch.agent_mask[..., None]).view(-1).nonzero().squeeze(1)  # [V] box-steps
+        state = hist.reshape(-1, D).index_select(0, steps)  # [V, 9]
+        source = agent_source_features(batch, self.cfg).flatten(0, 2).index_select(0, steps)  # [V, F - 2]
+        u = torch.addmm(self.bias, source, self.w_src)  # [V, C]
+        c, s = torch.cos(state[:, HEADING]), torch.sin(state[:, HEADING])
+        box = {"scene": (steps // (A * H)).to(hist.dtype), "cx": state[:, X], "cy": state[:, Y]}
+        box.update(ax=c * state[:, LENGTH], ay=s * state[:, LENGTH], bx=-s * state[:, WIDTH], by=c * state[:, WIDTH])
+        return u, box
+
+    def _lattice_offsets(self, like: torch.Tensor) -> torch.Tensor:
+        """[n] offsets of the lattice points along a box axis, in box units (those of ``agent_box_points``)."""
+        n = self.cfg.points_per_side
+        return (torch.arange(n, device=like.device, dtype=like.dtype) + 0.5) / n - 0.5
+
+    def _agent_pillars_kernel(self, batch: SceneBatch, zmax: torch.Tensor, sums: torch.Tensor) -> None:
+        """The agents' part of the pillar maxima and sums (module docstring, items 2 and 3) by the numba
+        kernel ``agent_pillar_max``, one chunk of box-steps per thread, into zmax [B * M * N, C] and
+        sums [3, B * M * N + 1] (count, x, y) in place."""
+        u, box = self._box_steps(batch)
+        geometry = torch.stack([box[k] for k in ("cx", "cy", "ax", "ay", "bx", "by")], 1)  # [V, 6]
+        chunks = kernel_threads()
+        part_max = zmax[None] if chunks == 1 else torch.full((chunks, *zmax.shape), float("-inf"))
+        part_sums = torch.zeros(chunks, 3, zmax.shape[0])
+        g = self.grid
+        call_kernel(
+            agent_pillar_max,
+            u.numpy(),
+            geometry.numpy(),
+            box["scene"].long().numpy(),
+            self._lattice_offsets(u).numpy(),
+            self.m_xy.numpy(),
+            np.float32(g.half_m),  # float32 like the torch keys (``_keys``)
+            np.float32(g.cell_m),
+            part_max.numpy(),
+            part_sums.numpy(),
+            self.cfg.points_per_side,
+            zmax.shape[1],
+            g.size,
+        )
+        if chunks > 1:
+            torch.amax(part_max, 0, out=zmax)
+        sums[:, :-1] += part_sums.sum(0)
+
     def _agent_pillars(self, batch: SceneBatch) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], list[tuple]]:
-        """The agents' part of the pillar maxima and means (module docstring, items 2 and 3).
+        """The agents' part of the pillar maxima and means (module docstring, items 2 and 3) as torch ops
+        (any device; ``_agent_pillars_kernel`` is the CPU version).
 
         Positions are kept as separate x and y planes (no [..., 2] tensors at the lattice size).
 
@@ -176,18 +236,10 @@ class FastPillarEncoder(nn.Module):
             sums: (keys [P] int64, weight, x [P], y [P]) tuples: every point's share of the pillar counts
                 and position sums (key B * M * N: a point outside the FOV, counted in a discarded slot).
         """
-        cfg, n = self.cfg, self.cfg.points_per_side
-        hist = batch.agent_history  # [B, A, H, 9]
-        B, A, H, D = hist.shape
-        steps = (batch.agent_history_valid & batch.agent_mask[..., None]).view(-1).nonzero().squeeze(1)  # [V] box-steps
-        state = hist.reshape(-1, D).index_select(0, steps)  # [V, 9]
-        source = agent_source_features(batch, cfg).flatten(0, 2).index_select(0, steps)  # [V, F - 2]
-        u = torch.addmm(self.bias, source, self.w_src)  # [V, C]
-        c, s = torch.cos(state[:, HEADING]), torch.sin(state[:, HEADING])
-        # Per box-step: scene, centre, box length axis (along) and width axis (across) [m], each [V].
-        box = {"scene": (steps // (A * H)).to(hist.dtype), "cx": state[:, X], "cy": state[:, Y]}
-        box.update(ax=c * state[:, LENGTH], ay=s * state[:, LENGTH], bx=-s * state[:, WIDTH], by=c * state[:, WIDTH])
-        g = (torch.arange(n, device=hist.device, dtype=hist.dtype) + 0.5) / n - 0.5  # [n] lattice offsets
+        n = self.cfg.points_per_side
+        B = batch.batch_size
+        u, box = self._box_steps(batch)
+        g = self._lattice_offsets(u)
 
         def lattice(rows: torch.Tensor, cols: torch.Tensor, part: dict) -> tuple[torch.Tensor, ...]:
             """x, y [V', r, c] of the points of ``agent_box_points``, (centre + g_a along) + g_b across, and their keys."""
@@ -231,7 +283,15 @@ class FastPillarEncoder(nn.Module):
         batch = densify_roads(batch, cfg.road_point_spacing_m)
         B = batch.batch_size
         C, Q = self.bias.shape[0], g.size * g.size
-        maxima, sums = self._agent_pillars(batch)
+        if self._zmax is None or self._zmax.shape != (B * Q, C) or self._zmax.device != self.bias.device:
+            self._zmax = torch.empty(B * Q, C, device=self.bias.device)
+        zmax = self._zmax.fill_(float("-inf"))  # the scatter-max buffer, reused
+        sums = torch.zeros(3, B * Q + 1, device=self.bias.device)  # counts, x and y sums; the last slot is discarded
+        if self.kernels and zmax.device.type == "cpu":
+            self._agent_pillars_kernel(batch, zmax, sums)
+            maxima, point_sums = [], []
+        else:
+            maxima, point_sums = self._agent_pillars(batch)
         # Road and light points: one point per source.
         scenes = torch.arange(B, device=batch.road_points.device, dtype=batch.road_points.dtype)
         road = (batch.road_points, batch.road_mask, scenes[:, None], road_source_features(batch, cfg))  # [B, R, ...]
@@ -241,20 +301,17 @@ class FastPillarEncoder(nn.Module):
             sel = key >= 0
             k, p = key[sel].long(), xy[sel]
             maxima.append((k, torch.addmm(self.bias, source[sel], self.w_src).addmm_(p, self.m_xy)))
-            sums.append((k, 1.0, p[:, 0], p[:, 1]))
+            point_sums.append((k, 1.0, p[:, 0], p[:, 1]))
         # Pillar counts and means over every point (points outside the FOV land in the last, discarded slot).
-        count, total_x, total_y = torch.zeros(3, B * Q + 1, device=self.bias.device)
-        for key, weight, x, y in sums:
+        count, total_x, total_y = sums
+        for key, weight, x, y in point_sums:
             count.index_add_(0, key, count.new_full(key.shape, weight))
             total_x.index_add_(0, key, x)
             total_y.index_add_(0, key, y)
         count = count[:-1]
         mean = torch.stack([total_x[:-1], total_y[:-1]], -1) / count.clamp(min=1)[:, None]  # [B*Q, 2]
         v = torch.mm(mean, self.w_mean).view(B, Q, C).add_(self.v_centre).view(B * Q, C)  # [B*Q, C]
-        # Scatter-max of u + M xy into a reused buffer, then ReLU(max - v) (0 in empty pillars, whose max is -inf).
-        if self._zmax is None or self._zmax.shape != (B * Q, C) or self._zmax.device != v.device:
-            self._zmax = torch.empty(B * Q, C, device=v.device)
-        zmax = self._zmax.fill_(float("-inf"))
+        # Scatter-max of u + M xy (no concat copy), then ReLU(max - v) (0 in empty pillars, whose max is -inf).
         for keys, z in maxima:
             zmax.scatter_reduce_(0, keys[:, None].expand(-1, C), z, reduce="amax", include_self=True)  # no concat copy
         out = torch.sub(zmax, v).relu_()
@@ -304,14 +361,16 @@ class FastBackbone(nn.Module):
 class InferenceStopNet(nn.Module):
     """An eval-only StopNet with the fast path; ``forward(batch) -> ModelOutput`` like the original (fp32 outputs)."""
 
-    def __init__(self, model: nn.Module, dtype: torch.dtype | None, channels_last: bool, compile: bool) -> None:
+    def __init__(
+        self, model: nn.Module, dtype: torch.dtype | None, channels_last: bool, compile: bool, kernels: bool = True
+    ) -> None:
         super().__init__()
-        self.model = model
+        self.model, self.kernels = model, kernels
         self.cfg: ModelConfig = model.cfg
         self.dtype = dtype
         self.channels_last = channels_last
         self.fast_encoder = (
-            FastPillarEncoder(model.encoder, model.cfg) if isinstance(model.encoder, PillarEncoder) else None
+            FastPillarEncoder(model.encoder, model.cfg, kernels) if isinstance(model.encoder, PillarEncoder) else None
         )
         self.backbone = FastBackbone(model.backbone)
         self._dense = torch.compile(self._dense_impl, dynamic=False) if compile else self._dense_impl
@@ -361,23 +420,61 @@ class InferenceStopNet(nn.Module):
         return logits.float().view(B, head.future_steps, head.num_classes, H, W).transpose(1, 2)
 
     def _agent_features(self, features: torch.Tensor, occ_now: torch.Tensor, batch: SceneBatch) -> torch.Tensor:
-        """``AgentPatchEncoder`` on ``cat([features, occ_now])``: patches sampled from each map separately
-        (fp32 channels_last, where ``grid_sample`` is fastest on CPU) and joined channels-last (the
-        layout its first conv is fastest in), then its convs and FC in fp32 -> [B, A, F]."""
+        """``AgentPatchEncoder`` on ``cat([features, occ_now])`` -> [B, A, F]: patches of both maps joined along
+        channels in the channels-last layout the first conv is fastest in, its two convs in the dense part's
+        dtype (bf16: 1.9 -> 1.2 ms at 500 agents), its FC in fp32."""
         enc = self.model.patch_encoder
         B, A = batch.agent_mask.shape
         origin, heading = agent_pose(batch.agent_history)  # [B, A, 2], [B, A]
-        patches = torch.cat(
-            [
-                sample_patches(m.float(), enc.grid, origin, heading, enc.size, enc.spacing_m).permute(0, 1, 3, 4, 2)
-                for m in (features, occ_now)
-            ],
-            -1,
-        )  # [B, A, P, P, D + C]
-        z = enc.convs(patches.flatten(0, 1).permute(0, 3, 1, 2)).reshape(B, A, -1)  # [B, A, ch * p * p]
+        if self.kernels and features.device.type == "cpu":
+            patches = self._patches_kernel(features, occ_now, origin, heading)
+        else:  # grid_sample per map (fp32 channels_last, where it is fastest), joined channels-last
+            patches = torch.cat(
+                [
+                    sample_patches(m.float(), enc.grid, origin, heading, enc.size, enc.spacing_m).permute(0, 1, 3, 4, 2)
+                    for m in (features, occ_now)
+                ],
+                -1,
+            )  # [B, A, P, P, D + C]
+        conv_dtype = enc.convs[0].weight.dtype  # the dense part's dtype (optimize_for_inference)
+        z = enc.convs(patches.to(conv_dtype).flatten(0, 1).permute(0, 3, 1, 2))  # [B * A, ch, p, p]
+        z = z.float().reshape(B, A, -1)  # [B, A, ch * p * p]
         if enc.with_state:
             z = torch.cat([z, agent_state_features(batch)], -1)
         return enc.fc(z)
+
+    def _patches_kernel(
+        self, features: torch.Tensor, occ_now: torch.Tensor, origin: torch.Tensor, heading: torch.Tensor
+    ) -> torch.Tensor:
+        """The patches of ``sample_patches`` on both maps (channels-last [B, *, H, W], in the dense part's
+        dtype), by the numba kernel ``sample_patches_nhwc``, written once into [B, A, P, P, D + C] of that
+        dtype (channels last): bf16 maps are read and written as bf16, never converted."""
+        enc = self.model.patch_encoder
+        dtype = features.dtype
+        maps = [m.to(dtype).permute(0, 2, 3, 1).contiguous() for m in (features, occ_now)]  # [B, H, W, D_m], no copy
+        B, A = origin.shape[:2]
+        P, g = enc.size, enc.grid
+        offsets = ((torch.arange(P, dtype=torch.float32) - (P - 1) / 2) * enc.spacing_m).numpy()
+        D, C = (m.shape[-1] for m in maps)
+        out = torch.empty(B, A, P, P, D + C, dtype=dtype)
+        origin, heading = origin.float().contiguous(), heading.float().contiguous()
+        kernel_threads()
+        for b in range(B):
+            call_kernel(
+                sample_patches_nhwc,
+                bits_of(maps[0][b].reshape(-1)),
+                bits_of(maps[1][b].reshape(-1)),
+                origin[b].numpy(),
+                heading[b].numpy(),
+                offsets,
+                np.float32(g.half_m),
+                np.float32(g.cell_m),
+                bits_of(out[b].reshape(-1)),
+                D,
+                C,
+                g.size,
+            )
+        return out
 
     @torch.inference_mode()
     def forward(self, batch: SceneBatch, timing: dict[str, float] | None = None) -> ModelOutput:
@@ -419,7 +516,11 @@ class _StageClock:
 
 
 def optimize_for_inference(
-    model: nn.Module, dtype: torch.dtype | None = torch.bfloat16, channels_last: bool = True, compile: bool = False
+    model: nn.Module,
+    dtype: torch.dtype | None = torch.bfloat16,
+    channels_last: bool = True,
+    compile: bool = False,
+    kernels: bool = True,
 ) -> InferenceStopNet:
     """A fast, eval-only copy of a StopNet (or raster) model; the original is left untouched.
 
@@ -429,6 +530,8 @@ def optimize_for_inference(
             rewrites — BN folding, decomposed pillar FC, pruning, buffers — are applied).
         channels_last: run the convolutions in NHWC memory format.
         compile: ``torch.compile`` the dense part (slow first call).
+        kernels: on the CPU, run the per-agent loops as numba kernels (``stopnet.model.kernels``;
+            False: the torch ops that every device runs).
     """
     tune_malloc()
     fast = copy.deepcopy(model).eval()
@@ -440,9 +543,10 @@ def optimize_for_inference(
             fast.backbone,
             fast.occupancy_head,
             None if isinstance(fast.encoder, PillarEncoder) else fast.encoder,
+            None if fast.patch_encoder is None else fast.patch_encoder.convs,
         ):
             if part is not None:
                 part.to(dtype)
     if channels_last:
         fast = fast.to(memory_format=torch.channels_last)
-    return InferenceStopNet(fast, dtype, channels_last, compile).eval()
+    return InferenceStopNet(fast, dtype, channels_last, compile, kernels).eval()

@@ -84,6 +84,34 @@ def test_final_checkpoint_records_metrics_and_exports(setup, tmp_path):
     assert (tmp_path / "runs").exists() is False
 
 
+def test_eval_every_keeps_the_best_heldout_model_across_a_resume(setup, tmp_path):
+    data, cfg = setup
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    common = ("--steps", "6", "--ckpt-every", "2", "--eval-every", "1")
+    assert train.main(_args(data, cfg, full, *common)) == 0
+    best = load_checkpoint(full / "best.safetensors")
+    sel = best.meta["selection"]
+    assert sel["by"] == "minADE" and 1 <= sel["step"] <= 6 and best.meta["steps"] == sel["step"]
+    # The recorded score is the held-out minADE of exactly the stored weights, and no worse than the final model's.
+    assert sel["score"] == best.meta["metrics"]["model"]["minADE"]
+    assert sel["score"] <= load_checkpoint(full / "model.safetensors").meta["metrics"]["model"]["minADE"]
+    # Killed after step 5 (last checkpoint at 4): the resumed run must end with the same best model.
+    assert train.main(_args(data, cfg, cut, *common, "--stop-after", "5")) == 0
+    assert train.main(_args(data, cfg, cut, *common, "--resume")) == 0
+    again = load_checkpoint(cut / "best.safetensors")
+    assert again.meta["selection"] == sel
+    for k in best.state_dict:
+        torch.testing.assert_close(again.state_dict[k], best.state_dict[k], rtol=0, atol=0, msg=k)
+
+
+def test_eval_every_needs_a_heldout_split(setup, tmp_path):
+    data, cfg = setup
+    from stopnet.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="--eval-every needs a held-out split"):
+        train.main(_args(data, cfg, tmp_path / "run", "--steps", "2", "--eval-every", "1", "--eval-fraction", "0"))
+
+
 def test_resume_refuses_other_config(setup, tmp_path):
     data, cfg = setup
     out = tmp_path / "run"

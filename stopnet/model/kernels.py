@@ -1,0 +1,292 @@
+"""Numba CPU kernels for the two per-agent loops of the inference fast path (``stopnet.model.inference``).
+
+Both loops do a few hundred operations per agent. As chains of torch ops they pay for a full pass
+over memory (and an allocation) at every step; a compiled loop keeps each agent's numbers in
+registers and writes each output once:
+
+* ``agent_pillar_max`` — the agents' share of the pillar encoder: the lattice points of every box at
+  every history step, their pillar keys, the exact pruning of ``inference`` item 3, the scatter-max
+  of ``u_s + M xy`` and the pillar counts and position sums. Paper preset, 500 agents (5,470
+  box-steps), 2 threads: 12.5 -> 5.8 ms for the whole pillar encoder.
+* ``sample_patches_nhwc`` — the bilinear 11 x 11 patches of the trajectory decoder, read from and written in
+  the dense part's dtype (bf16: no fp32 copy of the 400 x 400 maps) straight into the channels-last
+  layout the first patch conv reads. 500 agents, 32 + 2 channels: 2.2 ms, vs 3.6-4.4 ms for
+  ``grid_sample`` on the 32 feature channels alone, before its transposes and concatenation.
+
+Kernels are compiled per shape (channels, grid size and points per side are literal arguments,
+``numba.literally``, so LLVM sees constant loop bounds and vectorises the channel loops: 2x on the
+patch kernel) on first use, and cached on disk (``cache=True``: beside this file, or in
+``$NUMBA_CACHE_DIR``), so a later process loads them in well under a second.
+Indices are unsigned where they can be: numba wraps negative indices, and the check on every
+access had cost another 2x. ``tests/baselines/test_kernels.py`` compares both with the torch versions.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numba
+import numpy as np
+import torch
+from llvmlite import ir
+from numba.core import types
+from numba.extending import intrinsic, overload
+
+# Numba's OpenMP threading layer aborts a process that forks after using it (the closed-loop
+# harness forks its workers); "forksafe" takes TBB if installed, else numba's own workqueue.
+if "NUMBA_THREADING_LAYER" not in os.environ:
+    numba.config.THREADING_LAYER = "forksafe"
+
+_NJIT = {"nogil": True, "error_model": "numpy", "cache": True}
+
+
+def kernel_threads() -> int:
+    """Threads of the parallel kernels: torch's thread count (so a worker limited to one thread stays at
+    one), capped by numba's; sets numba's count for the calling thread and returns it."""
+    n = max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
+    numba.set_num_threads(n)
+    return n
+
+
+# ---------------------------------------------------------------------- bfloat16 as uint16 bits
+@intrinsic
+def _f32_from_bits(typingctx, bits):
+    """float32 with the bit pattern of a uint32 (an LLVM bitcast; numba has no scalar view)."""
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.FloatType())
+
+    return types.float32(types.uint32), codegen
+
+
+@intrinsic
+def _bits_from_f32(typingctx, value):
+    """The uint32 bit pattern of a float32."""
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.IntType(32))
+
+    return types.uint32(types.float32), codegen
+
+
+def _load(m, i):
+    """m[i] as float32; a uint16 array holds bfloat16 bit patterns (``torch.Tensor.view(torch.int16)``)."""
+
+
+@overload(_load)
+def _load_impl(m, i):
+    if m.dtype == types.uint16:
+        return lambda m, i: _f32_from_bits(np.uint32(m[i]) << np.uint32(16))
+    return lambda m, i: np.float32(m[i])
+
+
+def _store(out, i, value):
+    """out[i] = value (float32); into a uint16 array as bfloat16, rounded to nearest even like torch."""
+
+
+@overload(_store)
+def _store_impl(out, i, value):
+    if out.dtype == types.uint16:
+
+        def store_bf16(out, i, value):
+            b = _bits_from_f32(value)
+            out[i] = np.uint16((b + np.uint32(0x7FFF) + ((b >> np.uint32(16)) & np.uint32(1))) >> np.uint32(16))
+
+        return store_bf16
+
+    def store_f32(out, i, value):
+        out[i] = value
+
+    return store_f32
+
+
+_ENTRY_POINTS: dict[tuple, object] = {}
+
+
+def call_kernel(kernel, *args) -> None:
+    """``kernel(*args)`` through the compiled code for these argument types and literal ints.
+
+    Numba's dispatcher re-resolves ``numba.literally`` arguments on every call (18.6 ms per call
+    measured here, vs 4.6 us through the compiled entry point), so the entry point is looked up
+    once per (kernel, argument types, literal values) and reused."""
+    sig = tuple(types.literal(a) if isinstance(a, int) else numba.typeof(a) for a in args)
+    entry = _ENTRY_POINTS.get((kernel, sig))
+    if entry is None:
+        kernel(*args)  # compiles, or loads from the disk cache, and runs
+        _ENTRY_POINTS[(kernel, sig)] = kernel.overloads[sig].entry_point
+        return
+    entry(*args)
+
+
+def bits_of(t: torch.Tensor) -> np.ndarray:
+    """A tensor's memory as the numpy array the kernels read: uint16 bit patterns for bfloat16, else itself."""
+    return t.view(torch.int16).numpy().view(np.uint16) if t.dtype == torch.bfloat16 else t.numpy()
+
+
+# ---------------------------------------------------------------------- pillar encoder
+@numba.njit(inline="always", **_NJIT)
+def _pillar_key(x, y, scene, half, inv_cell, size):
+    """Flat key (scene * size + i) * size + j of the pillar holding (x, y); -1 outside the FOV."""
+    fj = (x + half) * inv_cell
+    fi = (y + half) * inv_cell
+    if fj < 0.0 or fj >= size or fi < 0.0 or fi >= size:
+        return -1
+    return (scene * size + int(fi)) * size + int(fj)
+
+
+@numba.njit(**_NJIT)
+def _max_into(zmax, k, u, v, x, y, m_xy, channels):
+    """zmax[k] = max(zmax[k], u[v] + x * m_xy[0] + y * m_xy[1]) over ``channels`` (a literal)."""
+    numba.literally(channels)
+    k, v = np.uint64(k), np.uint64(v)
+    for ch in range(np.uint64(channels)):
+        zmax[k, ch] = max(zmax[k, ch], u[v, ch] + x * m_xy[0, ch] + y * m_xy[1, ch])
+
+
+@numba.njit(**_NJIT)
+def _scatter_box_steps(
+    u, box, scene, offsets, m_xy, half, cell, zmax, count, sum_x, sum_y, start, stop, n, channels, size
+):
+    """``agent_pillar_max`` for box-steps start .. stop - 1 into one chunk's buffers."""
+    numba.literally(n)
+    numba.literally(size)
+    inv_cell = np.float32(1.0) / cell
+    area = np.float32(n * n)
+    keys = np.empty((n, n), np.int64)
+    xs = np.empty((n, n), np.float32)
+    ys = np.empty((n, n), np.float32)
+    lo, hi = offsets[0], offsets[n - 1]
+    for v in range(start, stop):
+        cx, cy, ax, ay, bx, by = box[v, 0], box[v, 1], box[v, 2], box[v, 3], box[v, 4], box[v, 5]
+        sv = scene[v]
+        k = _pillar_key(cx + lo * ax + lo * bx, cy + lo * ay + lo * by, sv, half, inv_cell, size)
+        if (
+            k >= 0
+            and k == _pillar_key(cx + lo * ax + hi * bx, cy + lo * ay + hi * by, sv, half, inv_cell, size)
+            and k == _pillar_key(cx + hi * ax + lo * bx, cy + hi * ay + lo * by, sv, half, inv_cell, size)
+            and k == _pillar_key(cx + hi * ax + hi * bx, cy + hi * ay + hi * by, sv, half, inv_cell, size)
+        ):  # one pillar: n^2 points at the centre on average, the maximum at a corner
+            count[k] += area
+            sum_x[k] += area * cx
+            sum_y[k] += area * cy
+            for ga in (lo, hi):
+                for gb in (lo, hi):
+                    _max_into(zmax, k, u, v, cx + ga * ax + gb * bx, cy + ga * ay + gb * by, m_xy, channels)
+            continue
+        for r in range(n):
+            px, py = cx + offsets[r] * ax, cy + offsets[r] * ay
+            for c in range(n):
+                x = px + offsets[c] * bx
+                y = py + offsets[c] * by
+                k = _pillar_key(x, y, sv, half, inv_cell, size)
+                keys[r, c], xs[r, c], ys[r, c] = k, x, y
+                if k >= 0:
+                    count[k] += 1.0
+                    sum_x[k] += x
+                    sum_y[k] += y
+        for r in range(n):
+            for c in range(n):
+                k = keys[r, c]
+                if k < 0:
+                    continue
+                if 0 < r < n - 1 and keys[r - 1, c] == k and keys[r + 1, c] == k:
+                    continue
+                if 0 < c < n - 1 and keys[r, c - 1] == k and keys[r, c + 1] == k:
+                    continue
+                _max_into(zmax, k, u, v, xs[r, c], ys[r, c], m_xy, channels)
+
+
+@numba.njit(parallel=True, **_NJIT)
+def agent_pillar_max(u, box, scene, offsets, m_xy, half, cell, zmax, sums, n, channels, size) -> None:
+    """Scatter the agents' pillar candidates into ``zmax`` and their points into ``sums``, in place.
+
+    Box-step v's lattice point (r, c) lies at ``centre + offsets[r] * along + offsets[c] * across``;
+    its candidate is ``u[v] + x * m_xy[0] + y * m_xy[1]``. A point enters the maximum only if it is
+    not strictly between two neighbours in its pillar along either lattice axis (the pruning of
+    ``stopnet.model.inference``, item 3); a box-step whose 4 corners share a pillar has all its
+    points there (pillars are convex) and enters with its corners only. Every point inside the FOV
+    enters the counts and sums. The box-steps are split into J contiguous chunks, one per thread,
+    each with its own buffers (the caller reduces them: max of ``zmax``, sum of ``sums``).
+
+    Args:
+        u: float32 [V, C] per box-step part of the folded FC.
+        box: float32 [V, 6] centre x, y, along-axis x, y (length), across-axis x, y (width) [m].
+        scene: int64 [V] scene of each box-step.
+        offsets: float32 [n] lattice offsets in box units, (k + 0.5) / n - 0.5.
+        m_xy: float32 [2, C] the position part of the folded FC.
+        half, cell: float32 half width and cell size of the pillar grid [m].
+        zmax: float32 [J, B * size^2, C] running maxima per chunk.
+        sums: float32 [J, 3, B * size^2] point counts, x sums and y sums per chunk.
+        n, channels, size: points per side, C, pillars per side (compile-time constants).
+    """
+    numba.literally(n)
+    numba.literally(channels)
+    numba.literally(size)
+    J, V = zmax.shape[0], u.shape[0]
+    for j in numba.prange(J):
+        first, last = j * V // J, (j + 1) * V // J
+        _scatter_box_steps(
+            u, box, scene, offsets, m_xy, half, cell, zmax[j], sums[j, 0], sums[j, 1], sums[j, 2], first, last,
+            n, channels, size,
+        )  # fmt: skip
+
+
+# ---------------------------------------------------------------------- trajectory-decoder patches
+@numba.njit(**_NJIT)
+def _bilinear_into(m, channels, size, fx, fy, out, o):
+    """out[o:o + channels] = the flat channels-last map m sampled bilinearly at pixel (fx, fy), zeros outside."""
+    numba.literally(channels)
+    numba.literally(size)
+    x0, y0 = int(math.floor(fx)), int(math.floor(fy))
+    wx, wy = np.float32(fx - x0), np.float32(fy - y0)
+    zero, one = np.float32(0.0), np.float32(1.0)
+    # Corners outside the map get weight 0 (padding_mode="zeros") and read a clamped pixel.
+    xa, xb = min(max(x0, 0), size - 1), min(max(x0 + 1, 0), size - 1)
+    ya, yb = min(max(y0, 0), size - 1), min(max(y0 + 1, 0), size - 1)
+    wxa = (one - wx) if 0 <= x0 < size else zero
+    wxb = wx if 0 <= x0 + 1 < size else zero
+    wya = (one - wy) if 0 <= y0 < size else zero
+    wyb = wy if 0 <= y0 + 1 < size else zero
+    w00, w01, w10, w11 = wya * wxa, wya * wxb, wyb * wxa, wyb * wxb
+    i00, i01 = np.uint64((ya * size + xa) * channels), np.uint64((ya * size + xb) * channels)
+    i10, i11 = np.uint64((yb * size + xa) * channels), np.uint64((yb * size + xb) * channels)
+    o = np.uint64(o)
+    for ch in range(np.uint64(channels)):
+        top = w00 * _load(m, i00 + ch) + w01 * _load(m, i01 + ch)
+        _store(out, o + ch, top + (w10 * _load(m, i10 + ch) + w11 * _load(m, i11 + ch)))
+
+
+@numba.njit(parallel=True, **_NJIT)
+def sample_patches_nhwc(features, occupancy, origin, heading, offsets, half, cell, out, D, C, size) -> None:
+    """Bilinear patches of two channels-last maps around every agent, joined along channels into ``out``.
+
+    Equals ``torch.nn.functional.grid_sample(mode="bilinear", padding_mode="zeros",
+    align_corners=False)`` at the points of ``stopnet.model.patches.sample_patches``: patch row r
+    runs along the agent's left, column c along its heading, ``offsets[k]`` metres from its centre.
+    Agents are split over the threads. Maps and output are float32, or uint16 holding bfloat16
+    (``bits_of``), computed in float32.
+
+    Args:
+        features: [size * size * D] and occupancy: [size * size * C], flat channels-last maps of one scene.
+        origin: float32 [A, 2] agent positions, heading: float32 [A] agent headings (scene frame).
+        offsets: float32 [P] point offsets [m].
+        half, cell: float32 half width and cell size of the maps' grid [m].
+        out: [A * P * P * (D + C)], the patches [A, P, P, D + C] flat.
+        D, C: channels of the two maps; size: cells per side (compile-time constants).
+    """
+    numba.literally(D)
+    numba.literally(C)
+    numba.literally(size)
+    P = offsets.shape[0]
+    half_pixel = np.float32(0.5)
+    for a in numba.prange(origin.shape[0]):
+        c, s = np.float32(math.cos(heading[a])), np.float32(math.sin(heading[a]))
+        for r in range(P):
+            for q in range(P):
+                lx, ly = offsets[q], offsets[r]
+                fx = (c * lx - s * ly + origin[a, 0] + half) / cell - half_pixel  # pixels, align_corners=False
+                fy = (s * lx + c * ly + origin[a, 1] + half) / cell - half_pixel
+                o = ((a * P + r) * P + q) * (D + C)
+                _bilinear_into(features, D, size, fx, fy, out, o)
+                _bilinear_into(occupancy, C, size, fx, fy, out, o + D)

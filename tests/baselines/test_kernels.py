@@ -1,0 +1,117 @@
+"""The numba kernels of the inference fast path equal the torch code they replace."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from stopnet.batch import collate_scenes
+from stopnet.grid import Grid
+from stopnet.model.config import model_preset
+from stopnet.model.inference import FastPillarEncoder
+from stopnet.model.kernels import bits_of, call_kernel, sample_patches_nhwc
+from stopnet.model.patches import sample_patches
+from stopnet.model.points import build_points
+from stopnet.model.registry import build_model
+
+
+def _encoder_model(preset: str, seed: int) -> nn.Module:
+    torch.manual_seed(seed)
+    cfg = model_preset(preset)
+    m = build_model("stopnet", cfg, anchors=torch.randn(cfg.num_anchors, cfg.data.future_steps, 2))
+    norm = m.encoder.norm
+    norm.running_mean.uniform_(-0.5, 0.5)
+    norm.running_var.uniform_(0.5, 2.0)
+    return m.eval()
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("seed,fov_scale,preset", [(0, 1.0, "small"), (1, 1.4, "small"), (2, 1.0, "paper")])
+def test_pillar_kernel_equals_torch_path_and_reference(scene_maker, seed, fov_scale, preset, threads):
+    model = _encoder_model(preset, seed)
+    cfg = model.cfg
+    scenes = [scene_maker(60, cfg.data, seed=seed + k) for k in range(2)]
+    if fov_scale != 1.0:  # some boxes straddle or leave the FOV
+        scenes = [s.replace(agent_history=s.agent_history * fov_scale) for s in scenes]
+    batch = collate_scenes(scenes)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)  # the kernel splits the box-steps into one chunk per thread
+    try:
+        kernel = FastPillarEncoder(model.encoder, cfg, kernels=True)(batch)
+    finally:
+        torch.set_num_threads(before)
+    torch_ops = FastPillarEncoder(model.encoder, cfg, kernels=False)(batch)
+    with torch.no_grad():
+        ref = model.encoder(build_points(batch, cfg))
+    torch.testing.assert_close(kernel, torch_ops, atol=2e-5, rtol=1e-5)
+    torch.testing.assert_close(kernel, ref, atol=1e-4, rtol=1e-4)
+    assert (ref > 0).float().mean() > 0.001  # some pillars are occupied
+
+
+def _patches_by_kernel(features, occupancy, grid, origin, heading, size, spacing):
+    """[A, P, P, D + C] patches of channels-last maps [H, W, D], [H, W, C] in their dtype."""
+    D, C = features.shape[-1], occupancy.shape[-1]
+    offsets = ((torch.arange(size, dtype=torch.float32) - (size - 1) / 2) * spacing).numpy()
+    out = torch.empty(origin.shape[0], size, size, D + C, dtype=features.dtype)
+    call_kernel(
+        sample_patches_nhwc,
+        bits_of(features.reshape(-1)),
+        bits_of(occupancy.reshape(-1)),
+        origin.numpy(),
+        heading.numpy(),
+        offsets,
+        np.float32(grid.half_m),
+        np.float32(grid.cell_m),
+        bits_of(out.reshape(-1)),
+        D,
+        C,
+        grid.size,
+    )
+    return out
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_patch_kernel_equals_grid_sample(dtype):
+    g = torch.Generator().manual_seed(0)
+    grid = Grid(size=50, fov_m=20.0)
+    D, C, A, P, spacing = 8, 2, 40, 11, 1.0
+    features = torch.randn(grid.size, grid.size, D, generator=g).to(dtype)
+    occupancy = (torch.rand(grid.size, grid.size, C, generator=g) > 0.7).to(dtype)
+    # Agents anywhere, including near and beyond the border (their patches are partly zero padding).
+    origin = (torch.rand(A, 2, generator=g) - 0.5) * 2.6 * grid.half_m
+    heading = (torch.rand(A, generator=g) - 0.5) * 2 * np.pi
+    got = _patches_by_kernel(features, occupancy, grid, origin, heading, P, spacing)
+    maps = torch.cat([features, occupancy], -1).float().permute(2, 0, 1)[None]  # [1, D + C, H, W]
+    want = sample_patches(maps, grid, origin[None], heading[None], P, spacing)[0].permute(0, 2, 3, 1)  # [A, P, P, D+C]
+    if dtype == torch.bfloat16:  # computed in fp32 from the same bf16 values, rounded once
+        want = want.to(torch.bfloat16)
+        torch.testing.assert_close(got.float(), want.float(), atol=1e-2, rtol=8e-3)
+    else:
+        torch.testing.assert_close(got, want, atol=1e-4, rtol=1e-4)  # pixel coordinates rounded differently
+    assert (want.float().abs() > 0).any() and (want.float() == 0).any()  # real values and padding both seen
+
+
+def _sample_ones() -> float:
+    features, occupancy = torch.ones(20, 20, 4), torch.zeros(20, 20, 1)
+    out = _patches_by_kernel(features, occupancy, Grid(size=20, fov_m=20.0), torch.zeros(3, 2), torch.zeros(3), 5, 1.0)
+    return float(out[..., :4].mean())
+
+
+def _sample_in_child(conn) -> None:
+    conn.send(_sample_ones())
+
+
+def test_parallel_kernels_survive_fork():
+    """The closed-loop harness forks workers: a process that ran a parallel kernel must fork safely
+    (numba's OpenMP layer would abort the child)."""
+    assert _sample_ones() == pytest.approx(1.0)  # run the parallel kernel here first
+    parent, child = mp.get_context("fork").Pipe()
+    proc = mp.get_context("fork").Process(target=_sample_in_child, args=(child,))
+    proc.start()
+    proc.join(60)
+    assert proc.exitcode == 0
+    assert parent.recv() == pytest.approx(1.0)
