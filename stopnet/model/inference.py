@@ -66,7 +66,14 @@ from stopnet.batch import SceneBatch
 from stopnet.model.backbone import ResNetBackbone
 from stopnet.model.config import ModelConfig
 from stopnet.model.frames import agent_pose
-from stopnet.model.kernels import agent_pillar_max, bits_of, call_kernel, kernel_threads, sample_patches_nhwc
+from stopnet.model.kernels import (
+    agent_pillar_max,
+    bits_of,
+    call_kernel,
+    kernel_threads,
+    render_boxes_hard,
+    sample_patches_nhwc,
+)
 from stopnet.model.output import ModelOutput
 from stopnet.model.patches import agent_state_features, sample_patches
 from stopnet.model.pillars import NUM_AUGMENT, PillarEncoder
@@ -77,7 +84,7 @@ from stopnet.model.points import (
     light_source_features,
     road_source_features,
 )
-from stopnet.model.render import current_occupancy
+from stopnet.model.render import RENDER_EPS_M, current_boxes_and_layers, current_occupancy
 from stopnet.model.trajectory_head import decode_to_scene
 from stopnet.scene import HEADING, LENGTH, WIDTH, X, Y
 
@@ -397,11 +404,24 @@ class InferenceStopNet(nn.Module):
         if self.fast_encoder is None:
             x = model.encoder(x)  # raster stem
         features = self.backbone(x)  # [B, D, H, W]
-        occ_now = current_occupancy(batch, self.cfg.data).to(dtype)  # [B, C, H, W]
+        occ_now = self._current_occupancy(batch).to(dtype)  # [B, C, H, W]
         if self.channels_last:
             occ_now = occ_now.contiguous(memory_format=torch.channels_last)
         logits = None if model.occupancy_head is None else self._occupancy(features, occ_now)
         return features, occ_now, logits
+
+    def _current_occupancy(self, batch: SceneBatch) -> torch.Tensor:
+        """``current_occupancy`` (bool [B, C, H, W]); on the CPU by the numba kernel ``render_boxes_hard``
+        (500 agents: each box over its own cells, not the largest box's window)."""
+        data = self.cfg.data
+        if not (self.kernels and batch.agent_history.device.type == "cpu"):
+            return current_occupancy(batch, data)
+        boxes, layer = current_boxes_and_layers(batch, data)
+        g = data.occupancy_grid
+        out = torch.zeros(batch.batch_size, data.num_occupancy_classes, g.size, g.size, dtype=torch.bool)
+        args = (np.float32(g.half_m), np.float32(g.cell_m), np.float32(RENDER_EPS_M), out.numpy())
+        render_boxes_hard(boxes.float().contiguous().numpy(), layer.contiguous().numpy(), *args)
+        return out
 
     def _occupancy(self, features: torch.Tensor, occ_now: torch.Tensor) -> torch.Tensor:
         """``OccupancyHead`` on ``cat([features, occ_now])`` with its first conv split by input channel

@@ -290,3 +290,49 @@ def sample_patches_nhwc(features, occupancy, origin, heading, offsets, half, cel
                 o = ((a * P + r) * P + q) * (D + C)
                 _bilinear_into(features, D, size, fx, fy, out, o)
                 _bilinear_into(occupancy, C, size, fx, fy, out, o + D)
+
+
+# ---------------------------------------------------------------------- current occupancy
+@numba.njit(**_NJIT)
+def render_boxes_hard(boxes, layer, half, cell, eps, out) -> None:
+    """Rasterise oriented boxes into bool grids in place: ``stopnet.model.render.render_boxes`` (hard mode)
+    with the same float32 separating-axis test, one box at a time over its own bounding cells only
+    (the torch version tests every box on the window of the largest box).
+
+    Args:
+        boxes: float32 [B, N, 5] (x, y, heading, length, width) [m, rad].
+        layer: int64 [B, N] target layer, < 0 skips the box.
+        half, cell, eps: float32 grid half width, cell size and the touching tolerance [m].
+        out: bool [B, L, S, S], set where a box overlaps a cell with positive area.
+    """
+    S = out.shape[2]
+    hc = cell / np.float32(2.0)
+    for b in range(boxes.shape[0]):
+        for n in range(boxes.shape[1]):
+            k = layer[b, n]
+            if k < 0:
+                continue
+            x, y, h, hl, hw = boxes[b, n, 0], boxes[b, n, 1], boxes[b, n, 2], boxes[b, n, 3] / 2, boxes[b, n, 4] / 2
+            c, s = np.float32(math.cos(h)), np.float32(math.sin(h))
+            ex, ey = abs(c) * hl + abs(s) * hw, abs(s) * hl + abs(c) * hw
+            proj = hc * (abs(c) + abs(s))
+            j0, j1 = (
+                max(int(math.floor((x - ex + half) / cell)), 0),
+                min(int(math.floor((x + ex + half) / cell)), S - 1),
+            )
+            i0, i1 = (
+                max(int(math.floor((y - ey + half) / cell)), 0),
+                min(int(math.floor((y + ey + half) / cell)), S - 1),
+            )
+            for i in range(i0, i1 + 1):
+                dy = np.float32(i + 0.5) * cell - half - y
+                for j in range(j0, j1 + 1):
+                    dx = np.float32(j + 0.5) * cell - half - x
+                    u, v = dx * c + dy * s, -dx * s + dy * c
+                    if (
+                        hc + ex - abs(dx) > eps
+                        and hc + ey - abs(dy) > eps
+                        and hl + proj - abs(u) > eps
+                        and hw + proj - abs(v) > eps
+                    ):
+                        out[b, k, i, j] = True

@@ -18,7 +18,7 @@ from stopnet.grid import Grid
 from stopnet.scene import HEADING, LENGTH, WIDTH, X, Y
 from stopnet.types import AgentType
 
-_EPS = 1e-6  # [m] touching is not overlapping (same as stopnet.occupancy)
+RENDER_EPS_M = 1e-6  # [m] touching is not overlapping (same as stopnet.occupancy)
 
 
 def occupancy_class_lut(cfg: DataConfig, device: torch.device | str = "cpu") -> torch.Tensor:
@@ -109,7 +109,7 @@ def render_boxes(
     if not soft:
         ok = inside
         for m in sat:
-            ok = ok & (m > _EPS)
+            ok = ok & (m > RENDER_EPS_M)
         out = torch.zeros(out_numel, dtype=torch.bool, device=device)
         out[flat[ok]] = True
         return out.reshape(B, num_layers, S, S)
@@ -139,13 +139,17 @@ def last_extent(agent_history: torch.Tensor, agent_history_valid: torch.Tensor) 
     return torch.where((last >= 0)[..., None], ext[:, :, 0], torch.ones_like(ext[:, :, 0]))
 
 
-def current_occupancy(batch, cfg: DataConfig, grid: Grid | None = None) -> torch.Tensor:
-    """bool [B, C, H, W]: current agent boxes per occupancy class (equals stopnet.occupancy.current_occupancy)."""
-    grid = grid or cfg.occupancy_grid
+def current_boxes_and_layers(batch, cfg: DataConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """The boxes [B, A, 5] at t = 0 and their occupancy layer [B, A] (-1: not drawn) of ``current_occupancy``."""
     cls = occupancy_class_lut(cfg, batch.agent_type.device)[batch.agent_type]  # [B, A]
     valid = batch.agent_mask & batch.agent_history_valid[:, :, -1] & (cls >= 0)
-    layer = torch.where(valid, cls, -1)
-    return render_boxes(current_boxes(batch.agent_history), layer, cfg.num_occupancy_classes, grid)
+    return current_boxes(batch.agent_history), torch.where(valid, cls, -1)
+
+
+def current_occupancy(batch, cfg: DataConfig, grid: Grid | None = None) -> torch.Tensor:
+    """bool [B, C, H, W]: current agent boxes per occupancy class (equals stopnet.occupancy.current_occupancy)."""
+    boxes, layer = current_boxes_and_layers(batch, cfg)
+    return render_boxes(boxes, layer, cfg.num_occupancy_classes, grid or cfg.occupancy_grid)
 
 
 def future_occupancy(batch, cfg: DataConfig, grid: Grid | None = None) -> torch.Tensor:

@@ -12,11 +12,12 @@ from torch import nn
 from stopnet.batch import collate_scenes
 from stopnet.grid import Grid
 from stopnet.model.config import model_preset
-from stopnet.model.inference import FastPillarEncoder
-from stopnet.model.kernels import bits_of, call_kernel, sample_patches_nhwc
+from stopnet.model.inference import FastPillarEncoder, optimize_for_inference
+from stopnet.model.kernels import bits_of, call_kernel, render_boxes_hard, sample_patches_nhwc
 from stopnet.model.patches import sample_patches
 from stopnet.model.points import build_points
 from stopnet.model.registry import build_model
+from stopnet.model.render import RENDER_EPS_M, current_occupancy, render_boxes
 
 
 def _encoder_model(preset: str, seed: int) -> nn.Module:
@@ -115,3 +116,33 @@ def test_parallel_kernels_survive_fork():
     proc.join(60)
     assert proc.exitcode == 0
     assert parent.recv() == pytest.approx(1.0)
+
+
+def test_box_kernel_equals_torch_renderer():
+    g = torch.Generator().manual_seed(1)
+    grid = Grid(size=80, fov_m=32.0)
+    B, N, L = 2, 300, 3
+    xy = (torch.rand(B, N, 2, generator=g) - 0.5) * 40.0  # some boxes partly or wholly outside
+    heading = (torch.rand(B, N, 1, generator=g) - 0.5) * 2 * np.pi
+    size = torch.rand(B, N, 2, generator=g) * torch.tensor([5.0, 2.0]) + 0.05  # pedestrians to trucks
+    boxes = torch.cat([xy, heading, size], -1)
+    layer = torch.randint(-1, L, (B, N), generator=g)
+    want = render_boxes(boxes, layer, L, grid)
+    got = torch.zeros(B, L, grid.size, grid.size, dtype=torch.bool)
+    render_boxes_hard(
+        boxes.numpy(),
+        layer.numpy(),
+        np.float32(grid.half_m),
+        np.float32(grid.cell_m),
+        np.float32(RENDER_EPS_M),
+        got.numpy(),
+    )
+    assert torch.equal(got, want) and want.any()
+
+
+def test_fast_model_current_occupancy_kernel(scene_maker):
+    model = _encoder_model("small", 3)
+    fast = optimize_for_inference(model, dtype=None)
+    batch = collate_scenes([scene_maker(80, model.cfg.data, seed=s) for s in (4, 5)])
+    got = fast._current_occupancy(batch)
+    assert torch.equal(got, current_occupancy(batch, model.cfg.data)) and got.any()
