@@ -49,7 +49,7 @@ from stopnet.model.config import MODEL_PRESETS, VARIANTS, ModelConfig, model_pre
 from stopnet.model.losses import compute_losses, occupancy_loss, trajectory_agents
 from stopnet.model.registry import build_model
 from stopnet.scene import VX, VY, Scene, X, Y
-from stopnet.train_data import TrainData, load_dataset, make_batch, sample_indices
+from stopnet.train_data import Augmentation, TrainData, load_dataset, make_batch, sample_indices
 
 log = logging.getLogger("stopnet.train")
 MODELS_DIR = Path(__file__).parent / "models"
@@ -193,6 +193,7 @@ def train(args: argparse.Namespace) -> dict:
         "clip": args.clip,
         "world_size": world,
         "grad_accum": args.grad_accum,
+        "augment": {"rotate": args.augment_rotation, "max_scale": args.augment_scale},
     }
 
     def checkpoint(path: Path, with_optimizer: bool, extra: dict | None = None) -> None:
@@ -228,6 +229,7 @@ def train(args: argparse.Namespace) -> dict:
             checkpoint(best_path, with_optimizer=False, extra={"metrics": metrics, "selection": selection})
             log.info("step %d: new best held-out %s %.4f -> %s", step, selection["by"], score, best_path)
 
+    augment = Augmentation(rotate=args.augment_rotation, max_scale=args.augment_scale)
     n = len(data.train)
     bar = tqdm(total=args.steps, initial=step, disable=rank != 0 or args.quiet, desc="train", dynamic_ncols=True)
     t0 = time.time()
@@ -238,8 +240,8 @@ def train(args: argparse.Namespace) -> dict:
         for m in range(args.grad_accum):
             piece = rank * args.grad_accum + m
             idx = sample_indices(n, args.batch_size, step, args.seed, piece, pieces)
-            rot = (args.seed, step, piece) if args.augment_rotation else None
-            batch, target = make_batch([data.train[i] for i in idx], cfg.data, cfg.predicts_occupancy, rot)
+            scenes = [data.train[i] for i in idx]
+            batch, target = make_batch(scenes, cfg.data, cfg.predicts_occupancy, augment, (args.seed, step, piece))
             sync = contextlib.nullcontext() if (world == 1 or m == args.grad_accum - 1) else net.no_sync()
             with sync:
                 losses = compute_losses(net(batch), batch, cfg, anchors, target)
@@ -333,6 +335,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="score the held-out split every N steps and keep the best model in RUN_DIR/best.safetensors",
     )
     p.add_argument("--augment-rotation", action="store_true", help="rotate each scene randomly about its origin")
+    p.add_argument(
+        "--augment-scale",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="scale each scene about its origin by a factor log-uniform in [1/S, S] (default: 1, off)",
+    )
     p.add_argument("--no-eval", action="store_true", help="skip the held-out evaluation at the end")
     p.add_argument("--export", metavar="NAME", help="copy the final checkpoint to stopnet/models/NAME.*")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (default: torch's choice)")

@@ -28,7 +28,7 @@ from stopnet.batch import SceneBatch, collate_scenes
 from stopnet.config import DataConfig
 from stopnet.errors import ConfigError, DataFormatError
 from stopnet.occupancy import future_occupancy
-from stopnet.scene import Scene, to_scene_frame, transform_scene
+from stopnet.scene import AX, AY, LENGTH, VX, VY, WIDTH, Scene, X, Y, to_scene_frame, transform_scene
 from stopnet.scene_io import load_scenes
 
 log = logging.getLogger(__name__)
@@ -137,18 +137,67 @@ def sample_indices(n: int, global_batch: int, step: int, seed: int, piece: int =
     return out
 
 
+@dataclass(frozen=True)
+class Augmentation:
+    """Random whole-scene augmentation of training batches (about the scene-frame origin).
+
+    Attributes:
+        rotate: rotate each scene by an angle uniform in [-pi, pi).
+        max_scale: scale each scene (positions, extents, velocities, accelerations, map points) by a
+            factor log-uniform in [1 / max_scale, max_scale]; 1 keeps the scale. A change of units,
+            as if the same crowd walked faster or slower in a larger or smaller world.
+    """
+
+    rotate: bool = False
+    max_scale: float = 1.0
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.max_scale) and self.max_scale >= 1.0):
+            raise ConfigError(f"augmentation max_scale must be a finite number >= 1, got {self.max_scale}")
+
+    @property
+    def active(self) -> bool:
+        return self.rotate or self.max_scale > 1.0
+
+
 def rotate_scene(scene: Scene, angle: float) -> Scene:
     """Rotate a whole scene-frame scene about its origin by ``angle`` [rad] (augmentation)."""
     return transform_scene(scene, (0.0, 0.0), -angle)
 
 
+def scale_scene(scene: Scene, factor: float) -> Scene:
+    """Scale a whole scene-frame scene about its origin by ``factor`` (augmentation; headings unchanged)."""
+    hist = scene.agent_history.copy()
+    hist[..., [X, Y, LENGTH, WIDTH, VX, VY, AX, AY]] *= factor
+    fut = scene.agent_future.copy()
+    fut[..., :2] *= factor
+    return scene.replace(
+        agent_history=hist,
+        agent_future=fut,
+        road_points=scene.road_points * np.float32(factor),
+        light_points=scene.light_points * np.float32(factor),
+    )
+
+
 def make_batch(
-    scenes: list[Scene], cfg: DataConfig, with_targets: bool = True, rotation_seed: tuple[int, ...] | None = None
+    scenes: list[Scene],
+    cfg: DataConfig,
+    with_targets: bool = True,
+    augment: Augmentation | None = None,
+    seed: tuple[int, ...] = (0,),
 ) -> tuple[SceneBatch, torch.Tensor | None]:
-    """Collate scenes (optionally randomly rotated) -> (SceneBatch, occupancy target bool [B, C, T, H, W] or None)."""
-    if rotation_seed is not None:
-        rng = np.random.default_rng(list(rotation_seed))
-        scenes = [rotate_scene(s, float(rng.uniform(-np.pi, np.pi))) for s in scenes]
+    """Collate scenes (optionally augmented, drawn from ``seed``) -> (SceneBatch, occupancy target bool
+    [B, C, T, H, W] or None). Each scene draws its rotation angle, then its scale."""
+    if augment is not None and augment.active:
+        rng = np.random.default_rng(list(seed))
+        out = []
+        for s in scenes:
+            if augment.rotate:
+                s = rotate_scene(s, float(rng.uniform(-np.pi, np.pi)))
+            if augment.max_scale > 1.0:
+                s = scale_scene(s, float(np.exp(rng.uniform(-1.0, 1.0) * np.log(augment.max_scale))))
+            out.append(s)
+        scenes = out
     batch = collate_scenes(scenes)
     target = None
     if with_targets:

@@ -5,11 +5,12 @@ from __future__ import annotations
 import dataclasses
 
 import pytest
+import torch
 from conftest import TINY_DATA, write_sim_dir
 
 from stopnet.config import data_preset
 from stopnet.errors import ConfigError, DataFormatError
-from stopnet.train_data import load_dataset, make_batch, sample_indices
+from stopnet.train_data import Augmentation, load_dataset, make_batch, sample_indices
 
 
 def test_pieces_partition_the_global_batch_and_epochs_cover_the_data():
@@ -43,7 +44,7 @@ def test_make_batch_targets_and_rotation(tmp_path):
     scenes = load_dataset(f"sim:{d}", TINY_DATA, eval_fraction=0).train
     batch, target = make_batch(scenes, TINY_DATA)
     assert target.shape == (3, 2, 3, 20, 20) and target.any()
-    rot, _ = make_batch(scenes, TINY_DATA, rotation_seed=(0, 1))
+    rot, _ = make_batch(scenes, TINY_DATA, augment=Augmentation(rotate=True), seed=(0, 1))
     # A rotation about the origin keeps distances from it.
     r0 = batch.agent_history[..., :2].norm(dim=-1)
     r1 = rot.agent_history[..., :2].norm(dim=-1)
@@ -51,3 +52,27 @@ def test_make_batch_targets_and_rotation(tmp_path):
     assert (r0 - r1)[valid].abs().max() < 1e-3 and (
         batch.agent_history[..., :2] - rot.agent_history[..., :2]
     ).abs().max() > 0.1
+
+
+def test_make_batch_scale_keeps_kinematics_consistent(tmp_path):
+    d = write_sim_dir(tmp_path / "sim", 3)
+    scenes = load_dataset(f"sim:{d}", TINY_DATA, eval_fraction=0).train
+    batch, _ = make_batch(scenes, TINY_DATA, with_targets=False)
+    big, _ = make_batch(scenes, TINY_DATA, with_targets=False, augment=Augmentation(max_scale=2.0), seed=(3,))
+    valid = batch.agent_history_valid
+    ratio = big.agent_history[..., :2].norm(dim=-1)[valid] / batch.agent_history[..., :2].norm(dim=-1)[valid].clamp(
+        min=1e-3
+    )
+    near = batch.agent_history[..., :2].norm(dim=-1)[valid] > 1.0
+    # One factor per scene, in [1/2, 2], for positions, extents and speeds alike; headings unchanged.
+    for b in range(3):
+        v = valid[b]
+        f = (big.agent_history[b, ..., 3][v] / batch.agent_history[b, ..., 3][v]).mean()
+        assert 0.5 <= f <= 2.0
+        torch.testing.assert_close(
+            big.agent_history[b][v][:, [0, 1, 3, 4, 5, 6]], batch.agent_history[b][v][:, [0, 1, 3, 4, 5, 6]] * f
+        )
+        torch.testing.assert_close(big.agent_history[b][v][:, 2], batch.agent_history[b][v][:, 2])
+    assert ratio[near].std() > 0.01  # the scenes got different factors
+    with pytest.raises(ConfigError, match="max_scale"):
+        Augmentation(max_scale=0.5)
