@@ -253,6 +253,7 @@ def build_benches(
     dtype: torch.dtype | None,
     reference: bool,
     compile: bool,
+    kernels: bool = True,
 ) -> list[Bench]:
     """The benchmarked models (random weights: latency and FLOPs do not depend on the values)."""
     benches = []
@@ -261,7 +262,14 @@ def build_benches(
             cfg = stopnet_configs[name]
             ref = random_init(build_model("stopnet", cfg), i)
             benches.append(
-                Bench(name, "stopnet", cfg, ref, optimize_for_inference(ref, dtype=dtype, compile=compile), "optimized")
+                Bench(
+                    name,
+                    "stopnet",
+                    cfg,
+                    ref,
+                    optimize_for_inference(ref, dtype=dtype, compile=compile, kernels=kernels),
+                    "optimized",
+                )
             )
             if reference:
                 benches.append(Bench(f"{name}_reference", "stopnet", cfg, ref, AutocastModel(ref, None), "reference"))
@@ -269,7 +277,14 @@ def build_benches(
             cfg = model_preset(baseline_preset)
             ref = random_init(build_model("raster", cfg), i)
             benches.append(
-                Bench(name, "raster", cfg, ref, optimize_for_inference(ref, dtype=dtype, compile=compile), "optimized")
+                Bench(
+                    name,
+                    "raster",
+                    cfg,
+                    ref,
+                    optimize_for_inference(ref, dtype=dtype, compile=compile, kernels=kernels),
+                    "optimized",
+                )
             )
         elif name.startswith("agent_centric_"):
             kind = name.removeprefix("agent_centric_")
@@ -530,6 +545,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-reference", action="store_true", help="skip the fp32 reference rows of StopNet")
     p.add_argument("--compile", action="store_true", help="torch.compile the dense part (slow first call)")
+    p.add_argument(
+        "--no-kernels", action="store_true", help="fast path without the numba CPU kernels (stopnet.model.kernels)"
+    )
     p.add_argument("--seed", type=int, default=0, help="scene seed (default %(default)s)")
     p.add_argument(
         "--gemm-size", type=int, default=2048, help="n of the n x n x n GEMM peak probe (default %(default)s)"
@@ -561,7 +579,9 @@ def main(argv: list[str] | None = None) -> int:
         "stopnet_small": model_preset(args.small_preset),
         "stopnet_occupancy": model_preset(args.stopnet_preset, variant="O"),
     }
-    benches = build_benches(stopnet_configs, args.baseline_preset, models, dtype, not args.no_reference, args.compile)
+    benches = build_benches(
+        stopnet_configs, args.baseline_preset, models, dtype, not args.no_reference, args.compile, not args.no_kernels
+    )
     configs = {b.cfg.data for b in benches}
     peaks = {
         "fp32_gflops_per_s": gemm_peak(torch.float32, args.gemm_size),
@@ -617,6 +637,7 @@ def main(argv: list[str] | None = None) -> int:
         "threads": threads,
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
         "dtype": args.dtype,
+        "kernels": not args.no_kernels,
         "scenes": args.scenes,
         "loadavg_before": load_before,
         "loadavg_after": loadavg(),
