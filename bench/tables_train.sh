@@ -79,9 +79,16 @@ train m_t "$STEPS" "$SIM" --preset "$PRESET" --variant T
 train m_to "$STEPS" "$SIM" --preset "$PRESET" --variant TO
 train raster_o "$STEPS" "$SIM" --preset "$PRESET" --variant O --model-type raster
 train sparse160_road_o "$STEPS" "$SIM" --config "$OUT/configs/sparse160_road.json" --variant O
-# ETH/UCY leave-one-out: one model per held-out scene, trained on the other scenes' train/val files.
+# ETH/UCY leave-one-out: one model per held-out scene, trained on the other scenes' train files; the
+# model kept is the best by best-of-20 minADE on their val files, scored every 100 steps (best.safetensors).
 for S in $ETH_FOLDS; do
-  train "eth_$S" "$STEPS" "eth_ucy:$ETH_DIR:$S" --preset "$ETH_PRESET" --variant TO --augment-rotation
+  train "eth_$S" "$STEPS" "eth_ucy:$ETH_DIR:$S" --preset "$ETH_PRESET" --variant TO --augment-rotation \
+    --eval-every 100 --eval-k 20
+done
+# The same with whole-scene scale augmentation (x1/1.5 .. x1.5): a second row of the ETH/UCY table.
+for S in $ETH_FOLDS; do
+  train "eth_scale_$S" "$STEPS" "eth_ucy:$ETH_DIR:$S" --preset "$ETH_PRESET" --variant TO --augment-rotation \
+    --augment-scale 1.5 --eval-every 100 --eval-k 20
 done
 # The rest of Table II (sparse at 20/40/80 pillars; the road-as-given ablation) and Table I's baselines with the same decoder.
 for P in 80 40 20; do train "sparse${P}_road_o" "$STEPS" "$SIM" --config "$OUT/configs/sparse${P}_road.json" --variant O; done
@@ -121,7 +128,11 @@ runs = {
 }
 if folds:
     runs["eth_ucy"] = {"data_dir": eth_dir, "rows": [
-        {"label": "StopNet M_TO (ours)", "folds": {s: ck(f"eth_{s}") for s in folds}},
+        {"label": "StopNet M_TO (ours)", "folds": {s: f"{out}/eth_{s}/best.safetensors" for s in folds}},
+        {
+            "label": "StopNet M_TO (ours), scale augmentation x1.5",
+            "folds": {s: f"{out}/eth_scale_{s}/best.safetensors" for s in folds},
+        },
         {"label": "Constant velocity", "predictor": "constant_velocity"},
     ]}
 json.dump(runs, open(f"{out}/RUNS.json", "w"), indent=2)

@@ -8,7 +8,8 @@ hit all models alike), batch 1, after warm-up: the end-to-end latency from a Sce
 
 * ``stopnet`` / ``stopnet_small``: StopNet (M_TO) at the ``paper`` / ``small`` presets, the inference
   fast path (``stopnet.model.inference.optimize_for_inference``); rows ``*_reference`` are the plain
-  fp32 model;
+  fp32 model; ``stopnet_no_kernels`` is ``stopnet``'s fast path with torch ops in place of the numba
+  CPU kernels (``stopnet.model.kernels``);
 * ``stopnet_occupancy``: M_O at the ``paper`` preset, the whole-scene part alone (pillar encoder,
   backbone, occupancy head; no per-agent trajectory decoder), fast path;
 * ``agent_centric_pointnet`` / ``agent_centric_vectornet``: the agent-centric baselines (same
@@ -64,6 +65,7 @@ log = logging.getLogger("eval.scaling")
 
 MODELS = (
     "stopnet",
+    "stopnet_no_kernels",
     "stopnet_small",
     "stopnet_occupancy",
     "agent_centric_pointnet",
@@ -253,7 +255,6 @@ def build_benches(
     dtype: torch.dtype | None,
     reference: bool,
     compile: bool,
-    kernels: bool = True,
 ) -> list[Bench]:
     """The benchmarked models (random weights: latency and FLOPs do not depend on the values)."""
     benches = []
@@ -267,11 +268,11 @@ def build_benches(
                     "stopnet",
                     cfg,
                     ref,
-                    optimize_for_inference(ref, dtype=dtype, compile=compile, kernels=kernels),
+                    optimize_for_inference(ref, dtype=dtype, compile=compile, kernels=not name.endswith("_no_kernels")),
                     "optimized",
                 )
             )
-            if reference:
+            if reference and not name.endswith("_no_kernels"):
                 benches.append(Bench(f"{name}_reference", "stopnet", cfg, ref, AutocastModel(ref, None), "reference"))
         elif name == "raster":
             cfg = model_preset(baseline_preset)
@@ -282,7 +283,7 @@ def build_benches(
                     "raster",
                     cfg,
                     ref,
-                    optimize_for_inference(ref, dtype=dtype, compile=compile, kernels=kernels),
+                    optimize_for_inference(ref, dtype=dtype, compile=compile),
                     "optimized",
                 )
             )
@@ -545,9 +546,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-reference", action="store_true", help="skip the fp32 reference rows of StopNet")
     p.add_argument("--compile", action="store_true", help="torch.compile the dense part (slow first call)")
-    p.add_argument(
-        "--no-kernels", action="store_true", help="fast path without the numba CPU kernels (stopnet.model.kernels)"
-    )
     p.add_argument("--seed", type=int, default=0, help="scene seed (default %(default)s)")
     p.add_argument(
         "--gemm-size", type=int, default=2048, help="n of the n x n x n GEMM peak probe (default %(default)s)"
@@ -576,12 +574,11 @@ def main(argv: list[str] | None = None) -> int:
 
     stopnet_configs = {
         "stopnet": model_preset(args.stopnet_preset),
+        "stopnet_no_kernels": model_preset(args.stopnet_preset),
         "stopnet_small": model_preset(args.small_preset),
         "stopnet_occupancy": model_preset(args.stopnet_preset, variant="O"),
     }
-    benches = build_benches(
-        stopnet_configs, args.baseline_preset, models, dtype, not args.no_reference, args.compile, not args.no_kernels
-    )
+    benches = build_benches(stopnet_configs, args.baseline_preset, models, dtype, not args.no_reference, args.compile)
     configs = {b.cfg.data for b in benches}
     peaks = {
         "fp32_gflops_per_s": gemm_peak(torch.float32, args.gemm_size),
@@ -637,7 +634,6 @@ def main(argv: list[str] | None = None) -> int:
         "threads": threads,
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
         "dtype": args.dtype,
-        "kernels": not args.no_kernels,
         "scenes": args.scenes,
         "loadavg_before": load_before,
         "loadavg_after": loadavg(),

@@ -56,6 +56,9 @@ def test_quick_run_writes_json(tmp_path):
     # M_O: the whole-scene part alone, at the same preset (its FLOPs are the same encoder's).
     assert by[("stopnet_occupancy", 12)]["preset"] == "tiny" and "stage_ms_p50" in by[("stopnet_occupancy", 12)]
     assert by[("stopnet_occupancy", 12)]["flops"] == by[("stopnet", 12)]["flops"]
+    # The same fast path without the numba kernels, for their A/B.
+    assert by[("stopnet_no_kernels", 12)]["flops"] == by[("stopnet", 12)]["flops"]
+    assert "stage_ms_p50" in by[("stopnet_no_kernels", 12)]
     assert "agent_centric_pointnet" not in {r["model"] for r in rows if "stage_ms_p50" in r}
     assert "Fast-path stages" in out.with_suffix(".md").read_text()
     assert (tmp_path / "scaling_latency.png").stat().st_size > 0
