@@ -173,6 +173,7 @@ class FastPillarEncoder(nn.Module):
         centres = torch.from_numpy(g.cell_centers()).reshape(-1, 2)  # [M*N, 2] (flat = i * N + j)
         self.register_buffer("v_centre", centres @ self.w_centre)  # [M*N, C]
         self._zmax: torch.Tensor | None = None  # reused scatter-max buffer [B*M*N, C]
+        self._part_max: torch.Tensor | None = None  # reused per-thread buffers of the kernel [J, B*M*N, C]
 
     def _keys(self, x: torch.Tensor, y: torch.Tensor, valid: torch.Tensor | bool, scene: torch.Tensor) -> torch.Tensor:
         """Flat pillar keys b * M * N + i * N + j (as float, exact) of positions (x, y) [...] in scene
@@ -210,7 +211,12 @@ class FastPillarEncoder(nn.Module):
         u, box = self._box_steps(batch)
         geometry = torch.stack([box[k] for k in ("cx", "cy", "ax", "ay", "bx", "by")], 1)  # [V, 6]
         chunks = kernel_threads()
-        part_max = zmax[None] if chunks == 1 else torch.full((chunks, *zmax.shape), float("-inf"))
+        if chunks == 1:
+            part_max = zmax[None]
+        else:  # one buffer per chunk, reused across calls like zmax
+            if self._part_max is None or self._part_max.shape != (chunks, *zmax.shape):
+                self._part_max = torch.empty(chunks, *zmax.shape)
+            part_max = self._part_max.fill_(float("-inf"))
         part_sums = torch.zeros(chunks, 3, zmax.shape[0])
         g = self.grid
         call_kernel(
@@ -380,6 +386,7 @@ class InferenceStopNet(nn.Module):
             FastPillarEncoder(model.encoder, model.cfg, kernels) if isinstance(model.encoder, PillarEncoder) else None
         )
         self.backbone = FastBackbone(model.backbone)
+        self._patches: torch.Tensor | None = None  # reused patch buffer of the kernel path
         self._dense = torch.compile(self._dense_impl, dynamic=False) if compile else self._dense_impl
 
     def encode_input(self, batch: SceneBatch) -> torch.Tensor:
@@ -476,7 +483,10 @@ class InferenceStopNet(nn.Module):
         P, g = enc.size, enc.grid
         offsets = ((torch.arange(P, dtype=torch.float32) - (P - 1) / 2) * enc.spacing_m).numpy()
         D, C = (m.shape[-1] for m in maps)
-        out = torch.empty(B, A, P, P, D + C, dtype=dtype)
+        shape = (B, A, P, P, D + C)
+        if self._patches is None or self._patches.shape != shape or self._patches.dtype != dtype:
+            self._patches = torch.empty(shape, dtype=dtype)  # reused: the convs consume it within the call
+        out = self._patches
         origin, heading = origin.float().contiguous(), heading.float().contiguous()
         kernel_threads()
         for b in range(B):
