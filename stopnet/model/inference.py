@@ -22,8 +22,8 @@
    n^2 points at its centre to that pillar's mean and its corners' maximum, with no per-point work
    (about half the box-steps of a pedestrian crowd). The result equals the reference up to
    floating-point rounding. On the CPU this whole item, with the pillar sums of item 2, is one numba
-   kernel (``stopnet.model.kernels.agent_pillar_max``; paper preset, 500 agents: the encoder 12.5 ->
-   5.8 ms); elsewhere it is torch ops (``FastPillarEncoder._agent_pillars``).
+   kernel (``stopnet.model.kernels.agent_pillar_max``; ``eval.scaling``, paper preset, 500 agents: the
+   encoder 21.9 -> 11.1 ms); elsewhere it is torch ops (``FastPillarEncoder._agent_pillars``).
 4. **Buffer reuse** for the scatter-max output, and ``mallopt`` thresholds so that glibc keeps large
    freed blocks instead of returning them to the OS and page-faulting them in again on every call.
 5. **bf16 weights and activations + channels_last** for the backbone and the occupancy head (the dense,
@@ -324,7 +324,7 @@ class FastPillarEncoder(nn.Module):
         count = count[:-1]
         mean = torch.stack([total_x[:-1], total_y[:-1]], -1) / count.clamp(min=1)[:, None]  # [B*Q, 2]
         v = torch.mm(mean, self.w_mean).view(B, Q, C).add_(self.v_centre).view(B * Q, C)  # [B*Q, C]
-        # Scatter-max of u + M xy (no concat copy), then ReLU(max - v) (0 in empty pillars, whose max is -inf).
+        # Scatter-max of u + M xy, then ReLU(max - v) (0 in empty pillars, whose max is -inf).
         for keys, z in maxima:
             zmax.scatter_reduce_(0, keys[:, None].expand(-1, C), z, reduce="amax", include_self=True)  # no concat copy
         out = torch.sub(zmax, v).relu_()

@@ -1,24 +1,28 @@
-"""Numba CPU kernels for the two per-agent loops of the inference fast path (``stopnet.model.inference``).
+"""Numba CPU kernels for the per-agent loops of the inference fast path (``stopnet.model.inference``).
 
-Both loops do a few hundred operations per agent. As chains of torch ops they pay for a full pass
+Each loop does a few hundred operations per agent. As chains of torch ops they pay for a full pass
 over memory (and an allocation) at every step; a compiled loop keeps each agent's numbers in
 registers and writes each output once:
 
 * ``agent_pillar_max`` — the agents' share of the pillar encoder: the lattice points of every box at
   every history step, their pillar keys, the exact pruning of ``inference`` item 3, the scatter-max
-  of ``u_s + M xy`` and the pillar counts and position sums. Paper preset, 500 agents (5,470
-  box-steps), 2 threads: 12.5 -> 5.8 ms for the whole pillar encoder.
-* ``sample_patches_nhwc`` — the bilinear 11 x 11 patches of the trajectory decoder, read from and written in
-  the dense part's dtype (bf16: no fp32 copy of the 400 x 400 maps) straight into the channels-last
-  layout the first patch conv reads. 500 agents, 32 + 2 channels: 2.2 ms, vs 3.6-4.4 ms for
-  ``grid_sample`` on the 32 feature channels alone, before its transposes and concatenation.
+  of ``u_s + M xy`` and the pillar counts and position sums.
+* ``sample_patches_nhwc`` — the bilinear 11 x 11 patches of the trajectory decoder, read from and
+  written in the dense part's dtype (bf16: no fp32 copy of the 400 x 400 maps) straight into the
+  channels-last layout the first patch conv reads (``grid_sample`` wrote channels-first patches that
+  had to be transposed and concatenated).
+* ``render_boxes_hard`` — the current-occupancy input: each box over its own bounding cells.
+
+``eval.scaling`` measures them side by side with the torch ops (its ``stopnet_no_kernels`` row):
+paper preset, 500 agents, 2 threads, encoder 21.9 -> 11.1 ms and per-agent stage 22.8 -> 15.1 ms
+(README, "Scaling").
 
 Kernels are compiled per shape (channels, grid size and points per side are literal arguments,
 ``numba.literally``, so LLVM sees constant loop bounds and vectorises the channel loops: 2x on the
 patch kernel) on first use, and cached on disk (``cache=True``: beside this file, or in
 ``$NUMBA_CACHE_DIR``), so a later process loads them in well under a second.
 Indices are unsigned where they can be: numba wraps negative indices, and the check on every
-access had cost another 2x. ``tests/baselines/test_kernels.py`` compares both with the torch versions.
+access had cost another 2x. ``tests/baselines/test_kernels.py`` compares each with the torch code it replaces.
 """
 
 from __future__ import annotations
@@ -110,6 +114,7 @@ def call_kernel(kernel, *args) -> None:
     Numba's dispatcher re-resolves ``numba.literally`` arguments on every call (18.6 ms per call
     measured here, vs 4.6 us through the compiled entry point), so the entry point is looked up
     once per (kernel, argument types, literal values) and reused."""
+    args = tuple(int(a) if isinstance(a, np.integer) else a for a in args)
     sig = tuple(types.literal(a) if isinstance(a, int) else numba.typeof(a) for a in args)
     entry = _ENTRY_POINTS.get((kernel, sig))
     if entry is None:
