@@ -10,12 +10,15 @@ footprint starts just behind the ego's centre (``ScoringConfig.rear_margin``). T
 candidates x S check times x P footprint points x C classes lookups: it reads only the grids,
 never the agents, so its cost does not depend on how many agents the scene holds.
 
-Cells that the ego's current box touches are never counted (``ScoringConfig.ignore_own_box``):
-the output grids are ego-free by contract, but a learned model can still put mass on the ego
-itself (the ``crowd`` models give p ~ 0.9 there when the ego is slow or standing, spilling into
-the cells along the box's edges, which the side and front margins of a standing ego reach), and
-nothing else can be there now; an agent that enters them later drives into a standing ego from
-the side or behind (the ego's check of the footprint ahead of it is unaffected).
+Vehicle cells that the ego's current box touches are not counted (``ScoringConfig.own_box_classes``):
+the output grids are ego-free by contract, but a learned model can still put vehicle mass on the
+ego itself (the ``crowd`` models give p ~ 0.9 there when the ego is slow or standing, spilling into
+the cells along the box's edges, which the side and front margins of a standing ego reach); a
+vehicle that enters them later drives into a standing ego from the side or behind (the ego's check
+of the footprint ahead of it is unaffected). Pedestrian cells there still count: StopNet fills that
+grid from the pedestrians' own trajectory modes, with no self-occupancy, and a pedestrian walking
+into a standing ego can only be avoided by moving off (``follow`` seed 58, see
+eval/results/closed_loop.md).
 
 Predictions without occupancy (trajectory-only models) are first rendered into grids with
 ``stopnet.occupancy.trajectories_to_occupancy`` (the ego's own modes left out); that step does
@@ -98,13 +101,16 @@ class OccupancyPlanner(CandidatePlanner):
         )  # [P, 2]
         xy = place_points(pts.astype(np.float32), cands.poses[:, self.check_index].astype(np.float32))  # [M, S, P, 2]
         flat, inside = grid.flat_index(xy)  # [M, S, P]
-        if w.ignore_own_box:
-            inside &= ~own_box_cells(grid, state)[flat]
+        names = self.data_config.occupancy_class_names
+        own = own_box_cells(grid, state)[flat] if set(w.own_box_classes) & set(names) else None  # [M, S, P]
         step = self.prediction_step_of(scene.meta.future_times)  # [S]
         idx = step[None, :, None] * (H * W) + flat  # [M, S, P] into one class's [T * H * W]
         flat_occ = occ.reshape(C, T * H * W)
         weighted = np.zeros(idx.shape, np.float32)
         for c in range(C):  # C is 2 or 3: one gather per class
-            weighted += w.calibrated(np.take(flat_occ[c], idx), self.class_weights[c])
+            risk_c = w.calibrated(np.take(flat_occ[c], idx), self.class_weights[c])
+            if own is not None and names[c] in w.own_box_classes:
+                risk_c[own] = 0.0
+            weighted += risk_c
         risk = np.where(inside, weighted, 0.0).max(-1)  # [M, S]
         return risk.astype(np.float64), {"convert": t1 - t0, "lookup": time.perf_counter() - t1}

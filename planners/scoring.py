@@ -70,8 +70,10 @@ class ScoringConfig:
             agent (neighbouring lanes, intersections far ahead); these should not brake the ego,
             while confident occupancy still does. Binary grids (constant velocity, oracle) are
             unchanged where they are 0 or 1.
-        ignore_own_box: the occupancy planner leaves out the cells that the ego's current box touches
-            (self-occupancy of a learned model; ``planners.occupancy_planner``).
+        own_box_classes: occupancy classes whose cells under the ego's current box the occupancy
+            planner leaves out (self-occupancy of a learned model, which puts vehicle mass on the ego;
+            ``planners.occupancy_planner``); () counts every cell. Other classes keep those cells: a
+            pedestrian predicted to walk into a standing ego is a risk to move away from.
         check_stride: check the footprint every this many candidate steps (2 x 0.1 s = 0.2 s).
         lane_width: [m].
         class_weights: risk weight per occupancy class name (others weigh ``default_class_weight``).
@@ -107,7 +109,7 @@ class ScoringConfig:
     discount: float = 0.5  # [1/s]
     occupancy_floor: float = 0.5
     occupancy_full: float = 0.9
-    ignore_own_box: bool = True
+    own_box_classes: tuple[str, ...] = ("vehicle",)
     check_stride: int = 2
     lane_width: float = 3.5  # [m]
     class_weights: dict[str, float] = field(default_factory=lambda: {"vehicle": 1.0, "pedestrian": 3.0})

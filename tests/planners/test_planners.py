@@ -100,8 +100,17 @@ def test_occupancy_planner_ignores_self_occupancy_under_the_ego_box():
     own = grid_prediction(occupancy_block(-1.6, 1.6, -0.6, 0.6))  # mass on the ego itself, every step
     plan = OccupancyPlanner(CFG).plan(make_scene(0.0), own, ROUTE)
     assert plan.cost["collision"] == 0.0 and plan.info["speed_target"] == 10.0
-    strict = OccupancyPlanner(CFG, ScoringConfig(ignore_own_box=False)).plan(make_scene(0.0), own, ROUTE)
+    strict = OccupancyPlanner(CFG, ScoringConfig(own_box_classes=())).plan(make_scene(0.0), own, ROUTE)
     assert strict.cost["collision"] > 0.0
+
+
+def test_occupancy_planner_counts_pedestrians_predicted_under_the_ego_box():
+    # Only vehicle self-occupancy is an artefact: a pedestrian predicted onto the standing ego is a risk.
+    walk_in = grid_prediction(occupancy_block(-1.6, 1.6, -0.6, 0.6, cls=1))
+    plan = OccupancyPlanner(CFG).plan(make_scene(0.0), walk_in, ROUTE)
+    assert plan.cost["collision"] > 0.0
+    lenient = OccupancyPlanner(CFG, ScoringConfig(own_box_classes=("vehicle", "pedestrian")))
+    assert lenient.plan(make_scene(0.0), walk_in, ROUTE).cost["collision"] == 0.0
 
 
 def test_occupancy_planner_ignores_self_occupancy_spilling_into_the_cells_along_the_ego_box():
