@@ -278,14 +278,7 @@ def build_benches(
             cfg = model_preset(baseline_preset)
             ref = random_init(build_model("raster", cfg), i)
             benches.append(
-                Bench(
-                    name,
-                    "raster",
-                    cfg,
-                    ref,
-                    optimize_for_inference(ref, dtype=dtype, compile=compile),
-                    "optimized",
-                )
+                Bench(name, "raster", cfg, ref, optimize_for_inference(ref, dtype=dtype, compile=compile), "optimized")
             )
         elif name.startswith("agent_centric_"):
             kind = name.removeprefix("agent_centric_")

@@ -119,11 +119,14 @@ def fit_dataset_anchors(data: TrainData, cfg: ModelConfig, seed: int) -> torch.T
     return torch.from_numpy(fit_anchors(futures, cfg.num_anchors, seed=seed))
 
 
-def selection_score(metrics: dict) -> float | None:
-    """The number ``--eval-every`` minimises: held-out minADE, or occupancy CE for occupancy-only models."""
+def selection_score(metrics: dict) -> tuple[str, float] | None:
+    """(name, value) of what ``--eval-every`` minimises: held-out minADE, or occupancy CE for
+    occupancy-only models; None when the metrics have neither."""
     if "model" in metrics:
-        return float(metrics["model"]["minADE"])
-    return metrics.get("occupancy_ce")
+        return "minADE", float(metrics["model"]["minADE"])
+    if "occupancy_ce" in metrics:
+        return "occupancy_ce", float(metrics["occupancy_ce"])
+    return None
 
 
 def _best_score(path: Path) -> float:
@@ -222,12 +225,12 @@ def train(args: argparse.Namespace) -> dict:
             writer.add_scalar(f"heldout/{key}", v, step)
         if "occupancy_ce" in metrics:
             writer.add_scalar("heldout/occupancy_ce", metrics["occupancy_ce"], step)
-        score = selection_score(metrics)
-        if score is not None and score < best:
-            best = score
-            selection = {"step": step, "score": score, "by": "minADE" if "model" in metrics else "occupancy_ce"}
+        scored = selection_score(metrics)
+        if scored is not None and scored[1] < best:
+            by, best = scored
+            selection = {"step": step, "score": best, "by": by}
             checkpoint(best_path, with_optimizer=False, extra={"metrics": metrics, "selection": selection})
-            log.info("step %d: new best held-out %s %.4f -> %s", step, selection["by"], score, best_path)
+            log.info("step %d: new best held-out %s %.4f -> %s", step, by, best, best_path)
 
     augment = Augmentation(rotate=args.augment_rotation, max_scale=args.augment_scale)
     n = len(data.train)

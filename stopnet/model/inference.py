@@ -75,12 +75,13 @@ from stopnet.model.kernels import (
     sample_patches_nhwc,
 )
 from stopnet.model.output import ModelOutput
-from stopnet.model.patches import agent_state_features, sample_patches
+from stopnet.model.patches import agent_state_features, patch_offsets, sample_patches
 from stopnet.model.pillars import NUM_AUGMENT, PillarEncoder
 from stopnet.model.points import (
     POSITION_SCALE,
     agent_source_features,
     densify_roads,
+    lattice_offsets,
     light_source_features,
     road_source_features,
 )
@@ -199,11 +200,6 @@ class FastPillarEncoder(nn.Module):
         box.update(ax=c * state[:, LENGTH], ay=s * state[:, LENGTH], bx=-s * state[:, WIDTH], by=c * state[:, WIDTH])
         return u, box
 
-    def _lattice_offsets(self, like: torch.Tensor) -> torch.Tensor:
-        """[n] offsets of the lattice points along a box axis, in box units (those of ``agent_box_points``)."""
-        n = self.cfg.points_per_side
-        return (torch.arange(n, device=like.device, dtype=like.dtype) + 0.5) / n - 0.5
-
     def _agent_pillars_kernel(self, batch: SceneBatch, zmax: torch.Tensor, sums: torch.Tensor) -> None:
         """The agents' part of the pillar maxima and sums (module docstring, items 2 and 3) by the numba
         kernel ``agent_pillar_max``, one chunk of box-steps per thread, into zmax [B * M * N, C] and
@@ -224,7 +220,7 @@ class FastPillarEncoder(nn.Module):
             u.numpy(),
             geometry.numpy(),
             box["scene"].long().numpy(),
-            self._lattice_offsets(u).numpy(),
+            lattice_offsets(self.cfg.points_per_side, u).numpy(),
             self.m_xy.numpy(),
             np.float32(g.half_m),  # float32 like the torch keys (``_keys``)
             np.float32(g.cell_m),
@@ -252,7 +248,7 @@ class FastPillarEncoder(nn.Module):
         n = self.cfg.points_per_side
         B = batch.batch_size
         u, box = self._box_steps(batch)
-        g = self._lattice_offsets(u)
+        g = lattice_offsets(n, u)
 
         def lattice(rows: torch.Tensor, cols: torch.Tensor, part: dict) -> tuple[torch.Tensor, ...]:
             """x, y [V', r, c] of the points of ``agent_box_points``, (centre + g_a along) + g_b across, and their keys."""
@@ -481,7 +477,7 @@ class InferenceStopNet(nn.Module):
         maps = [m.to(dtype).permute(0, 2, 3, 1).contiguous() for m in (features, occ_now)]  # [B, H, W, D_m], no copy
         B, A = origin.shape[:2]
         P, g = enc.size, enc.grid
-        offsets = ((torch.arange(P, dtype=torch.float32) - (P - 1) / 2) * enc.spacing_m).numpy()
+        offsets = patch_offsets(P, enc.spacing_m, origin.float()).numpy()
         D, C = (m.shape[-1] for m in maps)
         shape = (B, A, P, P, D + C)
         if self._patches is None or self._patches.shape != shape or self._patches.dtype != dtype:

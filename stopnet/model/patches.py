@@ -33,6 +33,11 @@ def agent_state_features(batch: SceneBatch) -> torch.Tensor:
     return out * batch.agent_history_valid[:, :, -1, None]
 
 
+def patch_offsets(size: int, spacing_m: float, like: torch.Tensor) -> torch.Tensor:
+    """[size] offsets [m] of a patch's rows and columns from its centre, ``spacing_m`` apart (dtype/device of ``like``)."""
+    return (torch.arange(size, device=like.device, dtype=like.dtype) - (size - 1) / 2) * spacing_m
+
+
 def sample_patches(
     features: torch.Tensor, grid: Grid, origin: torch.Tensor, heading: torch.Tensor, size: int, spacing_m: float
 ) -> torch.Tensor:
@@ -47,7 +52,7 @@ def sample_patches(
     """
     B, D, _, _ = features.shape
     A = origin.shape[1]
-    g = (torch.arange(size, device=features.device, dtype=features.dtype) - (size - 1) / 2) * spacing_m
+    g = patch_offsets(size, spacing_m, features)
     gy, gx = torch.meshgrid(g, g, indexing="ij")
     local = torch.stack([gx, gy], -1)  # [size, size, 2] agent frame [m]
     c, s = torch.cos(heading)[..., None, None], torch.sin(heading)[..., None, None]  # [B, A, 1, 1]

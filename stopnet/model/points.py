@@ -99,6 +99,11 @@ def _put(block: torch.Tensor, cfg: ModelConfig, name: str, values: torch.Tensor)
     block[..., s.start - 2 : s.stop - 2] = values
 
 
+def lattice_offsets(n: int, like: torch.Tensor) -> torch.Tensor:
+    """[n] offsets in box units, in (-0.5, 0.5), of the n points per side sampled along a box axis."""
+    return (torch.arange(n, device=like.device, dtype=like.dtype) + 0.5) / n - 0.5
+
+
 def agent_box_points(batch: SceneBatch, cfg: ModelConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """Interior points of every agent box at every history step.
 
@@ -107,7 +112,7 @@ def agent_box_points(batch: SceneBatch, cfg: ModelConfig) -> tuple[torch.Tensor,
     """
     n = cfg.points_per_side
     hist = batch.agent_history  # [B, A, H, 9]
-    g = (torch.arange(n, device=hist.device, dtype=hist.dtype) + 0.5) / n - 0.5  # [n] in (-0.5, 0.5)
+    g = lattice_offsets(n, hist)  # [n]
     gu, gv = torch.meshgrid(g, g, indexing="ij")
     unit = torch.stack([gu.reshape(-1), gv.reshape(-1)], -1)  # [S, 2] in box units
     local = unit * hist[..., None, [LENGTH, WIDTH]]  # [B, A, H, S, 2] box frame [m]

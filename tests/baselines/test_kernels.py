@@ -14,7 +14,7 @@ from stopnet.grid import Grid
 from stopnet.model.config import model_preset
 from stopnet.model.inference import FastPillarEncoder, optimize_for_inference
 from stopnet.model.kernels import bits_of, call_kernel, render_boxes_hard, sample_patches_nhwc
-from stopnet.model.patches import sample_patches
+from stopnet.model.patches import patch_offsets, sample_patches
 from stopnet.model.points import build_points
 from stopnet.model.registry import build_model
 from stopnet.model.render import RENDER_EPS_M, current_occupancy, render_boxes
@@ -56,7 +56,7 @@ def test_pillar_kernel_equals_torch_path_and_reference(scene_maker, seed, fov_sc
 def _patches_by_kernel(features, occupancy, grid, origin, heading, size, spacing):
     """[A, P, P, D + C] patches of channels-last maps [H, W, D], [H, W, C] in their dtype."""
     D, C = features.shape[-1], occupancy.shape[-1]
-    offsets = ((torch.arange(size, dtype=torch.float32) - (size - 1) / 2) * spacing).numpy()
+    offsets = patch_offsets(size, spacing, origin).numpy()
     out = torch.empty(origin.shape[0], size, size, D + C, dtype=features.dtype)
     call_kernel(
         sample_patches_nhwc,
