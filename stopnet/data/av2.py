@@ -106,7 +106,7 @@ def load_av2(path: str | Path) -> Log:
     types = np.empty(A, object)
     types[track] = cols["object_type"].astype(str)
     agent_type = np.array([_OBJECT_TYPES.get(t, AgentType.UNKNOWN) for t in types], np.int8)
-    dt = _dt(table, S)
+    dt = _dt(table, S, parquet)
     states = build_states(
         xy=np.stack([grid(cols["position_x"]), grid(cols["position_y"])], -1),
         valid=valid,
@@ -142,15 +142,24 @@ def load_av2(path: str | Path) -> Log:
     ).validate()
 
 
-def _dt(table: pa.Table, S: int) -> float:
+def _dt(table: pa.Table, S: int, where: Path) -> float:
+    """The time step from the start/end timestamps (AV2 default without them).
+
+    Argoverse 2 scenarios are 10 Hz: a span that gives another step (more than 5% off) is a
+    corrupt file, a DataFormatError naming it, not a log that later fails to cut into scenes.
+    """
     names = table.column_names
     if S > 1 and "start_timestamp" in names and "end_timestamp" in names:
         span = (
             float(table.column("end_timestamp")[0].as_py()) - float(table.column("start_timestamp")[0].as_py())
         ) * 1e-9
-        dt = round(span / (S - 1), 3)
-        if dt > 0:
-            return dt
+        dt = span / (S - 1)
+        if not abs(dt - _DEFAULT_DT) <= 0.05 * _DEFAULT_DT:
+            raise DataFormatError(
+                f"{where}: start/end timestamps give a {dt:.4g} s step over {S} timesteps; "
+                f"Argoverse 2 scenarios are 10 Hz ({_DEFAULT_DT} s)"
+            )
+        return round(dt, 3)
     return _DEFAULT_DT
 
 

@@ -102,6 +102,28 @@ def test_av2_truncated_or_flipped(av2_raw, data, which, how):
             assert outcome == "error"
 
 
+def test_av2_timestamps_off_10_hz_are_a_format_error(av2_raw, tmp_path):
+    # A flipped bit in end_timestamp (found by the test above) once gave a 0.048 s step, and the
+    # scenes cut from it failed later with a ConfigError about history_dt instead.
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    parquet, js = av2_raw
+    src = tmp_path / "src.parquet"
+    src.write_bytes(parquet)
+    table = pq.read_table(src)
+    start = table.column("start_timestamp")[0].as_py()
+    steps = int(pa.compute.max(table.column("timestep")).as_py())
+    end = pa.array([start + int(0.048e9 * steps)] * table.num_rows, table.schema.field("end_timestamp").type)
+    table = table.set_column(table.schema.get_field_index("end_timestamp"), "end_timestamp", end)
+    folder = tmp_path / AV2_ID
+    folder.mkdir()
+    pq.write_table(table, folder / f"scenario_{AV2_ID}.parquet")
+    (folder / f"log_map_archive_{AV2_ID}.json").write_bytes(js)
+    with pytest.raises(DataFormatError, match=r"scenario_.*\.parquet: start/end timestamps give a 0.048 s step"):
+        load_scenes(folder, data_preset("paper"))
+
+
 def test_av2_json_missing_keys(av2_raw, tmp_path):
     parquet, _ = av2_raw
     folder = tmp_path / AV2_ID
