@@ -238,28 +238,19 @@ def agent_pillar_max(u, box, scene, offsets, m_xy, half, cell, zmax, sums, n, ch
 
 
 # ---------------------------------------------------------------------- trajectory-decoder patches
-@numba.njit(**_NJIT)
-def _bilinear_into(m, channels, size, fx, fy, out, o):
-    """out[o:o + channels] = the flat channels-last map m sampled bilinearly at pixel (fx, fy), zeros outside."""
-    numba.literally(channels)
-    numba.literally(size)
-    x0, y0 = int(math.floor(fx)), int(math.floor(fy))
-    wx, wy = np.float32(fx - x0), np.float32(fy - y0)
-    zero, one = np.float32(0.0), np.float32(1.0)
-    # Corners outside the map get weight 0 (padding_mode="zeros") and read a clamped pixel.
-    xa, xb = min(max(x0, 0), size - 1), min(max(x0 + 1, 0), size - 1)
-    ya, yb = min(max(y0, 0), size - 1), min(max(y0 + 1, 0), size - 1)
-    wxa = (one - wx) if 0 <= x0 < size else zero
-    wxb = wx if 0 <= x0 + 1 < size else zero
-    wya = (one - wy) if 0 <= y0 < size else zero
-    wyb = wy if 0 <= y0 + 1 < size else zero
-    w00, w01, w10, w11 = wya * wxa, wya * wxb, wyb * wxa, wyb * wxb
-    i00, i01 = np.uint64((ya * size + xa) * channels), np.uint64((ya * size + xb) * channels)
-    i10, i11 = np.uint64((yb * size + xa) * channels), np.uint64((yb * size + xb) * channels)
-    o = np.uint64(o)
-    for ch in range(np.uint64(channels)):
-        top = w00 * _load(m, i00 + ch) + w01 * _load(m, i01 + ch)
-        _store(out, o + ch, top + (w10 * _load(m, i10 + ch) + w11 * _load(m, i11 + ch)))
+@numba.njit(inline="always", **_NJIT)
+def _floor_int(x):
+    """floor(x) as an int for finite x (a truncation and a compare: ``math.floor`` is a libm call per point)."""
+    i = int(x)
+    return i - 1 if x < i else i
+
+
+@numba.njit(inline="always", **_NJIT)
+def _lerp_corners(m, channels, i00, i01, i10, i11, w00, w01, w10, w11, out, o):
+    """out[o + ch] = the weighted sum of the flat channels-last map m at cells i00 .. i11, for ch < channels."""
+    for ch in range(channels):
+        top = w00 * _load(m, i00 * channels + ch) + w01 * _load(m, i01 * channels + ch)
+        _store(out, o + ch, top + (w10 * _load(m, i10 * channels + ch) + w11 * _load(m, i11 * channels + ch)))
 
 
 @numba.njit(parallel=True, **_NJIT)
@@ -270,7 +261,9 @@ def sample_patches_nhwc(features, occupancy, origin, heading, offsets, half, cel
     align_corners=False)`` at the points of ``stopnet.model.patches.sample_patches``: patch row r
     runs along the agent's left, column c along its heading, ``offsets[k]`` metres from its centre.
     Agents are split over the threads. Maps and output are float32, or uint16 holding bfloat16
-    (``bits_of``), computed in float32.
+    (``bits_of``), computed in float32. Both maps share one grid, so each point's corner cells and
+    weights are computed once, for both channel loops (inlined; with the floor as a truncation this
+    was 1.4x faster than one out-of-line call per map, 500 agents on 2 threads).
 
     Args:
         features: [size * size * D] and occupancy: [size * size * C], flat channels-last maps of one scene.
@@ -284,7 +277,8 @@ def sample_patches_nhwc(features, occupancy, origin, heading, offsets, half, cel
     numba.literally(C)
     numba.literally(size)
     P = offsets.shape[0]
-    half_pixel = np.float32(0.5)
+    d, k, last = np.uint64(D), np.uint64(D + C), size - 1
+    half_pixel, zero, one = np.float32(0.5), np.float32(0.0), np.float32(1.0)
     for a in numba.prange(origin.shape[0]):
         c, s = np.float32(math.cos(heading[a])), np.float32(math.sin(heading[a]))
         for r in range(P):
@@ -292,9 +286,21 @@ def sample_patches_nhwc(features, occupancy, origin, heading, offsets, half, cel
                 lx, ly = offsets[q], offsets[r]
                 fx = (c * lx - s * ly + origin[a, 0] + half) / cell - half_pixel  # pixels, align_corners=False
                 fy = (s * lx + c * ly + origin[a, 1] + half) / cell - half_pixel
-                o = ((a * P + r) * P + q) * (D + C)
-                _bilinear_into(features, D, size, fx, fy, out, o)
-                _bilinear_into(occupancy, C, size, fx, fy, out, o + D)
+                x0, y0 = _floor_int(fx), _floor_int(fy)
+                wx, wy = np.float32(fx - np.float32(x0)), np.float32(fy - np.float32(y0))
+                # Corners outside the map get weight 0 (padding_mode="zeros") and read a clamped cell.
+                xa, xb = min(max(x0, 0), last), min(max(x0 + 1, 0), last)
+                ya, yb = min(max(y0, 0), last), min(max(y0 + 1, 0), last)
+                wxa = (one - wx) if 0 <= x0 < size else zero
+                wxb = wx if 0 <= x0 + 1 < size else zero
+                wya = (one - wy) if 0 <= y0 < size else zero
+                wyb = wy if 0 <= y0 + 1 < size else zero
+                w00, w01, w10, w11 = wya * wxa, wya * wxb, wyb * wxa, wyb * wxb
+                i00, i01 = np.uint64(ya * size + xa), np.uint64(ya * size + xb)
+                i10, i11 = np.uint64(yb * size + xa), np.uint64(yb * size + xb)
+                o = np.uint64((a * P + r) * P + q) * k
+                _lerp_corners(features, d, i00, i01, i10, i11, w00, w01, w10, w11, out, o)
+                _lerp_corners(occupancy, np.uint64(C), i00, i01, i10, i11, w00, w01, w10, w11, out, o + d)
 
 
 # ---------------------------------------------------------------------- current occupancy
