@@ -11,8 +11,9 @@
        FC(p) = u_s + M xy_p - v_q,   u_s = W_src src_s + b',   M = W_xy / scale + (W_a1 + W_a2) / cell,
                                       v_q = (W_a1 mean_q + W_a2 centre_q) / cell
 
-   ``u_s`` is computed once per agent and history step, ``v_q`` once per pillar, and only ``M xy_p``
-   per point. Since ReLU is monotone, ``max_p ReLU(FC(p)) = ReLU(max_p (u_s + M xy_p) - v_q)``.
+   ``u_s`` is computed once per agent and history step (``src_s`` is the scaled state plus one-hots of
+   kind, class and step, so ``u_s`` is a table row per class and step plus ``W_state state_s``: no
+   source vectors are built), ``v_q`` once per pillar, and only ``M xy_p`` per point. Since ReLU is monotone, ``max_p ReLU(FC(p)) = ReLU(max_p (u_s + M xy_p) - v_q)``.
 3. **Lattice pruning (exact).** The 8 x 8 points of one box at one step form an affine lattice, so
    ``u_s + M xy`` is affine along each lattice axis: a point whose two neighbours along one axis lie
    in the same pillar never holds a strict maximum (the larger neighbour is at least as large), and
@@ -78,9 +79,12 @@ from stopnet.model.output import ModelOutput
 from stopnet.model.patches import agent_state_features, patch_offsets, sample_patches
 from stopnet.model.pillars import NUM_AUGMENT, PillarEncoder
 from stopnet.model.points import (
+    KIND_AGENT,
+    NUM_AGENT_TYPES,
     POSITION_SCALE,
-    agent_source_features,
+    agent_state_source,
     densify_roads,
+    feature_layout,
     lattice_offsets,
     light_source_features,
     road_source_features,
@@ -166,6 +170,14 @@ class FastPillarEncoder(nn.Module):
         w_xy, w_src, w_aug = w[:, :2], w[:, 2:-NUM_AUGMENT], w[:, -NUM_AUGMENT:]
         self.register_buffer("w_src", w_src.t().contiguous())  # [F - 2, C]
         self.register_buffer("bias", bias.clone())  # [C]
+        # An agent step's source vector is its scaled state plus one-hots (kind, class, step), so its
+        # part of the FC is a table row per (class, step) plus W_state @ state (item 2).
+        lay = {k: slice(v.start - 2, v.stop - 2) for k, v in feature_layout(cfg).items()}  # rows of w_src
+        rows = self.w_src[lay["agent_class"]][:, None] + self.w_src[lay["time"]][None]  # [classes, H, C]
+        self.register_buffer(
+            "agent_table", (rows + self.bias + self.w_src[lay["kind"].start + KIND_AGENT]).flatten(0, 1)
+        )
+        self.register_buffer("w_state", self.w_src[lay["state"]].contiguous())  # [10, C]
         self.register_buffer(
             "m_xy", (w_xy / POSITION_SCALE + (w_aug[:, :2] + w_aug[:, 2:]) / g.cell_m).t().contiguous()
         )  # [2, C]
@@ -193,8 +205,9 @@ class FastPillarEncoder(nn.Module):
         B, A, H, D = hist.shape
         steps = (batch.agent_history_valid & batch.agent_mask[..., None]).view(-1).nonzero().squeeze(1)  # [V] box-steps
         state = hist.reshape(-1, D).index_select(0, steps)  # [V, 9]
-        source = agent_source_features(batch, self.cfg).flatten(0, 2).index_select(0, steps)  # [V, F - 2]
-        u = torch.addmm(self.bias, source, self.w_src)  # [V, C]
+        agent_class = batch.agent_type.clamp(0, NUM_AGENT_TYPES - 1).view(-1).index_select(0, steps // H)  # [V]
+        row = agent_class * H + steps % H  # (class, step) row of agent_table
+        u = self.agent_table.index_select(0, row).addmm_(agent_state_source(state), self.w_state)  # [V, C]
         c, s = torch.cos(state[:, HEADING]), torch.sin(state[:, HEADING])
         box = {"scene": (steps // (A * H)).to(hist.dtype), "cx": state[:, X], "cy": state[:, Y]}
         box.update(ax=c * state[:, LENGTH], ay=s * state[:, LENGTH], bx=-s * state[:, WIDTH], by=c * state[:, WIDTH])

@@ -41,7 +41,7 @@ EXTENT_SCALE = 5.0  # [m]
 VELOCITY_SCALE = 10.0  # [m/s]
 ACCELERATION_SCALE = 5.0  # [m/s^2]
 NUM_AGENT_TYPES = len(AgentType)
-_KIND_AGENT, _KIND_ROAD, _KIND_LIGHT = 0, 1, 2
+KIND_AGENT, KIND_ROAD, KIND_LIGHT = 0, 1, 2  # offsets in the "kind" one-hot
 _MAX_SAMPLES_PER_SEGMENT = 256
 
 
@@ -122,27 +122,32 @@ def agent_box_points(batch: SceneBatch, cfg: ModelConfig) -> tuple[torch.Tensor,
     return xy, valid
 
 
+def agent_state_source(states: torch.Tensor) -> torch.Tensor:
+    """Agent states [..., 9] (``stopnet.scene`` columns) -> their "state" feature group [..., 10] (scaled)."""
+    heading = states[..., HEADING]
+    return torch.stack(
+        [
+            states[..., X] / POSITION_SCALE,
+            states[..., Y] / POSITION_SCALE,
+            torch.sin(heading),
+            torch.cos(heading),
+            states[..., LENGTH] / EXTENT_SCALE,
+            states[..., WIDTH] / EXTENT_SCALE,
+            states[..., VX] / VELOCITY_SCALE,
+            states[..., VY] / VELOCITY_SCALE,
+            states[..., AX] / ACCELERATION_SCALE,
+            states[..., AY] / ACCELERATION_SCALE,
+        ],
+        -1,
+    )
+
+
 def agent_source_features(batch: SceneBatch, cfg: ModelConfig) -> torch.Tensor:
     """float32 [B, A, H, F - 2]: the source part of every agent-step's points."""
     hist = batch.agent_history  # [B, A, H, 9]
     B, A, H, _ = hist.shape
-    out = _source_block(cfg, hist.shape[:3], hist.device, _KIND_AGENT)
-    state = torch.stack(
-        [
-            hist[..., X] / POSITION_SCALE,
-            hist[..., Y] / POSITION_SCALE,
-            torch.sin(hist[..., HEADING]),
-            torch.cos(hist[..., HEADING]),
-            hist[..., LENGTH] / EXTENT_SCALE,
-            hist[..., WIDTH] / EXTENT_SCALE,
-            hist[..., VX] / VELOCITY_SCALE,
-            hist[..., VY] / VELOCITY_SCALE,
-            hist[..., AX] / ACCELERATION_SCALE,
-            hist[..., AY] / ACCELERATION_SCALE,
-        ],
-        -1,
-    )  # [B, A, H, 10]
-    _put(out, cfg, "state", state)
+    out = _source_block(cfg, hist.shape[:3], hist.device, KIND_AGENT)
+    _put(out, cfg, "state", agent_state_source(hist))
     agent_class = F.one_hot(batch.agent_type.clamp(0, NUM_AGENT_TYPES - 1), NUM_AGENT_TYPES).float()  # [B, A, 4]
     _put(out, cfg, "agent_class", agent_class[:, :, None].expand(B, A, H, -1))
     _put(out, cfg, "time", torch.eye(H, device=hist.device).expand(B, A, H, H))
@@ -151,7 +156,7 @@ def agent_source_features(batch: SceneBatch, cfg: ModelConfig) -> torch.Tensor:
 
 def road_source_features(batch: SceneBatch, cfg: ModelConfig) -> torch.Tensor:
     """float32 [B, R, F - 2]: the source part of every road point."""
-    out = _source_block(cfg, batch.road_points.shape[:2], batch.road_points.device, _KIND_ROAD)
+    out = _source_block(cfg, batch.road_points.shape[:2], batch.road_points.device, KIND_ROAD)
     _put(out, cfg, "road_type", F.one_hot(batch.road_type.clamp(0, NUM_ROAD_TYPES - 1), NUM_ROAD_TYPES).float())
     return out
 
@@ -159,7 +164,7 @@ def road_source_features(batch: SceneBatch, cfg: ModelConfig) -> torch.Tensor:
 def light_source_features(batch: SceneBatch, cfg: ModelConfig) -> torch.Tensor:
     """float32 [B, L, H, F - 2]: the source part of every light point at every history step."""
     B, L, H, _ = batch.light_points.shape
-    out = _source_block(cfg, batch.light_points.shape[:3], batch.light_points.device, _KIND_LIGHT)
+    out = _source_block(cfg, batch.light_points.shape[:3], batch.light_points.device, KIND_LIGHT)
     _put(out, cfg, "time", torch.eye(H, device=out.device).expand(B, L, H, H))
     state = F.one_hot(batch.light_state.clamp(0, NUM_LIGHT_STATES - 1), NUM_LIGHT_STATES).float()  # [B, L, H, 4]
     _put(out, cfg, "light_state", state)
