@@ -42,7 +42,10 @@
    bf16 maps straight into the channels-last bf16 input of its first conv
    (``stopnet.model.kernels.sample_patches_nhwc``), and its two convs run in bf16; ``grid_sample``
    needed fp32 copies of both 400 x 400 maps and a transposing concatenation.
-8. Optional ``torch.compile`` of the dense part (``compile=True``; a cold compile takes tens of seconds).
+8. **MultiPath decoding by a numba kernel** (CPU): after the head's MLP, the split into logits, deltas
+   and log stds, the clamp, the anchors, the rotation to the scene frame and the marginal log stds in
+   one pass per agent (``stopnet.model.kernels.decode_multipath``; the torch ops made ~10 passes).
+9. Optional ``torch.compile`` of the dense part (``compile=True``; a cold compile takes tens of seconds).
 
 Stated tolerance of the bf16 path against fp32 (checked by the tests on random-weight models):
 occupancy probabilities within ``OCCUPANCY_TOLERANCE`` absolute, trajectories within
@@ -71,6 +74,7 @@ from stopnet.model.kernels import (
     agent_pillar_max,
     bits_of,
     call_kernel,
+    decode_multipath,
     kernel_threads,
     render_boxes_hard,
     sample_patches_nhwc,
@@ -90,7 +94,7 @@ from stopnet.model.points import (
     road_source_features,
 )
 from stopnet.model.render import RENDER_EPS_M, current_boxes_and_layers, current_occupancy
-from stopnet.model.trajectory_head import decode_to_scene
+from stopnet.model.trajectory_head import LOG_STD_MAX, LOG_STD_MIN, decode_to_scene
 from stopnet.scene import HEADING, LENGTH, WIDTH, X, Y
 
 log = logging.getLogger(__name__)
@@ -529,12 +533,43 @@ class InferenceStopNet(nn.Module):
         out = ModelOutput(occupancy_logits=logits)
         if model.trajectory_head is not None:  # per-agent part in fp32, as in StopNet.heads
             agent_features = self._agent_features(features, occ_now, batch)  # [B, A, F]
-            logits, deltas, log_std = model.trajectory_head(agent_features, model.anchors)
             origin, heading = agent_pose(batch.agent_history)
-            out.anchor_logits = logits
-            out.trajectories, out.log_std = decode_to_scene(model.anchors, deltas, log_std, origin, heading)
+            if self.kernels and agent_features.device.type == "cpu":
+                out.anchor_logits, out.trajectories, out.log_std = self._decode_kernel(agent_features, origin, heading)
+            else:
+                logits, deltas, log_std = model.trajectory_head(agent_features, model.anchors)
+                out.anchor_logits = logits
+                out.trajectories, out.log_std = decode_to_scene(model.anchors, deltas, log_std, origin, heading)
         clock("agents")
         return out
+
+    def _decode_kernel(
+        self, agent_features: torch.Tensor, origin: torch.Tensor, heading: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``MultiPathHead`` + ``decode_to_scene`` with the post-MLP part as the numba kernel ``decode_multipath``
+        -> (logits [B, A, K], trajectories [B, A, K, T, 2], log_std [B, A, K, T, 2]), scene frame."""
+        head, anchors = self.model.trajectory_head, self.model.anchors
+        B, A, _ = agent_features.shape
+        K, T = head.num_anchors, head.future_steps
+        raw = head.mlp(agent_features).reshape(B * A, -1)  # [B * A, K * (1 + 4T)]
+        logits = torch.empty(B, A, K)
+        trajectories, log_std = torch.empty(B, A, K, T, 2), torch.empty(B, A, K, T, 2)
+        kernel_threads()
+        call_kernel(
+            decode_multipath,
+            raw.numpy(),
+            anchors.float().contiguous().numpy(),
+            origin.reshape(B * A, 2).float().contiguous().numpy(),
+            heading.reshape(B * A).float().contiguous().numpy(),
+            np.float32(LOG_STD_MIN),
+            np.float32(LOG_STD_MAX),
+            logits.view(B * A, K).numpy(),
+            trajectories.view(B * A, K, T, 2).numpy(),
+            log_std.view(B * A, K, T, 2).numpy(),
+            K,
+            T,
+        )
+        return logits, trajectories, log_std
 
 
 class _StageClock:

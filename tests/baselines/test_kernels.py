@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 
+import numba
 import numpy as np
 import pytest
 import torch
@@ -13,11 +14,20 @@ from stopnet.batch import collate_scenes
 from stopnet.grid import Grid
 from stopnet.model.config import model_preset
 from stopnet.model.inference import FastPillarEncoder, optimize_for_inference
-from stopnet.model.kernels import bits_of, call_kernel, render_boxes_hard, sample_patches_nhwc
+from stopnet.model.kernels import (
+    _exp_f32,
+    _log_f32,
+    bits_of,
+    call_kernel,
+    decode_multipath,
+    render_boxes_hard,
+    sample_patches_nhwc,
+)
 from stopnet.model.patches import patch_offsets, sample_patches
 from stopnet.model.points import build_points
 from stopnet.model.registry import build_model
 from stopnet.model.render import RENDER_EPS_M, current_occupancy, render_boxes
+from stopnet.model.trajectory_head import LOG_STD_MAX, LOG_STD_MIN, MultiPathHead, decode_to_scene
 
 
 def _encoder_model(preset: str, seed: int) -> nn.Module:
@@ -146,3 +156,41 @@ def test_fast_model_current_occupancy_kernel(scene_maker):
     batch = collate_scenes([scene_maker(80, model.cfg.data, seed=s) for s in (4, 5)])
     got = fast._current_occupancy(batch)
     assert torch.equal(got, current_occupancy(batch, model.cfg.data)) and got.any()
+
+
+@numba.njit
+def _exp_log_f32(x, exp_out, log_out):
+    for i in range(x.shape[0]):
+        exp_out[i], log_out[i] = _exp_f32(x[i]), _log_f32(np.float32(np.exp(x[i])))
+
+
+def test_kernel_exp_and_log_match_float64():
+    x = np.linspace(-80.0, 80.0, 400_001).astype(np.float32)
+    exp_out, log_out = np.empty_like(x), np.empty_like(x)
+    _exp_log_f32(x, exp_out, log_out)
+    want_exp = np.exp(x.astype(np.float64))
+    assert np.max(np.abs(exp_out - want_exp) / want_exp) < 2e-7
+    want_log = np.log(np.exp(x).astype(np.float64))  # the float32 argument, exactly
+    assert np.max(np.abs(log_out - want_log)) < 2e-6
+
+
+def test_decode_kernel_equals_head_and_decode_to_scene():
+    g = torch.Generator().manual_seed(3)
+    N, K, T = 37, 5, 7
+    head = MultiPathHead(8, K, T).eval()
+    raw = torch.randn(N, K * (1 + 4 * T), generator=g) * 4.0  # log stds well beyond the clamp
+    anchors = torch.randn(K, T, 2, generator=g) * 10.0
+    origin = torch.randn(1, N, 2, generator=g) * 50.0
+    heading = (torch.rand(1, N, generator=g) - 0.5) * 2 * np.pi
+    heading[0, :4] = torch.tensor([0.0, np.pi / 2, -np.pi, np.pi / 4])  # axis-aligned: one variance term vanishes
+    head.mlp = nn.Identity()  # the kernel starts after the MLP: feed raw outputs straight through
+    want_logits, deltas, log_std = head(raw[None], anchors)
+    want_traj, want_log_std = decode_to_scene(anchors, deltas, log_std, origin, heading)
+    logits, traj, log_std = torch.empty(N, K), torch.empty(N, K, T, 2), torch.empty(N, K, T, 2)
+    lo, hi = np.float32(LOG_STD_MIN), np.float32(LOG_STD_MAX)
+    args = (raw.numpy(), anchors.numpy(), origin[0].numpy(), heading[0].numpy(), lo, hi)
+    call_kernel(decode_multipath, *args, logits.numpy(), traj.numpy(), log_std.numpy(), K, T)
+    assert torch.equal(logits, want_logits[0])
+    torch.testing.assert_close(traj, want_traj[0], atol=2e-5, rtol=1e-6)
+    torch.testing.assert_close(log_std, want_log_std[0], atol=2e-6, rtol=1e-6)
+    assert (want_log_std.abs() - LOG_STD_MAX).abs().min() < 1e-3  # clamped values were seen
