@@ -11,11 +11,13 @@ registers and writes each output once:
   written in the dense part's dtype (bf16: no fp32 copy of the 400 x 400 maps) straight into the
   channels-last layout the first patch conv reads (``grid_sample`` wrote channels-first patches that
   had to be transposed and concatenated).
+* ``decode_multipath`` — the MultiPath head after its MLP: logits, anchors + deltas rotated to the
+  scene frame, clamped log stds mapped to scene-frame marginals (with float32 exp / log polynomials
+  that vectorise, ``_exp_f32`` / ``_log_f32``).
 * ``render_boxes_hard`` — the current-occupancy input: each box over its own bounding cells.
 
-``eval.scaling`` measures them side by side with the torch ops (its ``stopnet_no_kernels`` row):
-paper preset, 500 agents, 2 threads, encoder 21.9 -> 11.1 ms and per-agent stage 22.8 -> 15.1 ms
-(README, "Scaling").
+``eval.scaling`` measures them side by side with the torch ops (its ``stopnet_no_kernels`` row;
+README, "Scaling").
 
 Kernels are compiled per shape (channels, grid size and points per side are literal arguments,
 ``numba.literally``, so LLVM sees constant loop bounds and vectorises the channel loops: 2x on the
