@@ -373,31 +373,36 @@ def loadavg() -> list[float] | None:
 
 
 def measure(
-    benches: list[Bench], scenes: dict[DataConfig, list[Scene]], warmup: int, repeats: int
-) -> tuple[dict[str, tuple[list[float], list[float]]], dict[str, dict[str, list[float]]]]:
-    """Interleaved timing: each round calls every model once on the next scene.
+    benches: list[Bench], scenes: dict[int, dict[DataConfig, list[Scene]]], warmup: int, repeats: int
+) -> tuple[dict[tuple[str, int], tuple[list[float], list[float]]], dict[tuple[str, int], dict[str, list[float]]]]:
+    """Interleaved timing: each round calls every model once at every agent count, on the next scene of
+    that count (``scenes``: agents -> data config -> scenes), so a slow phase of a shared machine hits
+    every model and every agent count alike and the ratios between them stay fair.
 
     Returns:
-        name -> (wall times [s], process CPU times [s]); CPU time (all threads) is less sensitive to
-        other processes competing for the cores than wall time.
-        name -> stage -> wall times [s], for the fast-path models (``InferenceStopNet`` stages).
+        (name, agents) -> (wall times [s], process CPU times [s]); CPU time (all threads) is less
+        sensitive to other processes competing for the cores than wall time.
+        (name, agents) -> stage -> wall times [s], for the fast-path models (``InferenceStopNet`` stages).
     """
-    times: dict[str, tuple[list[float], list[float]]] = {b.name: ([], []) for b in benches}
-    stages: dict[str, dict[str, list[float]]] = {}
-    for r in range(warmup + repeats):
-        for b in benches:
-            pool = scenes[b.cfg.data]
-            scene = pool[r % len(pool)]
-            timing: dict[str, float] = {}
-            kwargs = {"timing": timing} if isinstance(b.run, InferenceStopNet) else {}
-            t0, c0 = time.perf_counter(), time.process_time()
-            b.run(collate_scenes([scene]), **kwargs)
-            dt, dc = time.perf_counter() - t0, time.process_time() - c0
-            if r >= warmup:
-                times[b.name][0].append(dt)
-                times[b.name][1].append(dc)
-                for stage, t in timing.items():
-                    stages.setdefault(b.name, {}).setdefault(stage, []).append(t)
+    times: dict[tuple[str, int], tuple[list[float], list[float]]] = {
+        (b.name, A): ([], []) for b in benches for A in scenes
+    }
+    stages: dict[tuple[str, int], dict[str, list[float]]] = {}
+    for r in tqdm(range(warmup + repeats), desc="rounds"):
+        for A, pools in scenes.items():
+            for b in benches:
+                pool = pools[b.cfg.data]
+                scene = pool[r % len(pool)]
+                timing: dict[str, float] = {}
+                kwargs = {"timing": timing} if isinstance(b.run, InferenceStopNet) else {}
+                t0, c0 = time.perf_counter(), time.process_time()
+                b.run(collate_scenes([scene]), **kwargs)
+                dt, dc = time.perf_counter() - t0, time.process_time() - c0
+                if r >= warmup:
+                    times[b.name, A][0].append(dt)
+                    times[b.name, A][1].append(dc)
+                    for stage, t in timing.items():
+                        stages.setdefault((b.name, A), {}).setdefault(stage, []).append(t)
     return times, stages
 
 
@@ -581,14 +586,17 @@ def main(argv: list[str] | None = None) -> int:
 
     rows: list[dict] = []
     backbone: dict = {}
-    for A in tqdm(agents, desc="agent counts"):
-        scenes = {c: make_scenes(args.scenes, args.seed + A, args.num_scenes, A, c) for c in configs}
-        times, stage_times = measure(benches, scenes, args.warmup, args.repeats)
+    scenes_by_agents = {
+        A: {c: make_scenes(args.scenes, args.seed + A, args.num_scenes, A, c) for c in configs}
+        for A in tqdm(agents, desc="scenes")
+    }
+    times, stage_times = measure(benches, scenes_by_agents, args.warmup, args.repeats)
+    for A, scenes in scenes_by_agents.items():
         for b in benches:
             scene = scenes[b.cfg.data][0]
             batch = collate_scenes([scene])
-            t = np.asarray(times[b.name][0]) * 1000
-            cpu = np.asarray(times[b.name][1]) * 1000
+            t = np.asarray(times[b.name, A][0]) * 1000
+            cpu = np.asarray(times[b.name, A][1]) * 1000
             row = {
                 "model": b.name,
                 "agents": A,
@@ -608,8 +616,8 @@ def main(argv: list[str] | None = None) -> int:
                     "custom",
                 ),
             }
-            if b.name in stage_times:
-                row["stage_ms_p50"] = {k: 1000 * float(np.median(v)) for k, v in stage_times[b.name].items()}
+            if (b.name, A) in stage_times:
+                row["stage_ms_p50"] = {k: 1000 * float(np.median(v)) for k, v in stage_times[b.name, A].items()}
             row.update(encoder_cost(b, batch))
             rows.append(row)
         if not backbone and A == min(agents):
