@@ -67,9 +67,10 @@ from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
 
 from stopnet.batch import SceneBatch
-from stopnet.model.backbone import ResNetBackbone
+from stopnet.model.backbone import BasicBlock, ResNetBackbone
 from stopnet.model.config import ModelConfig
 from stopnet.model.frames import agent_pose
+from stopnet.model.fused_conv import conv2d_relu
 from stopnet.model.kernels import (
     agent_pillar_max,
     bits_of,
@@ -372,10 +373,19 @@ class FastBackbone(nn.Module):
             self._weights[key] = (cols, rows)
         return self._weights[key]
 
+    @staticmethod
+    def _block(block: BasicBlock, x: torch.Tensor) -> torch.Tensor:
+        """``BasicBlock.forward`` (BatchNorm folded) with the ReLUs and the residual add fused into the convs."""
+        if not (isinstance(block.bn1, nn.Identity) and isinstance(block.bn2, nn.Identity)):
+            return block(x)  # BatchNorms not folded (``fold_batchnorm``): nothing to fuse into
+        identity = x if block.downsample is None else block.downsample(x)
+        return conv2d_relu(conv2d_relu(x, block.conv1), block.conv2, residual=identity)
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         lateral_maps = []
         for stage, lateral in zip(self.stages, self.laterals):
-            x = stage(x)
+            for block in stage:
+                x = self._block(block, x)
             lateral_maps.append(lateral(x).permute(0, 2, 3, 1))  # [B, h_k, w_k, D] (a view when channels_last)
         cols, rows = self._interpolation([m.shape[1:3] for m in lateral_maps], lateral_maps[0])
         B, D, S = x.shape[0], lateral_maps[0].shape[-1], self.out_size
@@ -399,6 +409,18 @@ class InferenceStopNet(nn.Module):
             FastPillarEncoder(model.encoder, model.cfg, kernels) if isinstance(model.encoder, PillarEncoder) else None
         )
         self.backbone = FastBackbone(model.backbone)
+        if model.occupancy_head is not None:
+            head = model.occupancy_head
+            layers = [type(m) for m in head.shared]
+            if layers != [nn.Conv2d, nn.Identity, nn.ReLU] * 2:
+                raise ValueError(
+                    f"InferenceStopNet expects the occupancy head's conv, BatchNorm (folded), ReLU x 2, got {layers}"
+                )
+            self._occupancy_convs = (head.shared[0], head.shared[3])
+            D = model.backbone.laterals[0][0].out_channels  # scene feature channels; the rest is current occupancy
+            w = head.shared[0].weight  # the first conv split by input channel (``_occupancy``)
+            for name, part in (("occupancy_w_features", w[:, :D]), ("occupancy_w_now", w[:, D:])):
+                self.register_buffer(name, part.contiguous(memory_format=torch.channels_last), persistent=False)
         self._patches: torch.Tensor | None = None  # reused patch buffer of the kernel path
         self._dense = torch.compile(self._dense_impl, dynamic=False) if compile else self._dense_impl
 
@@ -445,14 +467,13 @@ class InferenceStopNet(nn.Module):
 
     def _occupancy(self, features: torch.Tensor, occ_now: torch.Tensor) -> torch.Tensor:
         """``OccupancyHead`` on ``cat([features, occ_now])`` with its first conv split by input channel
-        (no concatenated full-resolution copy) and its per-step 1 x 1 conv as a GEMM -> fp32 [B, C, T, H, W]."""
+        (no concatenated full-resolution copy; the occupancy part is added, and the ReLUs applied, inside
+        the convs: ``conv2d_relu``) and its per-step 1 x 1 conv as a GEMM -> fp32 [B, C, T, H, W]."""
         head = self.model.occupancy_head
-        first = head.shared[0]  # Conv2d, BatchNorm folded into it
-        D = features.shape[1]
-        pad = first.padding
-        h = F.conv2d(features, first.weight[:, :D], first.bias, first.stride, pad)
-        h = h + F.conv2d(occ_now, first.weight[:, D:], None, first.stride, pad)
-        h = head.shared[1:](h)  # [B, hidden, H, W]
+        first, second = self._occupancy_convs
+        h = conv2d_relu(occ_now, first, self.occupancy_w_now, first.bias, relu=False)
+        h = conv2d_relu(features, first, self.occupancy_w_features, None, residual=h)  # ReLU(both parts)
+        h = conv2d_relu(h, second)  # [B, hidden, H, W]
         B, hidden, H, W = h.shape
         weight = head.per_step.weight.view(1, -1, hidden).expand(B, -1, -1)  # [B, T * C, hidden]
         pixels = h.permute(0, 2, 3, 1).reshape(B, H * W, hidden)  # a view when channels_last

@@ -3,6 +3,8 @@ stated tolerance with bf16 autocast + channels_last."""
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -140,7 +142,11 @@ def test_fast_backbone_equals_interpolating_backbone():
     backbone = ResNetBackbone(8, (8, 16, 16), (1, 1, 1), (1, 2, 2), out_channels=6, out_size=37).eval()
     x = torch.randn(2, 8, 12, 9)
     with torch.no_grad():
-        torch.testing.assert_close(FastBackbone(backbone)(x), backbone(x), atol=1e-5, rtol=1e-5)
+        want = backbone(x)
+        torch.testing.assert_close(FastBackbone(backbone)(x), want, atol=1e-5, rtol=1e-5)
+        # BatchNorms folded: the blocks' ReLUs and residual adds run fused into the convs (conv2d_relu)
+        folded = fold_batchnorm(copy.deepcopy(backbone))
+        torch.testing.assert_close(FastBackbone(folded)(x), want, atol=1e-5, rtol=1e-5)
     weights = interpolation_matrix(5, 13)
     assert weights.shape == (13, 5)
     torch.testing.assert_close(weights.sum(1), torch.ones(13))  # rows are convex combinations

@@ -1,0 +1,38 @@
+"""conv2d_relu (oneDNN post-ops on the CPU) equals the separate torch ops, fused or not."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from stopnet.model import fused_conv
+from stopnet.model.fused_conv import conv2d_relu
+
+
+@pytest.mark.parametrize("fused", [True, False])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("stride", [1, 2])
+def test_conv2d_relu_equals_torch_ops(monkeypatch, fused, dtype, stride):
+    if fused and not fused_conv._onednn_fusable(torch.zeros(1, dtype=dtype), nn.Conv2d(1, 1, 3)):
+        pytest.skip("no oneDNN fusion for this dtype on this CPU")
+    if not fused:
+        monkeypatch.setattr(fused_conv, "_POINTWISE", None)
+    g = torch.Generator().manual_seed(stride)
+    conv = nn.Conv2d(12, 16, 3, stride=stride, padding=1).to(dtype).to(memory_format=torch.channels_last)
+    x = torch.randn(2, 12, 21, 17, generator=g).to(dtype).contiguous(memory_format=torch.channels_last)
+    with torch.no_grad():
+        y = conv(x)
+        residual = torch.randn(y.shape, generator=g).to(dtype).contiguous(memory_format=torch.channels_last)
+        tol = (
+            {"atol": 1e-5, "rtol": 1e-5} if dtype == torch.float32 else {"atol": 0.04, "rtol": 0.02}
+        )  # bf16: one rounding less
+        torch.testing.assert_close(conv2d_relu(x, conv), torch.relu(y), **tol)
+        torch.testing.assert_close(conv2d_relu(x, conv, residual=residual), torch.relu(y + residual), **tol)
+        torch.testing.assert_close(conv2d_relu(x, conv, relu=False), y, **tol)
+        # a slice of the input channels with its own weights and no bias
+        w = conv.weight[:, :5].contiguous(memory_format=torch.channels_last)
+        want = F.conv2d(x[:, :5], w, None, stride, 1)
+        got = conv2d_relu(x[:, :5].contiguous(memory_format=torch.channels_last), conv, w, None, relu=False)
+        torch.testing.assert_close(got, want, **tol)
