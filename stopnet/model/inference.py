@@ -58,6 +58,7 @@ import copy
 import ctypes
 import ctypes.util
 import logging
+import math
 import time
 
 import numpy as np
@@ -81,7 +82,7 @@ from stopnet.model.kernels import (
     sample_patches_nhwc,
 )
 from stopnet.model.output import ModelOutput
-from stopnet.model.patches import agent_state_features, patch_offsets, sample_patches
+from stopnet.model.patches import NUM_AGENT_STATE, agent_state_features, patch_offsets, sample_patches
 from stopnet.model.pillars import NUM_AUGMENT, PillarEncoder
 from stopnet.model.points import (
     KIND_AGENT,
@@ -422,7 +423,23 @@ class InferenceStopNet(nn.Module):
             for name, part in (("occupancy_w_features", w[:, :D]), ("occupancy_w_now", w[:, D:])):
                 self.register_buffer(name, part.contiguous(memory_format=torch.channels_last), persistent=False)
         self._patches: torch.Tensor | None = None  # reused patch buffer of the kernel path
+        if model.patch_encoder is not None:
+            self._split_patch_fc(model.patch_encoder)
         self._dense = torch.compile(self._dense_impl, dynamic=False) if compile else self._dense_impl
+
+    def _split_patch_fc(self, enc: nn.Module) -> None:
+        """The patch encoder's FC weights split into the conv-output part, its columns in channels-last
+        (p, p, ch) order, and the agent-state part (``_agent_features`` skips the NCHW copy and the concat)."""
+        if [type(m) for m in enc.fc] != [nn.Linear, nn.ReLU]:
+            raise ValueError(f"InferenceStopNet expects the patch encoder's FC as Linear, ReLU, got {list(enc.fc)}")
+        linear, ch = enc.fc[0], enc.convs[-2].out_channels
+        n_patch = linear.in_features - (NUM_AGENT_STATE if enc.with_state else 0)
+        p = math.isqrt(n_patch // ch)
+        w = linear.weight  # [F, ch * p * p (+ state)]
+        w_patch = w[:, :n_patch].reshape(-1, ch, p, p).permute(0, 2, 3, 1).reshape(-1, n_patch)
+        self.register_buffer("patch_fc_w_patch", w_patch.t().contiguous(), persistent=False)  # [p * p * ch, F]
+        self.register_buffer("patch_fc_w_state", w[:, n_patch:].t().contiguous(), persistent=False)  # [state, F]
+        self.register_buffer("patch_fc_bias", linear.bias.detach().clone(), persistent=False)  # [F]
 
     def encode_input(self, batch: SceneBatch) -> torch.Tensor:
         """The fp32 input of the dense part: the pillar map [B, C, M, N], or the raster model's rendered image."""
@@ -499,10 +516,11 @@ class InferenceStopNet(nn.Module):
             )  # [B, A, P, P, D + C]
         conv_dtype = enc.convs[0].weight.dtype  # the dense part's dtype (optimize_for_inference)
         z = enc.convs(patches.to(conv_dtype).flatten(0, 1).permute(0, 3, 1, 2))  # [B * A, ch, p, p]
-        z = z.float().reshape(B, A, -1)  # [B, A, ch * p * p]
+        z = z.permute(0, 2, 3, 1).reshape(B * A, -1).float()  # [B * A, p * p * ch]: a view when channels_last
+        out = torch.addmm(self.patch_fc_bias, z, self.patch_fc_w_patch)  # the FC, split by input (no concat)
         if enc.with_state:
-            z = torch.cat([z, agent_state_features(batch)], -1)
-        return enc.fc(z)
+            out.addmm_(agent_state_features(batch).reshape(B * A, -1), self.patch_fc_w_state)
+        return out.relu_().view(B, A, -1)
 
     def _patches_kernel(
         self, features: torch.Tensor, occ_now: torch.Tensor, origin: torch.Tensor, heading: torch.Tensor
