@@ -429,9 +429,13 @@ class InferenceStopNet(nn.Module):
 
     def _split_patch_fc(self, enc: nn.Module) -> None:
         """The patch encoder's FC weights split into the conv-output part, its columns in channels-last
-        (p, p, ch) order, and the agent-state part (``_agent_features`` skips the NCHW copy and the concat)."""
-        if [type(m) for m in enc.fc] != [nn.Linear, nn.ReLU]:
-            raise ValueError(f"InferenceStopNet expects the patch encoder's FC as Linear, ReLU, got {list(enc.fc)}")
+        (p, p, ch) order, and the agent-state part (``_agent_features`` skips the NCHW copy and the concat;
+        its convs' ReLUs run fused, ``conv2d_relu``)."""
+        layers = [type(m) for m in (*enc.convs, *enc.fc)]
+        if layers != [nn.Conv2d, nn.ReLU, nn.Conv2d, nn.ReLU, nn.Linear, nn.ReLU]:
+            raise ValueError(
+                f"InferenceStopNet expects the patch encoder as (conv, ReLU) x 2, Linear, ReLU, got {layers}"
+            )
         linear, ch = enc.fc[0], enc.convs[-2].out_channels
         n_patch = linear.in_features - (NUM_AGENT_STATE if enc.with_state else 0)
         p = math.isqrt(n_patch // ch)
@@ -514,8 +518,9 @@ class InferenceStopNet(nn.Module):
                 ],
                 -1,
             )  # [B, A, P, P, D + C]
-        conv_dtype = enc.convs[0].weight.dtype  # the dense part's dtype (optimize_for_inference)
-        z = enc.convs(patches.to(conv_dtype).flatten(0, 1).permute(0, 3, 1, 2))  # [B * A, ch, p, p]
+        first, second = enc.convs[0], enc.convs[2]  # each followed by a ReLU (checked in _split_patch_fc)
+        z = patches.to(first.weight.dtype).flatten(0, 1).permute(0, 3, 1, 2)  # the dense part's dtype
+        z = conv2d_relu(conv2d_relu(z, first), second)  # [B * A, ch, p, p]
         z = z.permute(0, 2, 3, 1).reshape(B * A, -1).float()  # [B * A, p * p * ch]: a view when channels_last
         out = torch.addmm(self.patch_fc_bias, z, self.patch_fc_w_patch)  # the FC, split by input (no concat)
         if enc.with_state:
