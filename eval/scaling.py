@@ -468,12 +468,23 @@ def ratio(rows: list[dict], model: str, key: str, a_hi: int, a_lo: int) -> float
     return None
 
 
+def paired_ratio(rows: list[dict], model: str, a_hi: int, a_lo: int) -> float | None:
+    """Median over rounds of latency(a_hi) / latency(a_lo) within one round: the two calls are seconds
+    apart, so a slow phase of a shared machine hits both (the ratio of the p50s mixes phases)."""
+    by = {r["agents"]: r.get("latency_ms_rounds") for r in rows if r["model"] == model}
+    hi, lo = by.get(a_hi), by.get(a_lo)
+    if not hi or not lo or len(hi) != len(lo):
+        return None
+    return float(np.median(np.asarray(hi) / np.asarray(lo)))
+
+
 def summarize(rows: list[dict], agents: list[int]) -> dict:
     """The issue's goal quantities, measured side by side."""
     lo, hi = min(agents), max(a for a in agents if a <= 500) if any(a <= 500 for a in agents) else max(agents)
     out: dict = {"range": [lo, hi]}
     for name in sorted({r["model"] for r in rows}):
         out[f"{name}_latency_ratio_{hi}_vs_{lo}"] = ratio(rows, name, "latency_ms_p50", hi, lo)
+        out[f"{name}_latency_ratio_{hi}_vs_{lo}_paired"] = paired_ratio(rows, name, hi, lo)
         out[f"{name}_flops_ratio_{hi}_vs_{lo}"] = ratio(rows, name, "flops", hi, lo)
     st = {r["agents"]: r for r in rows if r["model"] == "stopnet"}
     ra = {r["agents"]: r for r in rows if r["model"] == "raster"}
@@ -605,6 +616,7 @@ def main(argv: list[str] | None = None) -> int:
                 "latency_ms_p99": float(np.percentile(t, 99)),
                 "latency_ms_mean": float(t.mean()),
                 "cpu_ms_p50": float(np.percentile(cpu, 50)),
+                "latency_ms_rounds": [round(float(v), 3) for v in t],  # one per round, in round order
                 "repeats": int(t.size),
                 "path": b.path,
                 "preset": next(

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
+import pytest
+
 from eval.scaling import MODELS, main, synthetic_scenes
 from stopnet.config import data_preset
 
@@ -60,6 +63,11 @@ def test_quick_run_writes_json(tmp_path):
     assert by[("stopnet_no_kernels", 12)]["flops"] == by[("stopnet", 12)]["flops"]
     assert "stage_ms_p50" in by[("stopnet_no_kernels", 12)]
     assert "agent_centric_pointnet" not in {r["model"] for r in rows if "stage_ms_p50" in r}
+    # Per-round latencies (every agent count in every round) and the paired ratio computed from them.
+    rounds = {a: by[("stopnet", a)]["latency_ms_rounds"] for a in (4, 12)}
+    assert len(rounds[4]) == len(rounds[12]) == by[("stopnet", 4)]["repeats"]
+    paired = result["summary"]["stopnet_latency_ratio_12_vs_4_paired"]
+    assert paired == pytest.approx(float(np.median(np.array(rounds[12]) / np.array(rounds[4]))), rel=1e-6)
     assert "Fast-path stages" in out.with_suffix(".md").read_text()
     assert (tmp_path / "scaling_latency.png").stat().st_size > 0
     assert (tmp_path / "scaling_flops_params.png").stat().st_size > 0
