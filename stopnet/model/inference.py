@@ -30,7 +30,9 @@
 5. **bf16 weights and activations + channels_last** for the backbone and the occupancy head (the dense,
    GEMM-bound part; weights are converted once, unlike autocast which re-casts them on every call), and
    for the trajectory decoder's two patch convs (item 7); its FC and MLP stay fp32 (waypoints need
-   metres of range at centimetre precision). ``tests/baselines/test_inference.py`` checks the tolerance below.
+   metres of range at centimetre precision). The ReLUs and residual adds after the convs run as
+   oneDNN post-ops of the convs on the CPU (``stopnet.model.fused_conv``: no extra pass over each
+   output). ``tests/baselines/test_inference.py`` checks the tolerance below.
 6. **Upsample-and-sum as two GEMMs.** The backbone upsamples every stage's lateral map bilinearly to
    W x H and sums them. Bilinear interpolation is linear and separable (``U_y X U_x^T`` per channel),
    so the sum over stages is ``[U_y1 U_y2 U_y3] @ vstack(X_k U_xk^T)``: one GEMM over the stacked rows
