@@ -13,7 +13,8 @@
 
    ``u_s`` is computed once per agent and history step (``src_s`` is the scaled state plus one-hots of
    kind, class and step, so ``u_s`` is a table row per class and step plus ``W_state state_s``: no
-   source vectors are built), ``v_q`` once per pillar, and only ``M xy_p`` per point. Since ReLU is monotone, ``max_p ReLU(FC(p)) = ReLU(max_p (u_s + M xy_p) - v_q)``.
+   source vectors are built), ``v_q`` once per pillar, and only ``M xy_p`` per point. Since ReLU is
+   monotone, ``max_p ReLU(FC(p)) = ReLU(max_p (u_s + M xy_p) - v_q)``.
 3. **Lattice pruning (exact).** The 8 x 8 points of one box at one step form an affine lattice, so
    ``u_s + M xy`` is affine along each lattice axis: a point whose two neighbours along one axis lie
    in the same pillar never holds a strict maximum (the larger neighbour is at least as large), and
