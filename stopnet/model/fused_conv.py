@@ -5,7 +5,8 @@ add of a residual and the ReLU are oneDNN post-ops, applied while the convolutio
 where separate torch ops make one more pass over it each (paper preset's 400 x 400 x 32 bf16 maps,
 2 threads, interleaved: conv + ReLU 5.1 -> 4.0 ms p50, conv + add + ReLU 6.6 -> 5.4 ms). The residual
 is added in fp32 before the one rounding to bf16 (the separate ops round twice). Off the CPU, without
-oneDNN, or for bf16 on a CPU without oneDNN bf16 support, the same function runs as torch ops.
+oneDNN, or for bf16 that is not channels_last or on a CPU without oneDNN bf16 support, the same
+function runs as torch ops.
 """
 
 from __future__ import annotations
@@ -20,8 +21,8 @@ _POINTWISE = getattr(torch.ops.mkldnn, "_convolution_pointwise", None) if torch.
 def _onednn_fusable(x: torch.Tensor, conv: nn.Conv2d) -> bool:
     if _POINTWISE is None or x.device.type != "cpu" or conv.padding_mode != "zeros" or isinstance(conv.padding, str):
         return False
-    if x.dtype == torch.bfloat16:
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    if x.dtype == torch.bfloat16:  # NCHW bf16 falls back to an add_relu without bf16 support (torch 2.13)
+        return x.is_contiguous(memory_format=torch.channels_last) and torch.ops.mkldnn._is_mkldnn_bf16_supported()
     return x.dtype == torch.float32
 
 

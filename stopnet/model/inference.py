@@ -83,6 +83,7 @@ from stopnet.model.kernels import (
     kernel_threads,
     render_boxes_hard,
     sample_patches_nhwc,
+    upsample_rows_relu,
 )
 from stopnet.model.output import ModelOutput
 from stopnet.model.patches import NUM_AGENT_STATE, agent_state_features, patch_offsets, sample_patches
@@ -359,12 +360,15 @@ def interpolation_matrix(n_in: int, n_out: int) -> torch.Tensor:
 class FastBackbone(nn.Module):
     """``ResNetBackbone.forward`` with the lateral upsample-and-sum as two GEMMs (module docstring, item 6).
 
-    Output [B, D, H, W] in channels_last memory (a permuted view of [B, H, W, D]).
+    Output [B, D, H, W] in channels_last memory (a permuted view of [B, H, W, D]). With ``kernels`` on
+    the CPU the row pass is the numba kernel ``upsample_rows_relu`` (the stacked row matrix has at
+    most two nonzeros per row and stage: paper preset, 6 of 140).
     """
 
-    def __init__(self, backbone: ResNetBackbone) -> None:
+    def __init__(self, backbone: ResNetBackbone, kernels: bool = False) -> None:
         super().__init__()
         self.stages, self.laterals, self.out_size = backbone.stages, backbone.laterals, backbone.out_size
+        self.kernels = kernels
         self._weights: dict[tuple, tuple[list[torch.Tensor], torch.Tensor]] = {}  # per stage shapes and dtype
 
     def _interpolation(self, shapes: list, like: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor]:
@@ -376,6 +380,38 @@ class FastBackbone(nn.Module):
             rows = torch.cat([interpolation_matrix(h, S) for h, _ in shapes], 1).to(like)
             self._weights[key] = (cols, rows)
         return self._weights[key]
+
+    def _sparse_rows(self, rows: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+        """The row matrix [H, R] as its nonzeros per row: input rows int64 [H, J] and weights float32
+        [H, J], padded with weight 0 (cached with the matrices)."""
+        key = ("sparse", tuple(rows.shape), rows.dtype)
+        if key not in self._weights:
+            dense = rows.float()
+            J = int((dense != 0).sum(1).max())
+            weights, index = dense.topk(J, dim=1)  # interpolation weights are >= 0: the nonzeros come first
+            self._weights[key] = (index.numpy(), weights.contiguous().numpy())
+        return self._weights[key]
+
+    def _upsample_rows(self, rows: torch.Tensor, along_x: torch.Tensor) -> torch.Tensor:
+        """ReLU(rows @ along_x): [H, R] x [B, R, L] -> [B, H, L]."""
+        if not (self.kernels and along_x.device.type == "cpu"):
+            return torch.matmul(rows, along_x).relu_()
+        index, weights = self._sparse_rows(rows)
+        B, R, L = along_x.shape
+        out = torch.empty(B, rows.shape[0], L, dtype=along_x.dtype)
+        kernel_threads()
+        call_kernel(
+            upsample_rows_relu,
+            bits_of(along_x.contiguous().view(-1)),
+            index,
+            weights,
+            bits_of(out.view(-1)),
+            B,
+            R,
+            L,
+            index.shape[1],
+        )
+        return out
 
     @staticmethod
     def _block(block: BasicBlock, x: torch.Tensor) -> torch.Tensor:
@@ -394,8 +430,8 @@ class FastBackbone(nn.Module):
         cols, rows = self._interpolation([m.shape[1:3] for m in lateral_maps], lateral_maps[0])
         B, D, S = x.shape[0], lateral_maps[0].shape[-1], self.out_size
         along_x = torch.cat([torch.matmul(c, m) for c, m in zip(cols, lateral_maps)], 1)  # [B, sum h_k, W, D]
-        out = torch.matmul(rows, along_x.reshape(B, -1, S * D))  # [B, H, W * D]
-        return out.view(B, S, S, D).permute(0, 3, 1, 2).relu_()  # [B, D, H, W], channels_last
+        out = self._upsample_rows(rows, along_x.reshape(B, -1, S * D))  # [B, H, W * D]
+        return out.view(B, S, S, D).permute(0, 3, 1, 2)  # [B, D, H, W], channels_last
 
 
 class InferenceStopNet(nn.Module):
@@ -412,7 +448,7 @@ class InferenceStopNet(nn.Module):
         self.fast_encoder = (
             FastPillarEncoder(model.encoder, model.cfg, kernels) if isinstance(model.encoder, PillarEncoder) else None
         )
-        self.backbone = FastBackbone(model.backbone)
+        self.backbone = FastBackbone(model.backbone, kernels)
         if model.occupancy_head is not None:
             head = model.occupancy_head
             layers = [type(m) for m in head.shared]

@@ -351,6 +351,37 @@ def sample_patches_nhwc(features, occupancy, origin, heading, offsets, half, cel
                 _lerp_corners(occupancy, np.uint64(C), i00, i01, i10, i11, w00, w01, w10, w11, out, o + d)
 
 
+# ---------------------------------------------------------------------- backbone upsampling
+@numba.njit(parallel=True, **_NJIT)
+def upsample_rows_relu(x, rows, weights, out, B, R, L, J) -> None:
+    """out[b, y] = ReLU(sum_j weights[y, j] * x[b, rows[y, j]]), rows of length L, in place.
+
+    The row pass of the backbone's bilinear upsample-and-sum (``stopnet.model.inference``, item 6):
+    each output row mixes at most two input rows per stage, so the [S, R] interpolation matrix is
+    held as its J nonzeros per row (padded with weight 0) instead of a dense GEMM. The sum is float32,
+    rounded once, like the GEMM. Output rows are split over the threads.
+
+    Args:
+        x: [B * R * L] input rows (flat); rows: int64 [S, J]; weights: float32 [S, J].
+        out: [B * S * L] output rows (flat). float32, or uint16 holding bfloat16 (``bits_of``).
+        B, R, L, J: batch, input rows, row length, nonzeros per row (compile-time constants).
+    """
+    numba.literally(B)
+    numba.literally(R)
+    numba.literally(L)
+    numba.literally(J)
+    S = rows.shape[0]
+    zero = np.float32(0.0)
+    for t in numba.prange(B * S):
+        b, y = t // S, t % S
+        base, o = np.uint64(b * R), np.uint64(t * L)
+        for i in range(np.uint64(L)):
+            acc = zero
+            for j in range(J):
+                acc += weights[y, j] * _load(x, (base + np.uint64(rows[y, j])) * np.uint64(L) + i)
+            _store(out, o + i, max(acc, zero))
+
+
 # ---------------------------------------------------------------------- MultiPath decoding
 @numba.njit(parallel=True, **_NJIT)
 def decode_multipath(raw, anchors, origin, heading, log_std_min, log_std_max, logits, trajectories, log_std, K, T):

@@ -15,7 +15,8 @@ from stopnet.model.fused_conv import conv2d_relu
 @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
 @pytest.mark.parametrize("stride", [1, 2])
 def test_conv2d_relu_equals_torch_ops(monkeypatch, fused, dtype, stride):
-    if fused and not fused_conv._onednn_fusable(torch.zeros(1, dtype=dtype), nn.Conv2d(1, 1, 3)):
+    probe = torch.zeros(1, 2, 3, 3, dtype=dtype).contiguous(memory_format=torch.channels_last)
+    if fused and not fused_conv._onednn_fusable(probe, nn.Conv2d(2, 2, 3)):
         pytest.skip("no oneDNN fusion for this dtype on this CPU")
     if not fused:
         monkeypatch.setattr(fused_conv, "_POINTWISE", None)
@@ -36,3 +37,12 @@ def test_conv2d_relu_equals_torch_ops(monkeypatch, fused, dtype, stride):
         want = F.conv2d(x[:, :5], w, None, stride, 1)
         got = conv2d_relu(x[:, :5].contiguous(memory_format=torch.channels_last), conv, w, None, relu=False)
         torch.testing.assert_close(got, want, **tol)
+
+
+def test_conv2d_relu_bf16_nchw_input_falls_back():
+    """bf16 in NCHW layout (optimize_for_inference(channels_last=False)) is not fused, and still works."""
+    conv = nn.Conv2d(4, 4, 3, padding=1).to(torch.bfloat16)
+    x, residual = torch.randn(1, 4, 9, 7).to(torch.bfloat16), torch.randn(1, 4, 9, 7).to(torch.bfloat16)
+    assert not fused_conv._onednn_fusable(x, conv)
+    with torch.no_grad():
+        torch.testing.assert_close(conv2d_relu(x, conv, residual=residual), torch.relu(conv(x) + residual))
