@@ -448,7 +448,7 @@ class InferenceStopNet(nn.Module):
         self.fast_encoder = (
             FastPillarEncoder(model.encoder, model.cfg, kernels) if isinstance(model.encoder, PillarEncoder) else None
         )
-        self.backbone = FastBackbone(model.backbone, kernels)
+        self.backbone = FastBackbone(model.backbone, kernels and not compile)  # a numba call stops tracing
         if model.occupancy_head is not None:
             head = model.occupancy_head
             layers = [type(m) for m in head.shared]
@@ -490,9 +490,13 @@ class InferenceStopNet(nn.Module):
             return self.fast_encoder(batch)
         return self.model.render(batch)
 
-    def _dense_impl(self, x: torch.Tensor, batch: SceneBatch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """(Raster stem,) backbone, occupancy head in ``dtype`` -> (features [B, D, H, W] and current
-        occupancy [B, C, H, W] in ``dtype``, channels_last; occupancy logits fp32 [B, C, T, H, W] | None).
+    def _dense_impl(
+        self, x: torch.Tensor, occ_now: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """(Raster stem,) backbone, occupancy head in ``dtype`` on x and the current occupancy (bool
+        [B, C, H, W], ``_current_occupancy``) -> (features [B, D, H, W] and current occupancy
+        [B, C, H, W] in ``dtype``, channels_last; occupancy logits fp32 [B, C, T, H, W] | None).
+        No numba kernel runs in here, so ``compile=True`` can trace it.
 
         ``StopNet.decode_features`` concatenates features and current occupancy; here they stay apart
         (no full-resolution copy): the occupancy head's first conv is split by input channel, and the
@@ -506,7 +510,7 @@ class InferenceStopNet(nn.Module):
         if self.fast_encoder is None:
             x = model.encoder(x)  # raster stem
         features = self.backbone(x)  # [B, D, H, W]
-        occ_now = self._current_occupancy(batch).to(dtype)  # [B, C, H, W]
+        occ_now = occ_now.to(dtype)  # [B, C, H, W]
         if self.channels_last:
             occ_now = occ_now.contiguous(memory_format=torch.channels_last)
         logits = None if model.occupancy_head is None else self._occupancy(features, occ_now)
@@ -610,7 +614,7 @@ class InferenceStopNet(nn.Module):
         clock = _StageClock(timing, batch.agent_history.device)
         x = self.encode_input(batch)
         clock("encoder")
-        features, occ_now, logits = self._dense(x, batch)
+        features, occ_now, logits = self._dense(x, self._current_occupancy(batch))
         clock("dense")
         model = self.model
         out = ModelOutput(occupancy_logits=logits)

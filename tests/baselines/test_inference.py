@@ -177,3 +177,15 @@ def test_fast_path_padding_invariant(scene_maker):
     b = fast(collate_scenes([scene], min_agents=15, min_road=scene.road_points.shape[0] + 4, min_lights=4))
     np.testing.assert_allclose(b.occupancy_logits.numpy(), a.occupancy_logits.numpy(), atol=1e-5)
     np.testing.assert_allclose(b.trajectories[:, :8].numpy(), a.trajectories.numpy(), atol=1e-4)
+
+
+@pytest.mark.slow
+def test_compiled_dense_part_equals_eager(scene_maker):
+    """compile=True traces the dense part (the numba kernels stay outside it) and gives the same outputs."""
+    model = _trained_like("stopnet", "tiny", 5)
+    batch = collate_scenes([scene_maker(30, model.cfg.data, seed=5)])
+    eager, compiled = optimize_for_inference(model), optimize_for_inference(model, compile=True)
+    with torch.inference_mode():
+        want, got = eager(batch), compiled(batch)
+    torch.testing.assert_close(got.occupancy_logits, want.occupancy_logits, atol=0.05, rtol=0.02)
+    torch.testing.assert_close(got.trajectories, want.trajectories, atol=TRAJECTORY_TOLERANCE_M, rtol=0)
