@@ -544,13 +544,19 @@ class InferenceStopNet(nn.Module):
         logits = torch.baddbmm(head.per_step.bias.view(1, -1, 1), weight, pixels.transpose(1, 2))  # [B, T * C, H * W]
         return logits.float().view(B, head.future_steps, head.num_classes, H, W).transpose(1, 2)
 
-    def _agent_features(self, features: torch.Tensor, occ_now: torch.Tensor, batch: SceneBatch) -> torch.Tensor:
+    def _agent_features(
+        self,
+        features: torch.Tensor,
+        occ_now: torch.Tensor,
+        batch: SceneBatch,
+        origin: torch.Tensor,
+        heading: torch.Tensor,
+    ) -> torch.Tensor:
         """``AgentPatchEncoder`` on ``cat([features, occ_now])`` -> [B, A, F]: patches of both maps joined along
         channels in the channels-last layout the first conv is fastest in, its two convs in the dense part's
         dtype (bf16: 1.9 -> 1.2 ms at 500 agents), its FC in fp32."""
         enc = self.model.patch_encoder
         B, A = batch.agent_mask.shape
-        origin, heading = agent_pose(batch.agent_history)  # [B, A, 2], [B, A]
         if self.kernels and features.device.type == "cpu":
             patches = self._patches_kernel(features, occ_now, origin, heading)
         else:  # grid_sample per map (fp32 channels_last, where it is fastest), joined channels-last
@@ -619,8 +625,8 @@ class InferenceStopNet(nn.Module):
         model = self.model
         out = ModelOutput(occupancy_logits=logits)
         if model.trajectory_head is not None:  # per-agent part in fp32, as in StopNet.heads
-            agent_features = self._agent_features(features, occ_now, batch)  # [B, A, F]
-            origin, heading = agent_pose(batch.agent_history)
+            origin, heading = agent_pose(batch.agent_history)  # [B, A, 2], [B, A]
+            agent_features = self._agent_features(features, occ_now, batch, origin, heading)  # [B, A, F]
             if self.kernels and agent_features.device.type == "cpu":
                 out.anchor_logits, out.trajectories, out.log_std = self._decode_kernel(agent_features, origin, heading)
             else:

@@ -114,11 +114,17 @@ _LN2_HI, _LN2_LO = np.float32(0.693359375), np.float32(-2.12194440e-4)  # ln 2 =
 
 
 @numba.njit(inline="always", **_NJIT)
+def _floor_int(x):
+    """floor(x) as an int for finite x: a truncation and a compare, which LLVM vectorises (``math.floor``
+    is a libm call per element)."""
+    i = int(x)
+    return i - 1 if x < i else i
+
+
+@numba.njit(inline="always", **_NJIT)
 def _exp_f32(y):
     """e^y in float32 for -87 < y < 88, within 1e-7 relative (Cephes expf: y = n ln 2 + r, |r| <= ln 2 / 2)."""
-    t = y * np.float32(1.44269504088896341) + np.float32(0.5)
-    n = np.float32(int(t))
-    n = n - np.float32(1.0) if t < n else n  # floor(t)
+    n = np.float32(_floor_int(y * np.float32(1.44269504088896341) + np.float32(0.5)))
     r = y - n * _LN2_HI - n * _LN2_LO
     p = np.float32(1.9875691500e-4)
     p = p * r + np.float32(1.3981999507e-3)
@@ -302,7 +308,7 @@ def sample_patches_nhwc(features, occupancy, origin, heading, offsets, half, cel
     runs along the agent's left, column c along its heading, ``offsets[k]`` metres from its centre.
     Agents are split over the threads. Maps and output are float32, or uint16 holding bfloat16
     (``bits_of``), computed in float32. Per patch row, the corner cells and weights of its points are
-    computed first, in a loop LLVM vectorises (the floor as a truncation and a compare), and shared by
+    computed first, in a loop LLVM vectorises (``_floor_int``, no libm call), and shared by
     both maps' channel loops: 1.8x faster than one scalar setup per point and map (500 agents, 2 threads).
 
     Args:
@@ -329,9 +335,7 @@ def sample_patches_nhwc(features, occupancy, origin, heading, offsets, half, cel
                 lx = offsets[q]
                 fx = (c * lx - s * ly + origin[a, 0] + half) / cell - half_pixel  # pixels, align_corners=False
                 fy = (s * lx + c * ly + origin[a, 1] + half) / cell - half_pixel
-                x0, y0 = int(fx), int(fy)
-                x0 = x0 - 1 if fx < x0 else x0  # floor
-                y0 = y0 - 1 if fy < y0 else y0
+                x0, y0 = _floor_int(fx), _floor_int(fy)
                 wx, wy = np.float32(fx - np.float32(x0)), np.float32(fy - np.float32(y0))
                 # Corners outside the map get weight 0 (padding_mode="zeros") and read a clamped cell.
                 xa, xb = min(max(x0, 0), last), min(max(x0 + 1, 0), last)
