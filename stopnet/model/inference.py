@@ -38,7 +38,10 @@
    W x H and sums them. Bilinear interpolation is linear and separable (``U_y X U_x^T`` per channel),
    so the sum over stages is ``[U_y1 U_y2 U_y3] @ vstack(X_k U_xk^T)``: one GEMM over the stacked rows
    that writes the channels_last output once (paper preset, bf16, 2 threads: 4.3 ms instead of 21 ms
-   for three ``F.interpolate`` calls and two full-resolution adds). The occupancy head's per-step 1 x 1
+   for three ``F.interpolate`` calls and two full-resolution adds). On the CPU both passes run from
+   the two nonzeros per row and column of each U (``stopnet.model.kernels.upsample_sum_relu``; 30x
+   fewer multiply-adds in the column pass, no broadcast copy or concatenation; interleaved, 4.4 ->
+   3.6 ms min). The occupancy head's per-step 1 x 1
    conv is likewise one GEMM whose output is already in the [T * C, H * W] layout of the logits (the
    conv's channels_last output needed a 6 ms transposing copy).
 7. **Patches by a numba kernel** (CPU): the trajectory decoder's bilinear patches are sampled from the
@@ -48,7 +51,13 @@
 8. **MultiPath decoding by a numba kernel** (CPU): after the head's MLP, the split into logits, deltas
    and log stds, the clamp, the anchors, the rotation to the scene frame and the marginal log stds in
    one pass per agent (``stopnet.model.kernels.decode_multipath``; the torch ops made ~10 passes).
-9. Optional ``torch.compile`` of the dense part (``compile=True``; a cold compile takes tens of seconds).
+9. **The occupancy input as stamps** (CPU): the occupancy head's first conv reads the scene features
+   and the current occupancy, a binary map with ~1% of its cells set; its occupancy part is added as
+   the 3 x 3 stamps of the occupied cells, with the ReLU (``stopnet.model.kernels.add_occupancy_relu``),
+   instead of a dense conv of that map and a residual add (paper preset, 200 agents, interleaved:
+   8.2 -> 6.5 ms p50 for the first conv). The map is rendered channels-last and stays bool; the
+   patch sampler reads it as it is.
+10. Optional ``torch.compile`` of the dense part (``compile=True``; a cold compile takes tens of seconds).
 
 Stated tolerance of the bf16 path against fp32 (checked by the tests on random-weight models):
 occupancy probabilities within ``OCCUPANCY_TOLERANCE`` absolute, trajectories within
@@ -76,6 +85,7 @@ from stopnet.model.config import ModelConfig
 from stopnet.model.frames import agent_pose
 from stopnet.model.fused_conv import conv2d_relu
 from stopnet.model.kernels import (
+    add_occupancy_relu,
     agent_pillar_max,
     bits_of,
     call_kernel,
@@ -83,7 +93,7 @@ from stopnet.model.kernels import (
     kernel_threads,
     render_boxes_hard,
     sample_patches_nhwc,
-    upsample_rows_relu,
+    upsample_sum_relu,
 )
 from stopnet.model.output import ModelOutput
 from stopnet.model.patches import NUM_AGENT_STATE, agent_state_features, patch_offsets, sample_patches
@@ -361,15 +371,16 @@ class FastBackbone(nn.Module):
     """``ResNetBackbone.forward`` with the lateral upsample-and-sum as two GEMMs (module docstring, item 6).
 
     Output [B, D, H, W] in channels_last memory (a permuted view of [B, H, W, D]). With ``kernels`` on
-    the CPU the row pass is the numba kernel ``upsample_rows_relu`` (the stacked row matrix has at
-    most two nonzeros per row and stage: paper preset, 6 of 140).
+    the CPU, for channels-last maps, the upsample-and-sum is the numba kernel ``upsample_sum_relu``
+    instead, from the two nonzeros per row and column of each stage's interpolation matrices
+    (paper preset, bf16, interleaved with the GEMM and row-kernel path it replaced: 4.4 -> 3.6 ms min).
     """
 
     def __init__(self, backbone: ResNetBackbone, kernels: bool = False) -> None:
         super().__init__()
         self.stages, self.laterals, self.out_size = backbone.stages, backbone.laterals, backbone.out_size
         self.kernels = kernels
-        self._weights: dict[tuple, tuple[list[torch.Tensor], torch.Tensor]] = {}  # per stage shapes and dtype
+        self._weights: dict[tuple, tuple] = {}  # per stage shapes and dtype
 
     def _interpolation(self, shapes: list, like: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor]:
         """Column matrices [W, w_k] per stage and the stacked row matrix [H, sum h_k] (cached)."""
@@ -381,36 +392,38 @@ class FastBackbone(nn.Module):
             self._weights[key] = (cols, rows)
         return self._weights[key]
 
-    def _sparse_rows(self, rows: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
-        """The row matrix [H, R] as its nonzeros per row: input rows int64 [H, J] and weights float32
-        [H, J], padded with weight 0 (cached with the matrices)."""
-        key = ("sparse", tuple(rows.shape), rows.dtype)
+    def _taps(self, shapes: list, D: int) -> tuple[np.ndarray, ...]:
+        """The interpolation as the arguments of ``upsample_sum_relu`` (cached): where each stage row
+        starts in the flat stage maps [sum_k h_k w_k D] and its stage [R]; each stage's two input
+        columns per output column and their weights [K, S, 2]; each stage's two rows (numbered over
+        all R stage rows) per output row and their weights [K, S, 2]."""
+        key = ("taps", tuple(shapes), D)
         if key not in self._weights:
-            dense = rows.float()
-            J = int((dense != 0).sum(1).max())
-            weights, index = dense.topk(J, dim=1)  # interpolation weights are >= 0: the nonzeros come first
-            self._weights[key] = (index.numpy(), weights.contiguous().numpy())
+            starts = np.cumsum([0] + [h * w * D for h, w in shapes[:-1]])
+            row_starts = np.concatenate([s + w * D * np.arange(h) for s, (h, w) in zip(starts, shapes)])
+            row_stages = np.concatenate([np.full(h, k) for k, (h, _) in enumerate(shapes)])
+            first_rows = np.cumsum([0] + [h for h, _ in shapes[:-1]])
+
+            def taps(sizes: list[int], offsets: list[int]) -> tuple[torch.Tensor, torch.Tensor]:
+                """[K, S, 2] inputs (+ offsets[k]) and weights of each output: bilinear has two."""
+                nonzeros = [interpolation_matrix(n, self.out_size).topk(2, dim=1) for n in sizes]
+                index = torch.stack([t.indices + o for t, o in zip(nonzeros, offsets)])
+                return index, torch.stack([t.values for t in nonzeros])
+
+            cols, col_weights = taps([w for _, w in shapes], [0] * len(shapes))
+            rows, row_weights = taps([h for h, _ in shapes], first_rows.tolist())
+            arrays = (row_starts, row_stages, cols, col_weights, rows, row_weights)
+            self._weights[key] = tuple(np.ascontiguousarray(np.asarray(a)) for a in arrays)
         return self._weights[key]
 
-    def _upsample_rows(self, rows: torch.Tensor, along_x: torch.Tensor) -> torch.Tensor:
-        """ReLU(rows @ along_x): [H, R] x [B, R, L] -> [B, H, L]."""
-        if not (self.kernels and along_x.device.type == "cpu"):
-            return torch.matmul(rows, along_x).relu_()
-        index, weights = self._sparse_rows(rows)
-        B, R, L = along_x.shape
-        out = torch.empty(B, rows.shape[0], L, dtype=along_x.dtype)
+    def _upsample_sum_kernel(self, lateral_maps: list[torch.Tensor]) -> torch.Tensor:
+        """``upsample_sum_relu`` on the stage maps [B, h_k, w_k, D] -> [B, S, S, D]."""
+        B, D, S = lateral_maps[0].shape[0], lateral_maps[0].shape[-1], self.out_size
+        taps = self._taps([tuple(m.shape[1:3]) for m in lateral_maps], D)
+        x = torch.cat([m.reshape(B, -1) for m in lateral_maps], 1)  # [B, sum_k h_k w_k D] (small)
+        out = torch.empty(B, S, S, D, dtype=x.dtype)
         kernel_threads()
-        call_kernel(
-            upsample_rows_relu,
-            bits_of(along_x.contiguous().view(-1)),
-            index,
-            weights,
-            bits_of(out.view(-1)),
-            B,
-            R,
-            L,
-            index.shape[1],
-        )
+        call_kernel(upsample_sum_relu, bits_of(x.view(-1)), *taps, bits_of(out.view(-1)), B, S, D)
         return out
 
     @staticmethod
@@ -427,10 +440,12 @@ class FastBackbone(nn.Module):
             for block in stage:
                 x = self._block(block, x)
             lateral_maps.append(lateral(x).permute(0, 2, 3, 1))  # [B, h_k, w_k, D] (a view when channels_last)
-        cols, rows = self._interpolation([m.shape[1:3] for m in lateral_maps], lateral_maps[0])
         B, D, S = x.shape[0], lateral_maps[0].shape[-1], self.out_size
+        if self.kernels and x.device.type == "cpu" and all(m.is_contiguous() for m in lateral_maps):
+            return self._upsample_sum_kernel(lateral_maps).permute(0, 3, 1, 2)  # [B, D, H, W], channels_last
+        cols, rows = self._interpolation([m.shape[1:3] for m in lateral_maps], lateral_maps[0])
         along_x = torch.cat([torch.matmul(c, m) for c, m in zip(cols, lateral_maps)], 1)  # [B, sum h_k, W, D]
-        out = self._upsample_rows(rows, along_x.reshape(B, -1, S * D))  # [B, H, W * D]
+        out = torch.matmul(rows, along_x.reshape(B, -1, S * D)).relu_()  # [B, H, W * D]
         return out.view(B, S, S, D).permute(0, 3, 1, 2)  # [B, D, H, W], channels_last
 
 
@@ -448,7 +463,9 @@ class InferenceStopNet(nn.Module):
         self.fast_encoder = (
             FastPillarEncoder(model.encoder, model.cfg, kernels) if isinstance(model.encoder, PillarEncoder) else None
         )
-        self.backbone = FastBackbone(model.backbone, kernels and not compile)  # a numba call stops tracing
+        # The dense part's kernels (a numba call stops tracing, so none under compile; channels-last maps).
+        self.dense_kernels = kernels and not compile and channels_last
+        self.backbone = FastBackbone(model.backbone, kernels and not compile)
         if model.occupancy_head is not None:
             head = model.occupancy_head
             layers = [type(m) for m in head.shared]
@@ -461,6 +478,8 @@ class InferenceStopNet(nn.Module):
             w = head.shared[0].weight  # the first conv split by input channel (``_occupancy``)
             for name, part in (("occupancy_w_features", w[:, :D]), ("occupancy_w_now", w[:, D:])):
                 self.register_buffer(name, part.contiguous(memory_format=torch.channels_last), persistent=False)
+            stamps = w[:, D:].float().permute(2, 3, 1, 0).contiguous()  # [3, 3, C, hidden] for add_occupancy_relu
+            self.register_buffer("occupancy_stamps", stamps, persistent=False)
         self._patches: torch.Tensor | None = None  # reused patch buffer of the kernel path
         if model.patch_encoder is not None:
             self._split_patch_fc(model.patch_encoder)
@@ -494,9 +513,10 @@ class InferenceStopNet(nn.Module):
         self, x: torch.Tensor, occ_now: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """(Raster stem,) backbone, occupancy head in ``dtype`` on x and the current occupancy (bool
-        [B, C, H, W], ``_current_occupancy``) -> (features [B, D, H, W] and current occupancy
-        [B, C, H, W] in ``dtype``, channels_last; occupancy logits fp32 [B, C, T, H, W] | None).
-        No numba kernel runs in here, so ``compile=True`` can trace it.
+        [B, C, H, W], ``_current_occupancy``) -> (features [B, D, H, W] in ``dtype`` and the current
+        occupancy, channels_last; occupancy logits fp32 [B, C, T, H, W] | None). The occupancy stays
+        bool with ``dense_kernels`` (the kernels read it as is), else it is converted to ``dtype``.
+        Under ``compile=True`` no numba kernel runs in here, so it can be traced.
 
         ``StopNet.decode_features`` concatenates features and current occupancy; here they stay apart
         (no full-resolution copy): the occupancy head's first conv is split by input channel, and the
@@ -510,33 +530,53 @@ class InferenceStopNet(nn.Module):
         if self.fast_encoder is None:
             x = model.encoder(x)  # raster stem
         features = self.backbone(x)  # [B, D, H, W]
-        occ_now = occ_now.to(dtype)  # [B, C, H, W]
-        if self.channels_last:
-            occ_now = occ_now.contiguous(memory_format=torch.channels_last)
+        if not self.dense_kernels:
+            occ_now = occ_now.to(dtype)  # [B, C, H, W]
+            if self.channels_last:
+                occ_now = occ_now.contiguous(memory_format=torch.channels_last)
         logits = None if model.occupancy_head is None else self._occupancy(features, occ_now)
         return features, occ_now, logits
 
     def _current_occupancy(self, batch: SceneBatch) -> torch.Tensor:
         """``current_occupancy`` (bool [B, C, H, W]); on the CPU by the numba kernel ``render_boxes_hard``
-        (500 agents: each box over its own cells, not the largest box's window)."""
+        (500 agents: each box over its own cells, not the largest box's window), channels_last."""
         data = self.cfg.data
         if not (self.kernels and batch.agent_history.device.type == "cpu"):
             return current_occupancy(batch, data)
         boxes, layer = current_boxes_and_layers(batch, data)
         g = data.occupancy_grid
-        out = torch.zeros(batch.batch_size, data.num_occupancy_classes, g.size, g.size, dtype=torch.bool)
+        out = torch.zeros(batch.batch_size, g.size, g.size, data.num_occupancy_classes, dtype=torch.bool)
         args = (np.float32(g.half_m), np.float32(g.cell_m), np.float32(RENDER_EPS_M), out.numpy())
         render_boxes_hard(boxes.float().contiguous().numpy(), layer.contiguous().numpy(), *args)
-        return out
+        return out.permute(0, 3, 1, 2)  # [B, C, H, W], channels_last
 
     def _occupancy(self, features: torch.Tensor, occ_now: torch.Tensor) -> torch.Tensor:
         """``OccupancyHead`` on ``cat([features, occ_now])`` with its first conv split by input channel
-        (no concatenated full-resolution copy; the occupancy part is added, and the ReLUs applied, inside
-        the convs: ``conv2d_relu``) and its per-step 1 x 1 conv as a GEMM -> fp32 [B, C, T, H, W]."""
+        (no concatenated full-resolution copy) and its per-step 1 x 1 conv as a GEMM -> fp32 [B, C, T, H, W].
+
+        The occupancy part of the first conv: with ``dense_kernels`` the stamps of the occupied cells
+        (``add_occupancy_relu``, which also applies the ReLU; 2 input channels at 400 x 400: the dense
+        conv and the residual add took 4.4 ms of 10); else a conv whose output is added, and the ReLU
+        applied, inside the feature conv (``conv2d_relu``)."""
         head = self.model.occupancy_head
         first, second = self._occupancy_convs
-        h = conv2d_relu(occ_now, first, self.occupancy_w_now, first.bias, relu=False)
-        h = conv2d_relu(features, first, self.occupancy_w_features, None, residual=h)  # ReLU(both parts)
+        if self.dense_kernels:
+            h = conv2d_relu(features, first, self.occupancy_w_features, first.bias, relu=False)
+            B, hidden, H, W = h.shape
+            kernel_threads()
+            call_kernel(
+                add_occupancy_relu,
+                bits_of(h.permute(0, 2, 3, 1).view(-1)),  # channels_last: a view
+                occ_now.permute(0, 2, 3, 1).contiguous().view(-1).view(torch.uint8).numpy(),  # bool as bytes
+                self.occupancy_stamps.numpy(),
+                B,
+                H,
+                occ_now.shape[1],
+                hidden,
+            )
+        else:
+            h = conv2d_relu(occ_now, first, self.occupancy_w_now, first.bias, relu=False)
+            h = conv2d_relu(features, first, self.occupancy_w_features, None, residual=h)  # ReLU(both parts)
         h = conv2d_relu(h, second)  # [B, hidden, H, W]
         B, hidden, H, W = h.shape
         weight = head.per_step.weight.view(1, -1, hidden).expand(B, -1, -1)  # [B, T * C, hidden]
@@ -579,12 +619,13 @@ class InferenceStopNet(nn.Module):
     def _patches_kernel(
         self, features: torch.Tensor, occ_now: torch.Tensor, origin: torch.Tensor, heading: torch.Tensor
     ) -> torch.Tensor:
-        """The patches of ``sample_patches`` on both maps (channels-last [B, *, H, W], in the dense part's
-        dtype), by the numba kernel ``sample_patches_nhwc``, written once into [B, A, P, P, D + C] of that
-        dtype (channels last): bf16 maps are read and written as bf16, never converted."""
+        """The patches of ``sample_patches`` on both maps (channels-last [B, *, H, W]: features in the dense
+        part's dtype, occupancy in it or bool), by the numba kernel ``sample_patches_nhwc``, written once
+        into [B, A, P, P, D + C] of that dtype (channels last): bf16 maps are read and written as bf16,
+        never converted."""
         enc = self.model.patch_encoder
         dtype = features.dtype
-        maps = [m.to(dtype).permute(0, 2, 3, 1).contiguous() for m in (features, occ_now)]  # [B, H, W, D_m], no copy
+        maps = [m.permute(0, 2, 3, 1).contiguous() for m in (features, occ_now)]  # [B, H, W, D_m], no copy
         B, A = origin.shape[:2]
         P, g = enc.size, enc.grid
         offsets = patch_offsets(P, enc.spacing_m, origin.float()).numpy()

@@ -15,6 +15,11 @@ registers and writes each output once:
   scene frame, clamped log stds mapped to scene-frame marginals (with float32 exp / log polynomials
   that vectorise, ``_exp_f32`` / ``_log_f32``).
 * ``render_boxes_hard`` — the current-occupancy input: each box over its own bounding cells.
+* ``upsample_sum_relu`` — the backbone's bilinear upsample-and-sum of its stage maps, from the two
+  nonzeros per row and column of each stage's interpolation matrices.
+* ``add_occupancy_relu`` — the occupancy head's first conv on that input, as the few 3 x 3 stamps of
+  the occupied cells added to the conv of the features (and the ReLU), not a dense conv of a map
+  that is almost all zeros.
 
 ``eval.scaling`` measures them side by side with the torch ops (its ``stopnet_no_kernels`` row;
 README, "Scaling").
@@ -77,7 +82,7 @@ def _bits_from_f32(typingctx, value):
 
 
 def _load(m, i):
-    """m[i] as float32; a uint16 array holds bfloat16 bit patterns (``torch.Tensor.view(torch.int16)``)."""
+    """m[i] as float32; a uint16 array holds bfloat16 bit patterns (``torch.Tensor.view(torch.int16)``), a bool array 0 or 1."""
 
 
 @overload(_load)
@@ -312,7 +317,8 @@ def sample_patches_nhwc(features, occupancy, origin, heading, offsets, half, cel
     both maps' channel loops: 1.8x faster than one scalar setup per point and map (500 agents, 2 threads).
 
     Args:
-        features: [size * size * D] and occupancy: [size * size * C], flat channels-last maps of one scene.
+        features: [size * size * D] and occupancy: [size * size * C], flat channels-last maps of one scene
+            (float32, bfloat16 bits, or bool for the occupancy).
         origin: float32 [A, 2] agent positions, heading: float32 [A] agent headings (scene frame).
         offsets: float32 [P] point offsets [m].
         half, cell: float32 half width and cell size of the maps' grid [m].
@@ -357,33 +363,59 @@ def sample_patches_nhwc(features, occupancy, origin, heading, offsets, half, cel
 
 # ---------------------------------------------------------------------- backbone upsampling
 @numba.njit(parallel=True, **_NJIT)
-def upsample_rows_relu(x, rows, weights, out, B, R, L, J) -> None:
-    """out[b, y] = ReLU(sum_j weights[y, j] * x[b, rows[y, j]]), rows of length L, in place.
+def upsample_sum_relu(x, row_starts, row_stages, cols, col_weights, rows, row_weights, out, B, S, D) -> None:
+    """out[b, y, x] = ReLU(sum_k (U_yk X_k U_xk^T)[y, x]): the backbone's bilinear upsample-and-sum.
 
-    The row pass of the backbone's bilinear upsample-and-sum (``stopnet.model.inference``, item 6):
-    each output row mixes at most two input rows per stage, so the [S, R] interpolation matrix is
-    held as its J nonzeros per row (padded with weight 0) instead of a dense GEMM. The sum is float32,
-    rounded once, like the GEMM. Output rows are split over the threads.
+    ``stopnet.model.inference``, item 6, from the nonzeros of the separable interpolation matrices
+    (bilinear: two per row): first every stage row is interpolated along x (2 taps per output cell)
+    into a float32 [B, R, S, D] buffer (R = sum_k h_k stage rows), then every output row sums its two
+    rows of each stage, in chunks that stay in L1 with each stage's two weights and rows in registers,
+    and applies the ReLU, rounded once to out's dtype. The dense GEMMs of the torch path do ~30x the
+    multiply-adds of the first pass and need a broadcast copy and a concatenation. Stage rows, then
+    output rows, are split over the threads.
 
     Args:
-        x: [B * R * L] input rows (flat); rows: int64 [S, J]; weights: float32 [S, J].
-        out: [B * S * L] output rows (flat). float32, or uint16 holding bfloat16 (``bits_of``).
-        B, R, L, J: batch, input rows, row length, nonzeros per row (compile-time constants).
+        x: [B * L] the stage maps, channels last: stage k of scene b is [h_k, w_k, D] (L = sum_k h_k
+            w_k D). float32, or uint16 holding bfloat16 (``bits_of``).
+        row_starts, row_stages: int64 [R] where each stage row starts within a scene, and its stage.
+        cols, col_weights: int64 and float32 [K, S, 2], each stage's two input columns per output column.
+        rows, row_weights: int64 and float32 [K, S, 2], each stage's two stage rows (of R) per output row.
+        out: [B * S * S * D] flat channels-last output, x's dtype.
+        B, S, D: batch, output size, channels (compile-time constants).
     """
     numba.literally(B)
-    numba.literally(R)
-    numba.literally(L)
-    numba.literally(J)
-    S = rows.shape[0]
-    zero = np.float32(0.0)
+    numba.literally(S)
+    numba.literally(D)
+    R = row_starts.shape[0]
+    d, L, line = np.uint64(D), np.uint64(x.shape[0] // B), np.uint64(S * D)
+    along = np.empty(B * R * S * D, np.float32)  # every stage row interpolated along x
+    for t in numba.prange(B * R):
+        b, r = t // R, t % R
+        k, src = row_stages[r], np.uint64(b) * L + np.uint64(row_starts[r])
+        for c in range(S):
+            o = np.uint64(t) * line + np.uint64(c) * d
+            s0, s1 = src + np.uint64(cols[k, c, 0]) * d, src + np.uint64(cols[k, c, 1]) * d
+            w0, w1 = col_weights[k, c, 0], col_weights[k, c, 1]
+            for ch in range(d):
+                along[o + ch] = w0 * _load(x, s0 + ch) + w1 * _load(x, s1 + ch)
+    zero, chunk = np.float32(0.0), np.uint64(1024)
     for t in numba.prange(B * S):
         b, y = t // S, t % S
-        base, o = np.uint64(b * R), np.uint64(t * L)
-        for i in range(np.uint64(L)):
-            acc = zero
-            for j in range(J):
-                acc += weights[y, j] * _load(x, (base + np.uint64(rows[y, j])) * np.uint64(L) + i)
-            _store(out, o + i, max(acc, zero))
+        base, o = np.uint64(b * R), np.uint64(t) * line
+        acc = np.empty(chunk, np.float32)  # a chunk of the output row, in L1
+        for first in range(np.uint64(0), line, chunk):
+            n = min(chunk, line - first)
+            for k in range(rows.shape[0]):  # stage k's two rows: weights and offsets in registers
+                w0, s0 = row_weights[k, y, 0], (base + np.uint64(rows[k, y, 0])) * line + first
+                w1, s1 = row_weights[k, y, 1], (base + np.uint64(rows[k, y, 1])) * line + first
+                if k == 0:
+                    for i in range(n):
+                        acc[i] = w0 * along[s0 + i] + w1 * along[s1 + i]
+                else:
+                    for i in range(n):
+                        acc[i] += w0 * along[s0 + i] + w1 * along[s1 + i]
+            for i in range(n):
+                _store(out, o + first + i, max(acc[i], zero))
 
 
 # ---------------------------------------------------------------------- MultiPath decoding
@@ -451,9 +483,9 @@ def render_boxes_hard(boxes, layer, half, cell, eps, out) -> None:
         boxes: float32 [B, N, 5] (x, y, heading, length, width) [m, rad].
         layer: int64 [B, N] target layer, < 0 skips the box.
         half, cell, eps: float32 grid half width, cell size and the touching tolerance [m].
-        out: bool [B, L, S, S], set where a box overlaps a cell with positive area.
+        out: bool [B, S, S, L] (channels last), set where a box overlaps a cell with positive area.
     """
-    S = out.shape[2]
+    S = out.shape[1]
     hc = cell / np.float32(2.0)
     for b in range(boxes.shape[0]):
         for n in range(boxes.shape[1]):
@@ -483,4 +515,86 @@ def render_boxes_hard(boxes, layer, half, cell, eps, out) -> None:
                         and hl + proj - abs(u) > eps
                         and hw + proj - abs(v) > eps
                     ):
-                        out[b, k, i, j] = True
+                        out[b, i, j, k] = True
+
+
+# ---------------------------------------------------------------------- occupancy-head input conv
+def _relu_at(h, i):
+    """h[i] = max(h[i], 0) in place; on bfloat16 bits (uint16) without converting: a set sign bit gives +0."""
+
+
+@overload(_relu_at)
+def _relu_at_impl(h, i):
+    if h.dtype == types.uint16:
+
+        def relu_bits(h, i):
+            v = h[i]
+            h[i] = np.uint16(0) if v >= np.uint16(0x8000) else v
+
+        return relu_bits
+
+    def relu_float(h, i):
+        h[i] = max(h[i], h.dtype.type(0))
+
+    return relu_float
+
+
+@numba.njit(parallel=True, **_NJIT)
+def add_occupancy_relu(h, occupied, weights, B, S, C, K) -> None:
+    """h = ReLU(h + conv3x3(occupied, weights)), in place: a 3 x 3 conv (padding 1, no bias) of a binary map.
+
+    The occupancy head's first conv reads the scene features and the current occupancy; its occupancy
+    part is a sum, over the occupied cells, of their 3 x 3 stamps of ``weights``, here added only at
+    the cells next to one (a few percent of the map), where a dense conv reads every cell of an almost
+    empty map (paper preset: 2 -> 400 x 400 x 32 bf16). The runs of other cells only get the ReLU (on
+    the bits, for bf16). Rows are split over the threads; sums in float32, one rounding to h's dtype.
+
+    Args:
+        h: [B * S * S * K] flat channels-last pre-activations: float32, or uint16 holding bfloat16 (``bits_of``).
+        occupied: uint8 [B * S * S * C] flat channels-last occupancy (0 or 1: a bool tensor's bytes).
+        weights: float32 [3, 3, C, K] (dy, dx, class, channel): the conv weight [K, C, 3, 3] permuted.
+        B, S, C, K: batch, cells per side, classes, channels (compile-time constants).
+    """
+    numba.literally(B)
+    numba.literally(S)
+    numba.literally(C)
+    numba.literally(K)
+    zero = np.float32(0.0)
+    width = np.uint64(K)
+    for t in numba.prange(B * S):
+        b, y = t // S, t % S
+        column = np.zeros(S + 2, np.uint8)  # column[x + 1]: any class occupied at column x in rows y - 1 .. y + 1
+        for yy in range(max(y - 1, 0), min(y + 2, S)):
+            cells = np.uint64((b * S + yy) * S * C)
+            for x in range(np.uint64(S)):
+                for c in range(np.uint64(C)):
+                    column[x + 1] |= occupied[cells + x * np.uint64(C) + c]
+        acc = np.empty(K, np.float32)
+        row = np.uint64(t * S) * width
+        run = 0  # first cell of the current run of cells with no stamp
+        for x in range(S + 1):
+            if x < S and not (column[x] | column[x + 1] | column[x + 2]):
+                continue
+            for i in range(row + np.uint64(run) * width, row + np.uint64(x) * width):  # the run: ReLU only
+                _relu_at(h, i)
+            run = x + 1
+            if x == S:
+                break
+            o = row + np.uint64(x) * width
+            for k in range(K):
+                acc[k] = _load(h, o + np.uint64(k))
+            for dy in range(3):
+                yy = y + dy - 1
+                if yy < 0 or yy >= S:
+                    continue
+                for dx in range(3):
+                    xx = x + dx - 1
+                    if xx < 0 or xx >= S:
+                        continue
+                    cell = np.uint64(((b * S + yy) * S + xx) * C)
+                    for c in range(C):
+                        if occupied[cell + np.uint64(c)]:
+                            for k in range(K):
+                                acc[k] += weights[dy, dx, c, k]
+            for k in range(K):
+                _store(h, o + np.uint64(k), max(acc[k], zero))

@@ -147,11 +147,15 @@ def test_fast_backbone_equals_interpolating_backbone():
         # BatchNorms folded: the blocks' ReLUs and residual adds run fused into the convs (conv2d_relu)
         folded = fold_batchnorm(copy.deepcopy(backbone))
         torch.testing.assert_close(FastBackbone(folded)(x), want, atol=1e-5, rtol=1e-5)
-        # The row pass as the sparse numba kernel, fp32 and bf16 (against the bf16 GEMM: one rounding each).
-        torch.testing.assert_close(FastBackbone(folded, kernels=True)(x), want, atol=1e-5, rtol=1e-5)
-        half = copy.deepcopy(folded).to(torch.bfloat16).to(memory_format=torch.channels_last)
-        xb = x.to(torch.bfloat16).contiguous(memory_format=torch.channels_last)
+        # The upsample-and-sum as the sparse numba kernel (channels-last maps), fp32 and bf16 (against
+        # the bf16 GEMMs: both round once at the end, the GEMMs also after the column pass).
+        last = copy.deepcopy(folded).to(memory_format=torch.channels_last)
+        xl = x.contiguous(memory_format=torch.channels_last)
+        torch.testing.assert_close(FastBackbone(last, kernels=True)(xl), want, atol=1e-5, rtol=1e-5)
+        half = last.to(torch.bfloat16)
+        xb = xl.to(torch.bfloat16)
         got, gemm = FastBackbone(half, kernels=True)(xb), FastBackbone(half)(xb)
+        assert got.is_contiguous(memory_format=torch.channels_last)
         torch.testing.assert_close(got.float(), gemm.float(), atol=2e-2, rtol=1e-2)
         assert (gemm > 0).any() and (gemm == 0).any()
     weights = interpolation_matrix(5, 13)

@@ -8,6 +8,7 @@ import numba
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from stopnet.batch import collate_scenes
@@ -17,6 +18,7 @@ from stopnet.model.inference import FastPillarEncoder, optimize_for_inference
 from stopnet.model.kernels import (
     _exp_f32,
     _log_f32,
+    add_occupancy_relu,
     bits_of,
     call_kernel,
     decode_multipath,
@@ -138,7 +140,7 @@ def test_box_kernel_equals_torch_renderer():
     boxes = torch.cat([xy, heading, size], -1)
     layer = torch.randint(-1, L, (B, N), generator=g)
     want = render_boxes(boxes, layer, L, grid)
-    got = torch.zeros(B, L, grid.size, grid.size, dtype=torch.bool)
+    got = torch.zeros(B, grid.size, grid.size, L, dtype=torch.bool)  # channels last
     render_boxes_hard(
         boxes.numpy(),
         layer.numpy(),
@@ -147,7 +149,7 @@ def test_box_kernel_equals_torch_renderer():
         np.float32(RENDER_EPS_M),
         got.numpy(),
     )
-    assert torch.equal(got, want) and want.any()
+    assert torch.equal(got.permute(0, 3, 1, 2), want) and want.any()
 
 
 def test_fast_model_current_occupancy_kernel(scene_maker):
@@ -194,3 +196,30 @@ def test_decode_kernel_equals_head_and_decode_to_scene():
     torch.testing.assert_close(traj, want_traj[0], atol=2e-5, rtol=1e-6)
     torch.testing.assert_close(log_std, want_log_std[0], atol=2e-6, rtol=1e-6)
     assert (want_log_std.abs() - LOG_STD_MAX).abs().min() < 1e-3  # clamped values were seen
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_occupancy_stamp_kernel_equals_conv(dtype):
+    """h + conv3x3(occupancy) then ReLU, in place, equals the dense conv (cells on the border included)."""
+    g = torch.Generator().manual_seed(3)
+    B, S, C, K = 2, 17, 2, 12
+    occupied = torch.rand(B, S, S, C, generator=g) < 0.03  # channels last
+    occupied[0, 0, 0, 0] = occupied[1, S - 1, 5, 1] = occupied[1, 8, S - 1, 0] = True
+    weight = torch.randn(K, C, 3, 3, generator=g)
+    h = torch.randn(B, S, S, K, generator=g).to(dtype)
+    want = torch.relu(h.float() + F.conv2d(occupied.permute(0, 3, 1, 2).float(), weight, padding=1).permute(0, 2, 3, 1))
+    got = h.clone()
+    stamps = weight.permute(2, 3, 1, 0).contiguous()  # [3, 3, C, K]
+    call_kernel(
+        add_occupancy_relu,
+        bits_of(got.view(-1)),
+        occupied.view(-1).view(torch.uint8).numpy(),
+        stamps.numpy(),
+        B,
+        S,
+        C,
+        K,
+    )
+    tol = 1e-6 if dtype == torch.float32 else 2e-2  # bf16: the pre-activations, and the result, rounded
+    torch.testing.assert_close(got.float(), want, atol=tol, rtol=tol)
+    assert (want == 0).any() and (got.float() != torch.relu(h.float())).any()  # ReLU applied, stamps added
