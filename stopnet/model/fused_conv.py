@@ -7,6 +7,10 @@ where separate torch ops make one more pass over it each (paper preset's 400 x 4
 is added in fp32 before the one rounding to bf16 (the separate ops round twice). Off the CPU, without
 oneDNN, or for bf16 that is not channels_last or on a CPU without oneDNN bf16 support, the same
 function runs as torch ops.
+
+``PackedWeights`` keeps each weight reordered into oneDNN's blocked layout, as Inductor's freezing
+does: a plain weight is reordered on every call (``ONEDNN_VERBOSE``: 21 reorders per forward of the
+paper preset, 0.03-0.3 ms each). Outputs are bit-identical.
 """
 
 from __future__ import annotations
@@ -26,6 +30,25 @@ def _onednn_fusable(x: torch.Tensor, conv: nn.Conv2d) -> bool:
     return x.dtype == torch.float32
 
 
+class PackedWeights:
+    """Conv weights in oneDNN's blocked layout, reordered on first use, one per weight and input shape
+    (batch size aside: the layout does not depend on it, so a varying number of agents reuses it)."""
+
+    def __init__(self) -> None:
+        self._packed: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    def __call__(self, x: torch.Tensor, conv: nn.Conv2d, weight: torch.Tensor) -> torch.Tensor:
+        """``weight`` of ``conv`` for input x, packed (call only where ``_onednn_fusable(x, conv)``)."""
+        key = (id(weight), tuple(x.shape[1:]), x.dtype)
+        hit = self._packed.get(key)
+        if hit is None:
+            packed = torch.ops.mkldnn._reorder_convolution_weight(
+                weight, list(conv.padding), list(conv.stride), list(conv.dilation), conv.groups, list(x.shape)
+            )
+            hit = self._packed[key] = (weight, packed)  # holds the weight, so its id is not reused
+        return hit[1]
+
+
 def conv2d_relu(
     x: torch.Tensor,
     conv: nn.Conv2d,
@@ -33,6 +56,7 @@ def conv2d_relu(
     bias: torch.Tensor | None = None,
     residual: torch.Tensor | None = None,
     relu: bool = True,
+    packed: PackedWeights | None = None,
 ) -> torch.Tensor:
     """``relu(conv(x) + residual)`` (each part optional) with ``conv``'s stride, padding, dilation, groups.
 
@@ -42,10 +66,13 @@ def conv2d_relu(
         weight, bias: replace conv's weight and bias (e.g. a slice of its input channels; bias may be None).
         residual: [B, C_out, H', W'] added before the ReLU.
         relu: apply the ReLU.
+        packed: where to keep the weight in oneDNN's layout (None: reordered by each call).
     """
     if weight is None:
         weight, bias = conv.weight, conv.bias
     if _onednn_fusable(x, conv):
+        if packed is not None:
+            weight = packed(x, conv, weight)
         geometry = (list(conv.padding), list(conv.stride), list(conv.dilation), conv.groups)
         unary = "relu" if relu else "none"
         if residual is None:

@@ -33,7 +33,9 @@
    for the trajectory decoder's two patch convs (item 7); its FC and MLP stay fp32 (waypoints need
    metres of range at centimetre precision). The ReLUs and residual adds after the convs run as
    oneDNN post-ops of the convs on the CPU (``stopnet.model.fused_conv``: no extra pass over each
-   output). ``tests/baselines/test_inference.py`` checks the tolerance below.
+   output), and the convs' weights are kept in oneDNN's blocked layout (``PackedWeights``; oneDNN
+   reordered every weight on every call: paper preset, 200 agents, interleaved, dense part 42.0 ->
+   37.8 ms p50, outputs bit-identical). ``tests/baselines/test_inference.py`` checks the tolerance below.
 6. **Upsample-and-sum as two GEMMs.** The backbone upsamples every stage's lateral map bilinearly to
    W x H and sums them. Bilinear interpolation is linear and separable (``U_y X U_x^T`` per channel),
    so the sum over stages is ``[U_y1 U_y2 U_y3] @ vstack(X_k U_xk^T)``: one GEMM over the stacked rows
@@ -83,7 +85,7 @@ from stopnet.batch import SceneBatch
 from stopnet.model.backbone import BasicBlock, ResNetBackbone
 from stopnet.model.config import ModelConfig
 from stopnet.model.frames import agent_pose
-from stopnet.model.fused_conv import conv2d_relu
+from stopnet.model.fused_conv import PackedWeights, conv2d_relu
 from stopnet.model.kernels import (
     add_occupancy_relu,
     agent_pillar_max,
@@ -376,10 +378,10 @@ class FastBackbone(nn.Module):
     (paper preset, bf16, interleaved with the GEMM and row-kernel path it replaced: 4.4 -> 3.6 ms min).
     """
 
-    def __init__(self, backbone: ResNetBackbone, kernels: bool = False) -> None:
+    def __init__(self, backbone: ResNetBackbone, kernels: bool = False, packed: PackedWeights | None = None) -> None:
         super().__init__()
         self.stages, self.laterals, self.out_size = backbone.stages, backbone.laterals, backbone.out_size
-        self.kernels = kernels
+        self.kernels, self.packed = kernels, packed
         self._weights: dict[tuple, tuple] = {}  # per stage shapes and dtype
 
     def _interpolation(self, shapes: list, like: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor]:
@@ -426,20 +428,28 @@ class FastBackbone(nn.Module):
         call_kernel(upsample_sum_relu, bits_of(x.view(-1)), *taps, bits_of(out.view(-1)), B, S, D)
         return out
 
-    @staticmethod
-    def _block(block: BasicBlock, x: torch.Tensor) -> torch.Tensor:
+    def _conv(self, x: torch.Tensor, layer: nn.Module) -> torch.Tensor:
+        """A lateral or downsample layer, (conv, folded BatchNorm), as ``conv2d_relu`` without the ReLU."""
+        if not (isinstance(layer[0], nn.Conv2d) and isinstance(layer[1], nn.Identity)):
+            return layer(x)
+        return conv2d_relu(x, layer[0], relu=False, packed=self.packed)
+
+    def _block(self, block: BasicBlock, x: torch.Tensor) -> torch.Tensor:
         """``BasicBlock.forward`` (BatchNorm folded) with the ReLUs and the residual add fused into the convs."""
         if not (isinstance(block.bn1, nn.Identity) and isinstance(block.bn2, nn.Identity)):
             return block(x)  # BatchNorms not folded (``fold_batchnorm``): nothing to fuse into
-        identity = x if block.downsample is None else block.downsample(x)
-        return conv2d_relu(conv2d_relu(x, block.conv1), block.conv2, residual=identity)
+        identity = x if block.downsample is None else self._conv(x, block.downsample)
+        h = conv2d_relu(x, block.conv1, packed=self.packed)
+        return conv2d_relu(h, block.conv2, residual=identity, packed=self.packed)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         lateral_maps = []
         for stage, lateral in zip(self.stages, self.laterals):
             for block in stage:
                 x = self._block(block, x)
-            lateral_maps.append(lateral(x).permute(0, 2, 3, 1))  # [B, h_k, w_k, D] (a view when channels_last)
+            lateral_maps.append(
+                self._conv(x, lateral).permute(0, 2, 3, 1)
+            )  # [B, h_k, w_k, D] (a view when channels_last)
         B, D, S = x.shape[0], lateral_maps[0].shape[-1], self.out_size
         if self.kernels and x.device.type == "cpu" and all(m.is_contiguous() for m in lateral_maps):
             return self._upsample_sum_kernel(lateral_maps).permute(0, 3, 1, 2)  # [B, D, H, W], channels_last
@@ -465,7 +475,8 @@ class InferenceStopNet(nn.Module):
         )
         # The dense part's kernels (a numba call stops tracing, so none under compile; channels-last maps).
         self.dense_kernels = kernels and not compile and channels_last
-        self.backbone = FastBackbone(model.backbone, kernels and not compile)
+        self.packed = None if compile else PackedWeights()  # the convs' weights in oneDNN's layout
+        self.backbone = FastBackbone(model.backbone, kernels and not compile, self.packed)
         if model.occupancy_head is not None:
             head = model.occupancy_head
             layers = [type(m) for m in head.shared]
@@ -561,7 +572,7 @@ class InferenceStopNet(nn.Module):
         head = self.model.occupancy_head
         first, second = self._occupancy_convs
         if self.dense_kernels:
-            h = conv2d_relu(features, first, self.occupancy_w_features, first.bias, relu=False)
+            h = conv2d_relu(features, first, self.occupancy_w_features, first.bias, relu=False, packed=self.packed)
             B, hidden, H, W = h.shape
             kernel_threads()
             call_kernel(
@@ -575,9 +586,9 @@ class InferenceStopNet(nn.Module):
                 hidden,
             )
         else:
-            h = conv2d_relu(occ_now, first, self.occupancy_w_now, first.bias, relu=False)
-            h = conv2d_relu(features, first, self.occupancy_w_features, None, residual=h)  # ReLU(both parts)
-        h = conv2d_relu(h, second)  # [B, hidden, H, W]
+            h = conv2d_relu(occ_now, first, self.occupancy_w_now, first.bias, relu=False, packed=self.packed)
+            h = conv2d_relu(features, first, self.occupancy_w_features, None, residual=h, packed=self.packed)
+        h = conv2d_relu(h, second, packed=self.packed)  # [B, hidden, H, W]
         B, hidden, H, W = h.shape
         weight = head.per_step.weight.view(1, -1, hidden).expand(B, -1, -1)  # [B, T * C, hidden]
         pixels = h.permute(0, 2, 3, 1).reshape(B, H * W, hidden)  # a view when channels_last
@@ -609,7 +620,7 @@ class InferenceStopNet(nn.Module):
             )  # [B, A, P, P, D + C]
         first, second = enc.convs[0], enc.convs[2]  # each followed by a ReLU (checked in _split_patch_fc)
         z = patches.to(first.weight.dtype).flatten(0, 1).permute(0, 3, 1, 2)  # the dense part's dtype
-        z = conv2d_relu(conv2d_relu(z, first), second)  # [B * A, ch, p, p]
+        z = conv2d_relu(conv2d_relu(z, first, packed=self.packed), second, packed=self.packed)  # [B * A, ch, p, p]
         z = z.permute(0, 2, 3, 1).reshape(B * A, -1).float()  # [B * A, p * p * ch]: a view when channels_last
         out = torch.addmm(self.patch_fc_bias, z, self.patch_fc_w_patch)  # the FC, split by input (no concat)
         if enc.with_state:

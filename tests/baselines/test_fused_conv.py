@@ -46,3 +46,24 @@ def test_conv2d_relu_bf16_nchw_input_falls_back():
     assert not fused_conv._onednn_fusable(x, conv)
     with torch.no_grad():
         torch.testing.assert_close(conv2d_relu(x, conv, residual=residual), torch.relu(conv(x) + residual))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_packed_weights_give_identical_outputs_for_any_batch(dtype):
+    """Weights packed once into oneDNN's layout (PackedWeights): the same bits as plain weights, for
+    batch sizes other than the one they were packed for; one packing per weight and input shape."""
+    probe = torch.zeros(1, 2, 3, 3, dtype=dtype).contiguous(memory_format=torch.channels_last)
+    if not fused_conv._onednn_fusable(probe, nn.Conv2d(2, 2, 3)):
+        pytest.skip("no oneDNN fusion for this dtype on this CPU")
+    g = torch.Generator().manual_seed(5)
+    conv = nn.Conv2d(34, 32, 3, stride=2, padding=1).to(dtype).to(memory_format=torch.channels_last)
+    packed = fused_conv.PackedWeights()
+    with torch.no_grad():
+        for batch in (7, 200, 3):
+            x = torch.randn(batch, 34, 11, 11, generator=g).to(dtype).contiguous(memory_format=torch.channels_last)
+            residual = torch.randn(batch, 32, 6, 6, generator=g).to(dtype).contiguous(memory_format=torch.channels_last)
+            assert torch.equal(conv2d_relu(x, conv, packed=packed), conv2d_relu(x, conv))
+            assert torch.equal(
+                conv2d_relu(x, conv, residual=residual, packed=packed), conv2d_relu(x, conv, residual=residual)
+            )
+    assert len(packed._packed) == 1
