@@ -25,7 +25,10 @@
    (about half the box-steps of a pedestrian crowd). The result equals the reference up to
    floating-point rounding. On the CPU this whole item, with the pillar sums of item 2, is one numba
    kernel (``stopnet.model.kernels.agent_pillar_max``; ``eval.scaling``, paper preset, 500 agents: the
-   encoder 21.9 -> 11.1 ms); elsewhere it is torch ops (``FastPillarEncoder._agent_pillars``).
+   encoder 21.9 -> 11.1 ms); elsewhere it is torch ops (``FastPillarEncoder._agent_pillars``). The
+   road and light points are one-hots plus a position, so their part of the FC is a table row too;
+   a second kernel scatters them and turns the maxima and sums into the map, in the dense part's
+   dtype (``finish_pillars``; ~20 torch ops before: 200 agents, interleaved, encoder 7.9 -> 5.8 ms p50).
 4. **Buffer reuse** for the scatter-max output, and ``mallopt`` thresholds so that glibc keeps large
    freed blocks instead of returning them to the OS and page-faulting them in again on every call.
 5. **bf16 weights and activations + channels_last** for the backbone and the occupancy head (the dense,
@@ -92,6 +95,7 @@ from stopnet.model.kernels import (
     bits_of,
     call_kernel,
     decode_multipath,
+    finish_pillars,
     kernel_threads,
     render_boxes_hard,
     sample_patches_nhwc,
@@ -102,6 +106,8 @@ from stopnet.model.patches import NUM_AGENT_STATE, agent_state_features, patch_o
 from stopnet.model.pillars import NUM_AUGMENT, PillarEncoder
 from stopnet.model.points import (
     KIND_AGENT,
+    KIND_LIGHT,
+    KIND_ROAD,
     NUM_AGENT_TYPES,
     POSITION_SCALE,
     agent_state_source,
@@ -114,6 +120,7 @@ from stopnet.model.points import (
 from stopnet.model.render import RENDER_EPS_M, current_boxes_and_layers, current_occupancy
 from stopnet.model.trajectory_head import LOG_STD_MAX, LOG_STD_MIN, decode_to_scene
 from stopnet.scene import HEADING, LENGTH, WIDTH, X, Y
+from stopnet.types import NUM_LIGHT_STATES, NUM_ROAD_TYPES
 
 log = logging.getLogger(__name__)
 
@@ -176,13 +183,18 @@ class FastPillarEncoder(nn.Module):
     Args:
         encoder: the trained (eval-mode) PillarEncoder.
         cfg: the model config (point layout, points per side, grid).
-        kernels: on the CPU, compute the agents' part with the numba kernel ``agent_pillar_max``
-            (False: the torch ops of ``_agent_pillars``, which every device runs).
+        kernels: on the CPU, compute the pillar map with the numba kernels ``agent_pillar_max`` and
+            ``finish_pillars`` (False: the torch ops of ``_agent_pillars`` and ``forward``, which every
+            device runs).
+        dtype: dtype of the map the kernels write (the dense part's: no cast after); the torch ops
+            return float32.
     """
 
-    def __init__(self, encoder: PillarEncoder, cfg: ModelConfig, kernels: bool = True) -> None:
+    def __init__(
+        self, encoder: PillarEncoder, cfg: ModelConfig, kernels: bool = True, dtype: torch.dtype = torch.float32
+    ) -> None:
         super().__init__()
-        self.cfg, self.grid, self.kernels = cfg, encoder.grid, kernels
+        self.cfg, self.grid, self.kernels, self.dtype = cfg, encoder.grid, kernels, dtype
         fused = encoder.linear
         if isinstance(encoder.norm, nn.BatchNorm1d):
             fused = fuse_linear_bn_eval(encoder.linear, encoder.norm)  # W' [C, F + 4], b' [C]
@@ -200,6 +212,12 @@ class FastPillarEncoder(nn.Module):
             "agent_table", (rows + self.bias + self.w_src[lay["kind"].start + KIND_AGENT]).flatten(0, 1)
         )
         self.register_buffer("w_state", self.w_src[lay["state"]].contiguous())  # [10, C]
+        # Road and light points: one-hots only, so their part of the FC is a table row: road type, or
+        # light step and state (``static_rows``).
+        roads = self.bias + self.w_src[lay["kind"].start + KIND_ROAD] + self.w_src[lay["road_type"]]  # [types, C]
+        lights = self.w_src[lay["time"]][:, None] + self.w_src[lay["light_state"]][None]  # [H, states, C]
+        lights = lights + self.bias + self.w_src[lay["kind"].start + KIND_LIGHT]
+        self.register_buffer("static_table", torch.cat([roads, lights.flatten(0, 1)]).contiguous())
         self.register_buffer(
             "m_xy", (w_xy / POSITION_SCALE + (w_aug[:, :2] + w_aug[:, 2:]) / g.cell_m).t().contiguous()
         )  # [2, C]
@@ -235,20 +253,54 @@ class FastPillarEncoder(nn.Module):
         box.update(ax=c * state[:, LENGTH], ay=s * state[:, LENGTH], bx=-s * state[:, WIDTH], by=c * state[:, WIDTH])
         return u, box
 
-    def _agent_pillars_kernel(self, batch: SceneBatch, zmax: torch.Tensor, sums: torch.Tensor) -> None:
-        """The agents' part of the pillar maxima and sums (module docstring, items 2 and 3) by the numba
-        kernel ``agent_pillar_max``, one chunk of box-steps per thread, into zmax [B * M * N, C] and
-        sums [3, B * M * N + 1] (count, x, y) in place."""
+    def _static_rows(self, batch: SceneBatch) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rows of ``static_table`` of the road points [B, R] and of the light points at every step
+        [B, L * H]; -1 where there is no point."""
+        roads = batch.road_type.clamp(0, NUM_ROAD_TYPES - 1).masked_fill(~batch.road_mask, -1)
+        H = batch.light_points.shape[2]
+        step = torch.arange(H, device=roads.device) * NUM_LIGHT_STATES
+        lights = NUM_ROAD_TYPES + step + batch.light_state.clamp(0, NUM_LIGHT_STATES - 1)  # [B, L, H]
+        return roads, lights.masked_fill(~batch.light_valid, -1).flatten(1)
+
+    def _pillars_kernel(self, batch: SceneBatch) -> torch.Tensor:
+        """The pillar map [B, M, N, C] in ``dtype`` by the numba kernels: the agents (``agent_pillar_max``,
+        one chunk of box-steps per thread, module docstring items 2 and 3), then the roads, lights and
+        the map (``finish_pillars``)."""
+        B, g = batch.batch_size, self.grid
+        C, Q = self.bias.shape[0], g.size * g.size
+        chunks = kernel_threads()
+        if self._part_max is None or self._part_max.shape != (chunks, B * Q, C):  # reused across calls
+            self._part_max = torch.empty(chunks, B * Q, C)
+        part_max = self._part_max.fill_(float("-inf"))
+        part_sums = torch.zeros(chunks, 3, B * Q)
+        self._agent_pillars_kernel(batch, part_max, part_sums)
+        road_rows, light_rows = self._static_rows(batch)
+        out = torch.empty(B, g.size, g.size, C, dtype=self.dtype)
+        call_kernel(
+            finish_pillars,
+            batch.road_points.float().contiguous().numpy(),
+            road_rows.contiguous().numpy(),
+            batch.light_points.float().reshape(B, -1, 2).contiguous().numpy(),
+            light_rows.contiguous().numpy(),
+            self.static_table.numpy(),
+            self.m_xy.numpy(),
+            self.w_mean.numpy(),
+            self.v_centre.numpy(),
+            np.float32(g.half_m),
+            np.float32(g.cell_m),
+            part_max.numpy(),
+            part_sums.numpy(),
+            bits_of(out.view(-1)),
+            C,
+            g.size,
+        )
+        return out
+
+    def _agent_pillars_kernel(self, batch: SceneBatch, part_max: torch.Tensor, part_sums: torch.Tensor) -> None:
+        """The agents' part of the pillar maxima and sums by ``agent_pillar_max``, one chunk of box-steps
+        per thread, into part_max [J, B * M * N, C] and part_sums [J, 3, B * M * N] (count, x, y) in place."""
         u, box = self._box_steps(batch)
         geometry = torch.stack([box[k] for k in ("cx", "cy", "ax", "ay", "bx", "by")], 1)  # [V, 6]
-        chunks = kernel_threads()
-        if chunks == 1:
-            part_max = zmax[None]
-        else:  # one buffer per chunk, reused across calls like zmax
-            if self._part_max is None or self._part_max.shape != (chunks, *zmax.shape):
-                self._part_max = torch.empty(chunks, *zmax.shape)
-            part_max = self._part_max.fill_(float("-inf"))
-        part_sums = torch.zeros(chunks, 3, zmax.shape[0])
         g = self.grid
         call_kernel(
             agent_pillar_max,
@@ -262,12 +314,9 @@ class FastPillarEncoder(nn.Module):
             part_max.numpy(),
             part_sums.numpy(),
             self.cfg.points_per_side,
-            zmax.shape[1],
+            part_max.shape[2],
             g.size,
         )
-        if chunks > 1:
-            torch.amax(part_max, 0, out=zmax)
-        sums[:, :-1] += part_sums.sum(0)
 
     def _agent_pillars(self, batch: SceneBatch) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], list[tuple]]:
         """The agents' part of the pillar maxima and means (module docstring, items 2 and 3) as torch ops
@@ -326,16 +375,14 @@ class FastPillarEncoder(nn.Module):
         cfg, g = self.cfg, self.grid
         batch = densify_roads(batch, cfg.road_point_spacing_m)
         B = batch.batch_size
+        if self.kernels and self.bias.device.type == "cpu":
+            return self._pillars_kernel(batch).permute(0, 3, 1, 2)  # [B, C, M, N], channels_last in memory
         C, Q = self.bias.shape[0], g.size * g.size
         if self._zmax is None or self._zmax.shape != (B * Q, C) or self._zmax.device != self.bias.device:
             self._zmax = torch.empty(B * Q, C, device=self.bias.device)
         zmax = self._zmax.fill_(float("-inf"))  # the scatter-max buffer, reused
         sums = torch.zeros(3, B * Q + 1, device=self.bias.device)  # counts, x and y sums; the last slot is discarded
-        if self.kernels and zmax.device.type == "cpu":
-            self._agent_pillars_kernel(batch, zmax, sums)
-            maxima, point_sums = [], []
-        else:
-            maxima, point_sums = self._agent_pillars(batch)
+        maxima, point_sums = self._agent_pillars(batch)
         # Road and light points: one point per source.
         scenes = torch.arange(B, device=batch.road_points.device, dtype=batch.road_points.dtype)
         road = (batch.road_points, batch.road_mask, scenes[:, None], road_source_features(batch, cfg))  # [B, R, ...]
@@ -471,7 +518,9 @@ class InferenceStopNet(nn.Module):
         self.dtype = dtype
         self.channels_last = channels_last
         self.fast_encoder = (
-            FastPillarEncoder(model.encoder, model.cfg, kernels) if isinstance(model.encoder, PillarEncoder) else None
+            FastPillarEncoder(model.encoder, model.cfg, kernels, dtype or torch.float32)
+            if isinstance(model.encoder, PillarEncoder)
+            else None
         )
         # The dense part's kernels (a numba call stops tracing, so none under compile; channels-last maps).
         self.dense_kernels = kernels and not compile and channels_last
@@ -515,7 +564,8 @@ class InferenceStopNet(nn.Module):
         self.register_buffer("patch_fc_bias", linear.bias.detach().clone(), persistent=False)  # [F]
 
     def encode_input(self, batch: SceneBatch) -> torch.Tensor:
-        """The fp32 input of the dense part: the pillar map [B, C, M, N], or the raster model's rendered image."""
+        """The input of the dense part: the pillar map [B, C, M, N] (channels_last, in the dense part's dtype
+        when the kernels write it, else fp32), or the raster model's rendered image (fp32)."""
         if self.fast_encoder is not None:
             return self.fast_encoder(batch)
         return self.model.render(batch)

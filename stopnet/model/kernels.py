@@ -6,7 +6,8 @@ registers and writes each output once:
 
 * ``agent_pillar_max`` — the agents' share of the pillar encoder: the lattice points of every box at
   every history step, their pillar keys, the exact pruning of ``inference`` item 3, the scatter-max
-  of ``u_s + M xy`` and the pillar counts and position sums.
+  of ``u_s + M xy`` and the pillar counts and position sums; ``finish_pillars`` adds the road and
+  light points and turns the maxima and sums into the pillar map.
 * ``sample_patches_nhwc`` — the bilinear 11 x 11 patches of the trajectory decoder, read from and
   written in the dense part's dtype (bf16: no fp32 copy of the 400 x 400 maps) straight into the
   channels-last layout the first patch conv reads (``grid_sample`` wrote channels-first patches that
@@ -293,6 +294,76 @@ def agent_pillar_max(u, box, scene, offsets, m_xy, half, cell, zmax, sums, n, ch
             u, box, scene, offsets, m_xy, half, cell, zmax[j], sums[j, 0], sums[j, 1], sums[j, 2], first, last,
             n, channels, size,
         )  # fmt: skip
+
+
+@numba.njit(**_NJIT)
+def _scatter_points(xy, rows, table, m_xy, half, inv_cell, zmax, count, sum_x, sum_y, channels, size):
+    """One point per source (roads or lights: xy [B, P, 2], table rows [B, P], < 0 skips) into one
+    chunk's maxima and sums (the first chunk's: serial)."""
+    numba.literally(channels)
+    numba.literally(size)
+    for b in range(xy.shape[0]):
+        for p in range(xy.shape[1]):
+            row = rows[b, p]
+            if row < 0:
+                continue
+            x, y = xy[b, p, 0], xy[b, p, 1]
+            k = _pillar_key(x, y, b, half, inv_cell, size)
+            if k < 0:
+                continue
+            count[k] += 1.0
+            sum_x[k] += x
+            sum_y[k] += y
+            _max_into(zmax, k, table, row, x, y, m_xy, channels)
+
+
+@numba.njit(parallel=True, **_NJIT)
+def finish_pillars(
+    road_xy, road_rows, light_xy, light_rows, table, m_xy, w_mean, v_centre, half, cell, part_max, part_sums, out,
+    channels, size,
+) -> None:  # fmt: skip
+    """The pillar map from the agents' chunks (``agent_pillar_max``), with the road and light points.
+
+    Road and light points have one point per source, whose share of the folded FC is a table row
+    (road type; light step and state). They enter the first chunk's maxima and sums (serially, in
+    point order); then, per pillar q (split over the threads), ``out[q] = ReLU(max_j part_max[j, q]
+    - v_q)`` with ``v_q = mean_q @ w_mean + v_centre[q]`` and the mean position ``mean_q`` of all its
+    points: 0 in an empty pillar (its maximum is -inf). Replaces ~20 torch ops (the road and light
+    features, keys, GEMMs, scatters, the reduction of the chunks, the mean and the final ReLU and cast).
+
+    Args:
+        road_xy: float32 [B, R, 2], road_rows: int64 [B, R] row of ``table`` (< 0: no point).
+        light_xy: float32 [B, L, 2], light_rows: int64 [B, L] (every light at every step).
+        table: float32 [T, C] the points' share of the folded FC by row; m_xy: float32 [2, C].
+        w_mean: float32 [2, C] the pillar-mean part; v_centre: float32 [size^2, C] the pillar-centre part.
+        half, cell: float32 half width and cell size of the pillar grid [m].
+        part_max: float32 [J, B * size^2, C], part_sums: float32 [J, 3, B * size^2] the agents' chunks.
+        out: [B * size^2 * C] the pillar map, channels last: float32, or uint16 holding bfloat16 (``bits_of``).
+        channels, size: C, pillars per side (compile-time constants).
+    """
+    numba.literally(channels)
+    numba.literally(size)
+    inv_cell = np.float32(1.0) / cell
+    zmax, count, sum_x, sum_y = part_max[0], part_sums[0, 0], part_sums[0, 1], part_sums[0, 2]
+    for xy, rows in ((road_xy, road_rows), (light_xy, light_rows)):
+        _scatter_points(xy, rows, table, m_xy, half, inv_cell, zmax, count, sum_x, sum_y, channels, size)
+    J, Q, C = part_max.shape[0], size * size, np.uint64(channels)
+    zero, one = np.float32(0.0), np.float32(1.0)
+    for q in numba.prange(part_max.shape[1]):
+        n, sx, sy = zero, zero, zero
+        for j in range(J):
+            n += part_sums[j, 0, q]
+            sx += part_sums[j, 1, q]
+            sy += part_sums[j, 2, q]
+        n = max(n, one)
+        mx, my = sx / n, sy / n
+        o, cq = np.uint64(q) * C, q % Q
+        for ch in range(C):
+            z = part_max[0, q, ch]
+            for j in range(1, J):
+                z = max(z, part_max[j, q, ch])
+            v = mx * w_mean[0, ch] + my * w_mean[1, ch] + v_centre[cq, ch]
+            _store(out, o + ch, max(z - v, zero))
 
 
 # ---------------------------------------------------------------------- trajectory-decoder patches
