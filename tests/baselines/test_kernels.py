@@ -55,6 +55,7 @@ def test_pillar_kernel_equals_torch_path_and_reference(scene_maker, seed, fov_sc
     torch.set_num_threads(threads)  # the kernel splits the box-steps into one chunk per thread
     try:
         kernel = FastPillarEncoder(model.encoder, cfg, kernels=True)(batch)
+        half = FastPillarEncoder(model.encoder, cfg, kernels=True, dtype=torch.bfloat16)(batch)
     finally:
         torch.set_num_threads(before)
     torch_ops = FastPillarEncoder(model.encoder, cfg, kernels=False)(batch)
@@ -63,6 +64,8 @@ def test_pillar_kernel_equals_torch_path_and_reference(scene_maker, seed, fov_sc
     torch.testing.assert_close(kernel, torch_ops, atol=2e-5, rtol=1e-5)
     torch.testing.assert_close(kernel, ref, atol=1e-4, rtol=1e-4)
     assert (ref > 0).float().mean() > 0.001  # some pillars are occupied
+    # written in bf16 (the dense part's dtype): the same numbers, rounded like torch rounds them
+    assert half.dtype == torch.bfloat16 and torch.equal(half, kernel.to(torch.bfloat16))
 
 
 def _patches_by_kernel(features, occupancy, grid, origin, heading, size, spacing):
