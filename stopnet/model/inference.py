@@ -13,7 +13,8 @@
 
    ``u_s`` is computed once per agent and history step (``src_s`` is the scaled state plus one-hots of
    kind, class and step, so ``u_s`` is a table row per class and step plus ``W_state state_s``: no
-   source vectors are built), ``v_q`` once per pillar, and only ``M xy_p`` per point. Since ReLU is
+   source vectors are built; the CPU kernel folds the scales into ``W_state`` and computes ``u_s`` and
+   the box itself), ``v_q`` once per pillar, and only ``M xy_p`` per point. Since ReLU is
    monotone, ``max_p ReLU(FC(p)) = ReLU(max_p (u_s + M xy_p) - v_q)``.
 3. **Lattice pruning (exact).** The 8 x 8 points of one box at one step form an affine lattice, so
    ``u_s + M xy`` is affine along each lattice axis: a point whose two neighbours along one axis lie
@@ -119,7 +120,7 @@ from stopnet.model.points import (
 )
 from stopnet.model.render import RENDER_EPS_M, current_boxes_and_layers, current_occupancy
 from stopnet.model.trajectory_head import LOG_STD_MAX, LOG_STD_MIN, decode_to_scene
-from stopnet.scene import HEADING, LENGTH, WIDTH, X, Y
+from stopnet.scene import HEADING, LENGTH, NUM_STATE, WIDTH, X, Y
 from stopnet.types import NUM_LIGHT_STATES, NUM_ROAD_TYPES
 
 log = logging.getLogger(__name__)
@@ -212,6 +213,9 @@ class FastPillarEncoder(nn.Module):
             "agent_table", (rows + self.bias + self.w_src[lay["kind"].start + KIND_AGENT]).flatten(0, 1)
         )
         self.register_buffer("w_state", self.w_src[lay["state"]].contiguous())  # [10, C]
+        folded, constant = _fold_state_features(self.w_state)
+        self.register_buffer("w_state_folded", folded)  # [NUM_STATE + 2, C] for the kernel
+        self.register_buffer("agent_table_folded", self.agent_table + constant)
         # Road and light points: one-hots only, so their part of the FC is a table row: road type, or
         # light step and state (``static_rows``).
         roads = self.bias + self.w_src[lay["kind"].start + KIND_ROAD] + self.w_src[lay["road_type"]]  # [types, C]
@@ -297,17 +301,24 @@ class FastPillarEncoder(nn.Module):
         return out
 
     def _agent_pillars_kernel(self, batch: SceneBatch, part_max: torch.Tensor, part_sums: torch.Tensor) -> None:
-        """The agents' part of the pillar maxima and sums by ``agent_pillar_max``, one chunk of box-steps
-        per thread, into part_max [J, B * M * N, C] and part_sums [J, 3, B * M * N] (count, x, y) in place."""
-        u, box = self._box_steps(batch)
-        geometry = torch.stack([box[k] for k in ("cx", "cy", "ax", "ay", "bx", "by")], 1)  # [V, 6]
+        """The agents' part of the pillar maxima and sums by ``agent_pillar_max`` (every agent step; its
+        part of the FC and its box computed in the kernel), one chunk of agent steps per thread, into
+        part_max [J, B * M * N, C] and part_sums [J, 3, B * M * N] (count, x, y) in place."""
+        hist = batch.agent_history.float()  # [B, A, H, 9]
+        B, A, H, _ = hist.shape
+        heading = hist[..., HEADING].reshape(-1)
+        cos_sin = torch.stack([torch.cos(heading), torch.sin(heading)], 1)  # [B * A * H, 2], torch's like _box_steps
+        valid = batch.agent_history_valid & batch.agent_mask[..., None]  # [B, A, H]
         g = self.grid
         call_kernel(
             agent_pillar_max,
-            u.numpy(),
-            geometry.numpy(),
-            box["scene"].long().numpy(),
-            lattice_offsets(self.cfg.points_per_side, u).numpy(),
+            hist.reshape(-1, hist.shape[-1]).contiguous().numpy(),
+            cos_sin.numpy(),
+            valid.reshape(-1).view(torch.uint8).numpy(),
+            batch.agent_type.clamp(0, NUM_AGENT_TYPES - 1).reshape(-1).contiguous().numpy(),
+            self.agent_table_folded.numpy(),
+            self.w_state_folded.numpy(),
+            lattice_offsets(self.cfg.points_per_side, hist).numpy(),
             self.m_xy.numpy(),
             np.float32(g.half_m),  # float32 like the torch keys (``_keys``)
             np.float32(g.cell_m),
@@ -316,6 +327,8 @@ class FastPillarEncoder(nn.Module):
             self.cfg.points_per_side,
             part_max.shape[2],
             g.size,
+            H,
+            A * H,
         )
 
     def _agent_pillars(self, batch: SceneBatch) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], list[tuple]]:
@@ -407,6 +420,32 @@ class FastPillarEncoder(nn.Module):
             zmax.scatter_reduce_(0, keys[:, None].expand(-1, C), z, reduce="amax", include_self=True)  # no concat copy
         out = torch.sub(zmax, v).relu_()
         return out.view(B, g.size, g.size, C).permute(0, 3, 1, 2)  # [B, C, M, N], channels_last in memory
+
+
+def _fold_state_features(w_state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``agent_state_source(state) @ w_state`` as ``state @ W[:9] + sin(heading) W[9] + cos(heading) W[10]
+    + constant`` -> (W float32 [NUM_STATE + 2, C], constant float32 [C]), for ``agent_pillar_max``.
+
+    ``agent_state_source`` scales the state columns and takes the heading's sine and cosine; the
+    weights of that affine map are read off it at probe states (in float64) and checked at random
+    states, so the kernel follows any change to the features or their scales (or refuses it)."""
+    n = NUM_STATE
+    probe = torch.zeros(n + 4, n, dtype=torch.float64)
+    probe[torch.arange(n), torch.arange(n)] = 1.0
+    probe[HEADING, HEADING] = 0.0  # the heading enters through its sine and cosine only
+    probe[n:, HEADING] = torch.tensor([0.0, math.pi, math.pi / 2, -math.pi / 2], dtype=torch.float64)
+    src = agent_state_source(probe)  # [n + 4, 10]
+    cos_row, sin_row = (src[n] - src[n + 1]) / 2, (src[n + 2] - src[n + 3]) / 2
+    constant = (src[n] + src[n + 1]) / 2
+    linear = src[:n] - src[n]  # unit state column minus the zero state (heading 0)
+    linear[HEADING] = 0.0
+    rows = torch.cat([linear, sin_row[None], cos_row[None]])  # [n + 2, 10]
+    states = torch.randn(64, n, dtype=torch.float64) * 10.0
+    trig = torch.stack([torch.sin(states[:, HEADING]), torch.cos(states[:, HEADING])], 1)
+    if not torch.allclose(torch.cat([states, trig], 1) @ rows + constant, agent_state_source(states), atol=1e-9):
+        raise ValueError("agent_state_source is not affine in the state and the heading's sine and cosine")
+    w = w_state.double()
+    return (rows @ w).float().contiguous(), (constant @ w).float()
 
 
 def interpolation_matrix(n_in: int, n_out: int) -> torch.Tensor:

@@ -45,6 +45,12 @@ from llvmlite import ir
 from numba.core import types
 from numba.extending import intrinsic, overload
 
+from stopnet.scene import LENGTH as _LENGTH
+from stopnet.scene import NUM_STATE as _STATE_COLUMNS
+from stopnet.scene import WIDTH as _WIDTH
+from stopnet.scene import X as _X
+from stopnet.scene import Y as _Y
+
 # Numba's OpenMP threading layer aborts a process that forks after using it (the closed-loop
 # harness forks its workers); "forksafe" takes TBB if installed, else numba's own workqueue.
 if "NUMBA_THREADING_LAYER" not in os.environ:
@@ -210,20 +216,36 @@ def _max_into(zmax, k, u, v, x, y, m_xy, channels):
 
 @numba.njit(**_NJIT)
 def _scatter_box_steps(
-    u, box, scene, offsets, m_xy, half, cell, zmax, count, sum_x, sum_y, start, stop, n, channels, size
-):
-    """``agent_pillar_max`` for box-steps start .. stop - 1 into one chunk's buffers."""
+    state, cos_sin, valid, agent_class, table, w_state, offsets, m_xy, half, cell, zmax, count, sum_x, sum_y,
+    start, stop, n, channels, size, steps, scene_steps,
+):  # fmt: skip
+    """``agent_pillar_max`` for agent steps start .. stop - 1 into one chunk's buffers."""
     numba.literally(n)
     numba.literally(size)
+    numba.literally(channels)
+    numba.literally(steps)
+    numba.literally(scene_steps)
     inv_cell = np.float32(1.0) / cell
     area = np.float32(n * n)
     keys = np.empty((n, n), np.int64)
     xs = np.empty((n, n), np.float32)
     ys = np.empty((n, n), np.float32)
+    u = np.empty((1, channels), np.float32)  # this box-step's part of the folded FC
     lo, hi = offsets[0], offsets[n - 1]
     for v in range(start, stop):
-        cx, cy, ax, ay, bx, by = box[v, 0], box[v, 1], box[v, 2], box[v, 3], box[v, 4], box[v, 5]
-        sv = scene[v]
+        if not valid[v]:
+            continue
+        c, s = cos_sin[v, 0], cos_sin[v, 1]
+        row = agent_class[v // steps] * steps + v % steps  # (class, step) row of the table
+        for ch in range(channels):
+            acc = table[row, ch] + s * w_state[_STATE_COLUMNS, ch] + c * w_state[_STATE_COLUMNS + 1, ch]
+            for i in range(_STATE_COLUMNS):
+                acc += state[v, i] * w_state[i, ch]
+            u[0, ch] = acc
+        cx, cy = state[v, _X], state[v, _Y]
+        ax, ay = c * state[v, _LENGTH], s * state[v, _LENGTH]
+        bx, by = -s * state[v, _WIDTH], c * state[v, _WIDTH]
+        sv = v // scene_steps
         k = _pillar_key(cx + lo * ax + lo * bx, cy + lo * ay + lo * by, sv, half, inv_cell, size)
         if (
             k >= 0
@@ -236,63 +258,74 @@ def _scatter_box_steps(
             sum_y[k] += area * cy
             for ga in (lo, hi):
                 for gb in (lo, hi):
-                    _max_into(zmax, k, u, v, cx + ga * ax + gb * bx, cy + ga * ay + gb * by, m_xy, channels)
+                    _max_into(zmax, k, u, 0, cx + ga * ax + gb * bx, cy + ga * ay + gb * by, m_xy, channels)
             continue
         for r in range(n):
             px, py = cx + offsets[r] * ax, cy + offsets[r] * ay
-            for c in range(n):
-                x = px + offsets[c] * bx
-                y = py + offsets[c] * by
+            for c_ in range(n):
+                x = px + offsets[c_] * bx
+                y = py + offsets[c_] * by
                 k = _pillar_key(x, y, sv, half, inv_cell, size)
-                keys[r, c], xs[r, c], ys[r, c] = k, x, y
+                keys[r, c_], xs[r, c_], ys[r, c_] = k, x, y
                 if k >= 0:
                     count[k] += 1.0
                     sum_x[k] += x
                     sum_y[k] += y
         for r in range(n):
-            for c in range(n):
-                k = keys[r, c]
+            for c_ in range(n):
+                k = keys[r, c_]
                 if k < 0:
                     continue
-                if 0 < r < n - 1 and keys[r - 1, c] == k and keys[r + 1, c] == k:
+                if 0 < r < n - 1 and keys[r - 1, c_] == k and keys[r + 1, c_] == k:
                     continue
-                if 0 < c < n - 1 and keys[r, c - 1] == k and keys[r, c + 1] == k:
+                if 0 < c_ < n - 1 and keys[r, c_ - 1] == k and keys[r, c_ + 1] == k:
                     continue
-                _max_into(zmax, k, u, v, xs[r, c], ys[r, c], m_xy, channels)
+                _max_into(zmax, k, u, 0, xs[r, c_], ys[r, c_], m_xy, channels)
 
 
 @numba.njit(parallel=True, **_NJIT)
-def agent_pillar_max(u, box, scene, offsets, m_xy, half, cell, zmax, sums, n, channels, size) -> None:
+def agent_pillar_max(
+    state, cos_sin, valid, agent_class, table, w_state, offsets, m_xy, half, cell, zmax, sums, n, channels, size,
+    steps, scene_steps,
+) -> None:  # fmt: skip
     """Scatter the agents' pillar candidates into ``zmax`` and their points into ``sums``, in place.
 
-    Box-step v's lattice point (r, c) lies at ``centre + offsets[r] * along + offsets[c] * across``;
-    its candidate is ``u[v] + x * m_xy[0] + y * m_xy[1]``. A point enters the maximum only if it is
-    not strictly between two neighbours in its pillar along either lattice axis (the pruning of
-    ``stopnet.model.inference``, item 3); a box-step whose 4 corners share a pillar has all its
-    points there (pillars are convex) and enters with its corners only. Every point inside the FOV
-    enters the counts and sums. The box-steps are split into J contiguous chunks, one per thread,
-    each with its own buffers (the caller reduces them: max of ``zmax``, sum of ``sums``).
+    Agent step v (of A agents x H steps per scene, flat) is a box-step if ``valid[v]``. Its part of the
+    folded FC is ``u = table[class * H + step] + w_state[:9] @ state[v] + sin w_state[9] + cos w_state[10]``
+    (``stopnet.model.inference`` item 2: the state features are affine in the state columns and the
+    heading's sine and cosine, with their scales folded into ``w_state``). Its lattice point (r, c)
+    lies at ``centre + offsets[r] * along + offsets[c] * across`` (along = length x heading, across =
+    width x its left normal); its candidate is ``u + x * m_xy[0] + y * m_xy[1]``. A point enters the
+    maximum only if it is not strictly between two neighbours in its pillar along either lattice axis
+    (the pruning of item 3); a box-step whose 4 corners share a pillar has all its points there
+    (pillars are convex) and enters with its corners only. Every point inside the FOV enters the
+    counts and sums. The agent steps are split into J contiguous chunks, one per thread, each with
+    its own buffers (``finish_pillars`` reduces them).
 
     Args:
-        u: float32 [V, C] per box-step part of the folded FC.
-        box: float32 [V, 6] centre x, y, along-axis x, y (length), across-axis x, y (width) [m].
-        scene: int64 [V] scene of each box-step.
+        state: float32 [B * A * H, 9] agent states (``stopnet.scene`` columns).
+        cos_sin: float32 [B * A * H, 2] cosine and sine of their headings (torch's, like the reference).
+        valid: uint8 [B * A * H] box-step observed (and a real agent).
+        agent_class: int64 [B * A] agent class (clamped); table: float32 [classes * H, C]; w_state: float32 [11, C].
         offsets: float32 [n] lattice offsets in box units, (k + 0.5) / n - 0.5.
         m_xy: float32 [2, C] the position part of the folded FC.
         half, cell: float32 half width and cell size of the pillar grid [m].
         zmax: float32 [J, B * size^2, C] running maxima per chunk.
         sums: float32 [J, 3, B * size^2] point counts, x sums and y sums per chunk.
-        n, channels, size: points per side, C, pillars per side (compile-time constants).
+        n, channels, size, steps, scene_steps: points per side, C, pillars per side, H and A * H
+            (compile-time constants).
     """
     numba.literally(n)
     numba.literally(channels)
     numba.literally(size)
-    J, V = zmax.shape[0], u.shape[0]
+    numba.literally(steps)
+    numba.literally(scene_steps)
+    J, V = zmax.shape[0], state.shape[0]
     for j in numba.prange(J):
         first, last = j * V // J, (j + 1) * V // J
         _scatter_box_steps(
-            u, box, scene, offsets, m_xy, half, cell, zmax[j], sums[j, 0], sums[j, 1], sums[j, 2], first, last,
-            n, channels, size,
+            state, cos_sin, valid, agent_class, table, w_state, offsets, m_xy, half, cell, zmax[j], sums[j, 0],
+            sums[j, 1], sums[j, 2], first, last, n, channels, size, steps, scene_steps,
         )  # fmt: skip
 
 

@@ -30,6 +30,7 @@ from stopnet.model.points import build_points
 from stopnet.model.registry import build_model
 from stopnet.model.render import RENDER_EPS_M, current_occupancy, render_boxes
 from stopnet.model.trajectory_head import LOG_STD_MAX, LOG_STD_MIN, MultiPathHead, decode_to_scene
+from stopnet.scene import HEADING, NUM_STATE
 
 
 def _encoder_model(preset: str, seed: int) -> nn.Module:
@@ -226,3 +227,20 @@ def test_occupancy_stamp_kernel_equals_conv(dtype):
     tol = 1e-6 if dtype == torch.float32 else 2e-2  # bf16: the pre-activations, and the result, rounded
     torch.testing.assert_close(got.float(), want, atol=tol, rtol=tol)
     assert (want == 0).any() and (got.float() != torch.relu(h.float())).any()  # ReLU applied, stamps added
+
+
+def test_state_feature_folding_follows_agent_state_source(monkeypatch):
+    """The pillar kernel's folded state weights reproduce agent_state_source @ W, and a state feature
+    the fold cannot express (not affine in the state, sine and cosine) is refused, not mis-folded."""
+    from stopnet.model import inference
+    from stopnet.model.points import agent_state_source
+
+    w = torch.randn(10, 7)
+    folded, constant = inference._fold_state_features(w)
+    states = torch.randn(50, NUM_STATE) * 5.0
+    heading = states[:, HEADING]
+    got = states @ folded[:9] + torch.sin(heading)[:, None] * folded[9] + torch.cos(heading)[:, None] * folded[10]
+    torch.testing.assert_close(got + constant, agent_state_source(states) @ w, atol=1e-4, rtol=1e-4)
+    monkeypatch.setattr(inference, "agent_state_source", lambda s: agent_state_source(s) ** 2)
+    with pytest.raises(ValueError, match="not affine"):
+        inference._fold_state_features(w)
