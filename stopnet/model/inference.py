@@ -314,7 +314,7 @@ class FastPillarEncoder(nn.Module):
             agent_pillar_max,
             hist.reshape(-1, hist.shape[-1]).contiguous().numpy(),
             cos_sin.numpy(),
-            valid.reshape(-1).view(torch.uint8).numpy(),
+            bits_of(valid.reshape(-1)),
             batch.agent_type.clamp(0, NUM_AGENT_TYPES - 1).reshape(-1).contiguous().numpy(),
             self.agent_table_folded.numpy(),
             self.w_state_folded.numpy(),
@@ -667,7 +667,7 @@ class InferenceStopNet(nn.Module):
             call_kernel(
                 add_occupancy_relu,
                 bits_of(h.permute(0, 2, 3, 1).view(-1)),  # channels_last: a view
-                occ_now.permute(0, 2, 3, 1).contiguous().view(-1).view(torch.uint8).numpy(),  # bool as bytes
+                bits_of(occ_now.permute(0, 2, 3, 1).contiguous().view(-1)),
                 self.occupancy_stamps.numpy(),
                 B,
                 H,

@@ -89,7 +89,7 @@ def _bits_from_f32(typingctx, value):
 
 
 def _load(m, i):
-    """m[i] as float32; a uint16 array holds bfloat16 bit patterns (``torch.Tensor.view(torch.int16)``), a bool array 0 or 1."""
+    """m[i] as float32; a uint16 array holds bfloat16 bit patterns (``bits_of``)."""
 
 
 @overload(_load)
@@ -190,8 +190,11 @@ def call_kernel(kernel, *args) -> None:
 
 
 def bits_of(t: torch.Tensor) -> np.ndarray:
-    """A tensor's memory as the numpy array the kernels read: uint16 bit patterns for bfloat16, else itself."""
-    return t.view(torch.int16).numpy().view(np.uint16) if t.dtype == torch.bfloat16 else t.numpy()
+    """A tensor's memory as the numpy array the kernels read: uint16 bit patterns for bfloat16, bytes
+    (0 or 1) for bool (LLVM vectorises uint8 loads, not numba's bool), else itself."""
+    if t.dtype == torch.bfloat16:
+        return t.view(torch.int16).numpy().view(np.uint16)
+    return t.view(torch.uint8).numpy() if t.dtype == torch.bool else t.numpy()
 
 
 # ---------------------------------------------------------------------- pillar encoder
@@ -422,7 +425,7 @@ def sample_patches_nhwc(features, occupancy, origin, heading, offsets, half, cel
 
     Args:
         features: [size * size * D] and occupancy: [size * size * C], flat channels-last maps of one scene
-            (float32, bfloat16 bits, or bool for the occupancy).
+            (float32, bfloat16 bits, or bool bytes for the occupancy: ``bits_of``).
         origin: float32 [A, 2] agent positions, heading: float32 [A] agent headings (scene frame).
         offsets: float32 [P] point offsets [m].
         half, cell: float32 half width and cell size of the maps' grid [m].

@@ -217,7 +217,7 @@ def test_occupancy_stamp_kernel_equals_conv(dtype):
     call_kernel(
         add_occupancy_relu,
         bits_of(got.view(-1)),
-        occupied.view(-1).view(torch.uint8).numpy(),
+        bits_of(occupied.view(-1)),
         stamps.numpy(),
         B,
         S,
