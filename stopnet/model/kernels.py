@@ -35,8 +35,10 @@ access had cost another 2x. ``tests/baselines/test_kernels.py`` compares each wi
 
 from __future__ import annotations
 
+import ctypes
 import math
 import os
+import sys
 
 import numba
 import numpy as np
@@ -51,9 +53,27 @@ from stopnet.scene import WIDTH as _WIDTH
 from stopnet.scene import X as _X
 from stopnet.scene import Y as _Y
 
+
 # Numba's OpenMP threading layer aborts a process that forks after using it (the closed-loop
-# harness forks its workers); "forksafe" takes TBB if installed, else numba's own workqueue.
+# harness forks its workers); "forksafe" takes TBB if it loads, else numba's own workqueue. The
+# workqueue hardly runs two threads at once here (MultiPath decoding of 500 agents: 1.2 ms on one
+# thread or two), TBB does (0.77 -> 0.48 ms; the whole `paper` model at 500 agents 50 -> 46 ms).
+# The PyPI tbb wheel puts libtbb in the environment's lib/, off the loader's path, so it is loaded
+# by path first; numba's TBB pool then finds it by its soname.
+def _load_tbb() -> bool:
+    for prefix in dict.fromkeys((sys.prefix, sys.base_prefix)):
+        path = os.path.join(prefix, "lib", "libtbb.so.12")
+        if os.path.exists(path):
+            try:
+                ctypes.CDLL(path, mode=ctypes.RTLD_GLOBAL)
+                return True
+            except OSError:
+                return False
+    return False
+
+
 if "NUMBA_THREADING_LAYER" not in os.environ:
+    _load_tbb()
     numba.config.THREADING_LAYER = "forksafe"
 
 _NJIT = {"nogil": True, "error_model": "numpy", "cache": True}
@@ -526,6 +546,39 @@ def upsample_sum_relu(x, row_starts, row_stages, cols, col_weights, rows, row_we
 
 
 # ---------------------------------------------------------------------- MultiPath decoding
+@numba.njit(inline="always", **_NJIT)
+def _decode_agent(
+    raw, anchors, origin, heading, log_std_min, log_std_max, logits, trajectories, log_std, along, across, log_x,
+    log_y, n, K, T,
+):  # fmt: skip
+    """``decode_multipath`` for agent n, with scratch buffers along, across, log_x, log_y [K * T]."""
+    width = 1 + 4 * T
+    half, one, two = np.float32(0.5), np.float32(1.0), np.float32(2.0)
+    c, s = np.float32(math.cos(heading[n])), np.float32(math.sin(heading[n]))
+    cc, ss = c * c, s * s
+    ox, oy = origin[n, 0], origin[n, 1]
+    for k in range(K):
+        logits[n, k] = raw[n, k * width]
+        for t in range(T):
+            j = k * width + 1 + 4 * t
+            x, y = anchors[k, t, 0] + raw[n, j], anchors[k, t, 1] + raw[n, j + 1]
+            trajectories[n, k, t, 0] = c * x - s * y + ox
+            trajectories[n, k, t, 1] = s * x + c * y + oy
+            along[k * T + t], across[k * T + t] = raw[n, j + 2], raw[n, j + 3]
+    for i in range(K * T):  # contiguous and branch-free
+        a = min(max(along[i], log_std_min), log_std_max)
+        b = min(max(across[i], log_std_min), log_std_max)
+        m = max(a, b)
+        e = _exp_f32(two * (min(a, b) - m))
+        ea = one if a >= b else e
+        eb = e if a >= b else one
+        log_x[i] = m + half * _log_f32(cc * ea + ss * eb)
+        log_y[i] = m + half * _log_f32(ss * ea + cc * eb)
+    for k in range(K):
+        for t in range(T):
+            log_std[n, k, t, 0], log_std[n, k, t, 1] = log_x[k * T + t], log_y[k * T + t]
+
+
 @numba.njit(parallel=True, **_NJIT)
 def decode_multipath(raw, anchors, origin, heading, log_std_min, log_std_max, logits, trajectories, log_std, K, T):
     """``MultiPathHead``'s reshape and clamp and ``decode_to_scene`` in one pass over each agent's outputs.
@@ -538,7 +591,8 @@ def decode_multipath(raw, anchors, origin, heading, log_std_min, log_std_max, lo
     two logs per waypoint, in a contiguous loop over the agent's K * T waypoints that LLVM vectorises
     with ``_exp_f32`` / ``_log_f32`` (their arguments stay in range: the exp's in [2 (log_std_min -
     log_std_max), 0], the logs' at least max(c^2, s^2) e^{...} > 0; libm calls there were 2x slower).
-    Agents are split over the threads.
+    Agents are split into one contiguous chunk per thread (per-agent scratch allocations had made 2
+    threads only 1.2x faster than 1).
 
     Args:
         raw: float32 [N, K * (1 + 4T)] MLP outputs; anchors: float32 [K, T, 2] (agent frame).
@@ -549,34 +603,13 @@ def decode_multipath(raw, anchors, origin, heading, log_std_min, log_std_max, lo
     """
     numba.literally(K)
     numba.literally(T)
-    width = 1 + 4 * T
-    half, one, two = np.float32(0.5), np.float32(1.0), np.float32(2.0)
-    for n in numba.prange(origin.shape[0]):
+    N, J = origin.shape[0], numba.get_num_threads()
+    for chunk in numba.prange(J):  # contiguous agents per thread, with their buffers allocated once
         along, across = np.empty(K * T, np.float32), np.empty(K * T, np.float32)  # log stds, agent frame
         log_x, log_y = np.empty(K * T, np.float32), np.empty(K * T, np.float32)
-        c, s = np.float32(math.cos(heading[n])), np.float32(math.sin(heading[n]))
-        cc, ss = c * c, s * s
-        ox, oy = origin[n, 0], origin[n, 1]
-        for k in range(K):
-            logits[n, k] = raw[n, k * width]
-            for t in range(T):
-                j = k * width + 1 + 4 * t
-                x, y = anchors[k, t, 0] + raw[n, j], anchors[k, t, 1] + raw[n, j + 1]
-                trajectories[n, k, t, 0] = c * x - s * y + ox
-                trajectories[n, k, t, 1] = s * x + c * y + oy
-                along[k * T + t], across[k * T + t] = raw[n, j + 2], raw[n, j + 3]
-        for i in range(K * T):  # contiguous and branch-free
-            a = min(max(along[i], log_std_min), log_std_max)
-            b = min(max(across[i], log_std_min), log_std_max)
-            m = max(a, b)
-            e = _exp_f32(two * (min(a, b) - m))
-            ea = one if a >= b else e
-            eb = e if a >= b else one
-            log_x[i] = m + half * _log_f32(cc * ea + ss * eb)
-            log_y[i] = m + half * _log_f32(ss * ea + cc * eb)
-        for k in range(K):
-            for t in range(T):
-                log_std[n, k, t, 0], log_std[n, k, t, 1] = log_x[k * T + t], log_y[k * T + t]
+        for n in range(chunk * N // J, (chunk + 1) * N // J):
+            _decode_agent(raw, anchors, origin, heading, log_std_min, log_std_max, logits, trajectories, log_std,
+                          along, across, log_x, log_y, n, K, T)  # fmt: skip
 
 
 # ---------------------------------------------------------------------- current occupancy

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 
 import numba
 import numpy as np
@@ -120,6 +121,17 @@ def _sample_ones() -> float:
 
 def _sample_in_child(conn) -> None:
     conn.send(_sample_ones())
+
+
+def test_parallel_kernels_run_on_tbb_where_installed():
+    """The tbb wheel (a dependency on x86_64) is found off the loader path and numba runs on it: its
+    workqueue layer hardly runs two threads at once (module docstring of stopnet.model.kernels)."""
+    from stopnet.model import kernels
+
+    if os.environ.get("NUMBA_THREADING_LAYER") or not kernels._load_tbb():
+        pytest.skip("threading layer chosen by the environment, or no tbb installed")
+    assert _sample_ones() == pytest.approx(1.0)  # a parallel kernel has run
+    assert numba.threading_layer() == "tbb"
 
 
 def test_parallel_kernels_survive_fork():
