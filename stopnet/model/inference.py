@@ -788,7 +788,7 @@ class InferenceStopNet(nn.Module):
         raw = head.mlp(agent_features).reshape(B * A, -1)  # [B * A, K * (1 + 4T)]
         logits = torch.empty(B, A, K)
         trajectories, log_std = torch.empty(B, A, K, T, 2), torch.empty(B, A, K, T, 2)
-        kernel_threads()
+        chunks = kernel_threads()
         call_kernel(
             decode_multipath,
             raw.numpy(),
@@ -802,6 +802,7 @@ class InferenceStopNet(nn.Module):
             log_std.view(B * A, K, T, 2).numpy(),
             K,
             T,
+            chunks,
         )
         return logits, trajectories, log_std
 

@@ -580,7 +580,7 @@ def _decode_agent(
 
 
 @numba.njit(parallel=True, **_NJIT)
-def decode_multipath(raw, anchors, origin, heading, log_std_min, log_std_max, logits, trajectories, log_std, K, T):
+def decode_multipath(raw, anchors, origin, heading, log_std_min, log_std_max, logits, trajectories, log_std, K, T, J):
     """``MultiPathHead``'s reshape and clamp and ``decode_to_scene`` in one pass over each agent's outputs.
 
     Mode k of agent n is ``raw[n, k * (1 + 4T):]``: its logit, then (dx, dy, log_s_along, log_s_across)
@@ -599,11 +599,13 @@ def decode_multipath(raw, anchors, origin, heading, log_std_min, log_std_max, lo
         origin: float32 [N, 2] and heading: float32 [N], the agents' t = 0 poses.
         log_std_min, log_std_max: float32 clamp of the log stds.
         logits: float32 [N, K]; trajectories, log_std: float32 [N, K, T, 2] (outputs, scene frame).
-        K, T: modes and waypoints (compile-time constants).
+        K, T, J: modes, waypoints and chunks of agents (``kernel_threads()``; compile-time constants;
+            ``numba.get_num_threads()`` in here would stop the disk cache).
     """
     numba.literally(K)
     numba.literally(T)
-    N, J = origin.shape[0], numba.get_num_threads()
+    numba.literally(J)
+    N = origin.shape[0]
     for chunk in numba.prange(J):  # contiguous agents per thread, with their buffers allocated once
         along, across = np.empty(K * T, np.float32), np.empty(K * T, np.float32)  # log stds, agent frame
         log_x, log_y = np.empty(K * T, np.float32), np.empty(K * T, np.float32)

@@ -207,10 +207,11 @@ def test_decode_kernel_equals_head_and_decode_to_scene():
     logits, traj, log_std = torch.empty(N, K), torch.empty(N, K, T, 2), torch.empty(N, K, T, 2)
     lo, hi = np.float32(LOG_STD_MIN), np.float32(LOG_STD_MAX)
     args = (raw.numpy(), anchors.numpy(), origin[0].numpy(), heading[0].numpy(), lo, hi)
-    call_kernel(decode_multipath, *args, logits.numpy(), traj.numpy(), log_std.numpy(), K, T)
-    assert torch.equal(logits, want_logits[0])
-    torch.testing.assert_close(traj, want_traj[0], atol=2e-5, rtol=1e-6)
-    torch.testing.assert_close(log_std, want_log_std[0], atol=2e-6, rtol=1e-6)
+    for chunks in (1, 3):  # agents split into chunks (one per thread)
+        call_kernel(decode_multipath, *args, logits.numpy(), traj.numpy(), log_std.numpy(), K, T, chunks)
+        assert torch.equal(logits, want_logits[0])
+        torch.testing.assert_close(traj, want_traj[0], atol=2e-5, rtol=1e-6)
+        torch.testing.assert_close(log_std, want_log_std[0], atol=2e-6, rtol=1e-6)
     assert (want_log_std.abs() - LOG_STD_MAX).abs().min() < 1e-3  # clamped values were seen
 
 
