@@ -268,7 +268,7 @@ class FastPillarEncoder(nn.Module):
 
     def _pillars_kernel(self, batch: SceneBatch) -> torch.Tensor:
         """The pillar map [B, M, N, C] in ``dtype`` by the numba kernels: the agents (``agent_pillar_max``,
-        one chunk of box-steps per thread, module docstring items 2 and 3), then the roads, lights and
+        one chunk of agent steps per thread, module docstring items 2 and 3), then the roads, lights and
         the map (``finish_pillars``)."""
         B, g = batch.batch_size, self.grid
         C, Q = self.bias.shape[0], g.size * g.size
@@ -440,7 +440,7 @@ def _fold_state_features(w_state: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
     linear = src[:n] - src[n]  # unit state column minus the zero state (heading 0)
     linear[HEADING] = 0.0
     rows = torch.cat([linear, sin_row[None], cos_row[None]])  # [n + 2, 10]
-    states = torch.randn(64, n, dtype=torch.float64) * 10.0
+    states = torch.randn(64, n, dtype=torch.float64, generator=torch.Generator().manual_seed(0)) * 10.0
     trig = torch.stack([torch.sin(states[:, HEADING]), torch.cos(states[:, HEADING])], 1)
     if not torch.allclose(torch.cat([states, trig], 1) @ rows + constant, agent_state_source(states), atol=1e-9):
         raise ValueError("agent_state_source is not affine in the state and the heading's sine and cosine")
@@ -533,9 +533,8 @@ class FastBackbone(nn.Module):
         for stage, lateral in zip(self.stages, self.laterals):
             for block in stage:
                 x = self._block(block, x)
-            lateral_maps.append(
-                self._conv(x, lateral).permute(0, 2, 3, 1)
-            )  # [B, h_k, w_k, D] (a view when channels_last)
+            stage_map = self._conv(x, lateral)  # [B, D, h_k, w_k]
+            lateral_maps.append(stage_map.permute(0, 2, 3, 1))  # [B, h_k, w_k, D] (a view when channels_last)
         B, D, S = x.shape[0], lateral_maps[0].shape[-1], self.out_size
         if self.kernels and x.device.type == "cpu" and all(m.is_contiguous() for m in lateral_maps):
             return self._upsample_sum_kernel(lateral_maps).permute(0, 3, 1, 2)  # [B, D, H, W], channels_last
@@ -615,7 +614,8 @@ class InferenceStopNet(nn.Module):
         """(Raster stem,) backbone, occupancy head in ``dtype`` on x and the current occupancy (bool
         [B, C, H, W], ``_current_occupancy``) -> (features [B, D, H, W] in ``dtype`` and the current
         occupancy, channels_last; occupancy logits fp32 [B, C, T, H, W] | None). The occupancy stays
-        bool with ``dense_kernels`` (the kernels read it as is), else it is converted to ``dtype``.
+        bool where the dense kernels run (``_dense_kernels_on``: they read it as is), else it is
+        converted to ``dtype``.
         Under ``compile=True`` no numba kernel runs in here, so it can be traced.
 
         ``StopNet.decode_features`` concatenates features and current occupancy; here they stay apart
@@ -630,12 +630,16 @@ class InferenceStopNet(nn.Module):
         if self.fast_encoder is None:
             x = model.encoder(x)  # raster stem
         features = self.backbone(x)  # [B, D, H, W]
-        if not self.dense_kernels:
+        if not self._dense_kernels_on(features):
             occ_now = occ_now.to(dtype)  # [B, C, H, W]
             if self.channels_last:
                 occ_now = occ_now.contiguous(memory_format=torch.channels_last)
         logits = None if model.occupancy_head is None else self._occupancy(features, occ_now)
         return features, occ_now, logits
+
+    def _dense_kernels_on(self, t: torch.Tensor) -> bool:
+        """Whether the dense part's numba kernels run on t (``dense_kernels``, and t on the CPU)."""
+        return self.dense_kernels and t.device.type == "cpu"
 
     def _current_occupancy(self, batch: SceneBatch) -> torch.Tensor:
         """``current_occupancy`` (bool [B, C, H, W]); on the CPU by the numba kernel ``render_boxes_hard``
@@ -654,13 +658,13 @@ class InferenceStopNet(nn.Module):
         """``OccupancyHead`` on ``cat([features, occ_now])`` with its first conv split by input channel
         (no concatenated full-resolution copy) and its per-step 1 x 1 conv as a GEMM -> fp32 [B, C, T, H, W].
 
-        The occupancy part of the first conv: with ``dense_kernels`` the stamps of the occupied cells
+        The occupancy part of the first conv: with the dense kernels the stamps of the occupied cells
         (``add_occupancy_relu``, which also applies the ReLU; 2 input channels at 400 x 400: the dense
         conv and the residual add took 4.4 ms of 10); else a conv whose output is added, and the ReLU
         applied, inside the feature conv (``conv2d_relu``)."""
         head = self.model.occupancy_head
         first, second = self._occupancy_convs
-        if self.dense_kernels:
+        if self._dense_kernels_on(features):
             h = conv2d_relu(features, first, self.occupancy_w_features, first.bias, relu=False, packed=self.packed)
             B, hidden, H, W = h.shape
             kernel_threads()
