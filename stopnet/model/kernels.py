@@ -1,8 +1,10 @@
-"""Numba CPU kernels for the per-agent loops of the inference fast path (``stopnet.model.inference``).
+"""Numba CPU kernels of the inference fast path (``stopnet.model.inference``): its per-agent loops,
+and the sparse passes over its maps.
 
-Each loop does a few hundred operations per agent. As chains of torch ops they pay for a full pass
-over memory (and an allocation) at every step; a compiled loop keeps each agent's numbers in
-registers and writes each output once:
+Each per-agent loop does a few hundred operations per agent. As chains of torch ops they pay for a
+full pass over memory (and an allocation) at every step; a compiled loop keeps each agent's numbers
+in registers and writes each output once. The map passes use what a dense torch op cannot: the
+two nonzeros per row of an interpolation matrix, the ~1% of occupied cells of a binary map.
 
 * ``agent_pillar_max`` — the agents' share of the pillar encoder: the lattice points of every box at
   every history step, their pillar keys, the exact pruning of ``inference`` item 3, the scatter-max
