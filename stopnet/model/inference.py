@@ -275,8 +275,7 @@ class FastPillarEncoder(nn.Module):
         chunks = kernel_threads()
         if self._part_max is None or self._part_max.shape != (chunks, B * Q, C):  # reused across calls
             self._part_max = torch.empty(chunks, B * Q, C)
-        part_max = self._part_max.fill_(float("-inf"))
-        part_sums = torch.zeros(chunks, 3, B * Q)
+        part_max, part_sums = self._part_max, torch.empty(chunks, 3, B * Q)  # the kernel clears them
         self._agent_pillars_kernel(batch, part_max, part_sums)
         road_rows, light_rows = self._static_rows(batch)
         out = torch.empty(B, g.size, g.size, C, dtype=self.dtype)

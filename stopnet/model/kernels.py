@@ -325,7 +325,7 @@ def agent_pillar_max(
     (the pruning of item 3); a box-step whose 4 corners share a pillar has all its points there
     (pillars are convex) and enters with its corners only. Every point inside the FOV enters the
     counts and sums. The agent steps are split into J contiguous chunks, one per thread, each with
-    its own buffers (``finish_pillars`` reduces them).
+    its own buffers, cleared here (``finish_pillars`` reduces them).
 
     Args:
         state: float32 [B * A * H, 9] agent states (``stopnet.scene`` columns).
@@ -335,8 +335,8 @@ def agent_pillar_max(
         offsets: float32 [n] lattice offsets in box units, (k + 0.5) / n - 0.5.
         m_xy: float32 [2, C] the position part of the folded FC.
         half, cell: float32 half width and cell size of the pillar grid [m].
-        zmax: float32 [J, B * size^2, C] running maxima per chunk.
-        sums: float32 [J, 3, B * size^2] point counts, x sums and y sums per chunk.
+        zmax: float32 [J, B * size^2, C] running maxima per chunk (output: any contents on entry).
+        sums: float32 [J, 3, B * size^2] point counts, x sums and y sums per chunk (output).
         n, channels, size, steps, scene_steps: points per side, C, pillars per side, H and A * H
             (compile-time constants).
     """
@@ -347,6 +347,8 @@ def agent_pillar_max(
     numba.literally(scene_steps)
     J, V = zmax.shape[0], state.shape[0]
     for j in numba.prange(J):
+        zmax[j].fill(-np.inf)  # each thread clears its own chunk's buffers
+        sums[j].fill(0.0)
         first, last = j * V // J, (j + 1) * V // J
         _scatter_box_steps(
             state, cos_sin, valid, agent_class, table, w_state, offsets, m_xy, half, cell, zmax[j], sums[j, 0],
