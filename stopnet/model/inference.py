@@ -227,6 +227,7 @@ class FastPillarEncoder(nn.Module):
         )  # [2, C]
         self.register_buffer("w_mean", (w_aug[:, :2] / g.cell_m).t().contiguous())  # [2, C]
         self.register_buffer("w_centre", (w_aug[:, 2:] / g.cell_m).t().contiguous())  # [2, C]
+        self.register_buffer("lattice", lattice_offsets(cfg.points_per_side, w))  # [n] box-unit offsets
         centres = torch.from_numpy(g.cell_centers()).reshape(-1, 2)  # [M*N, 2] (flat = i * N + j)
         self.register_buffer("v_centre", centres @ self.w_centre)  # [M*N, C]
         self._zmax: torch.Tensor | None = None  # reused scatter-max buffer [B*M*N, C]
@@ -317,7 +318,7 @@ class FastPillarEncoder(nn.Module):
             batch.agent_type.clamp(0, NUM_AGENT_TYPES - 1).reshape(-1).contiguous().numpy(),
             self.agent_table_folded.numpy(),
             self.w_state_folded.numpy(),
-            lattice_offsets(self.cfg.points_per_side, hist).numpy(),
+            self.lattice.numpy(),
             self.m_xy.numpy(),
             np.float32(g.half_m),  # float32 like the torch keys (``_keys``)
             np.float32(g.cell_m),
@@ -344,7 +345,7 @@ class FastPillarEncoder(nn.Module):
         n = self.cfg.points_per_side
         B = batch.batch_size
         u, box = self._box_steps(batch)
-        g = lattice_offsets(n, u)
+        g = self.lattice
 
         def lattice(rows: torch.Tensor, cols: torch.Tensor, part: dict) -> tuple[torch.Tensor, ...]:
             """x, y [V', r, c] of the points of ``agent_box_points``, (centre + g_a along) + g_b across, and their keys."""
@@ -562,7 +563,7 @@ class InferenceStopNet(nn.Module):
         # The dense part's kernels (a numba call stops tracing, so none under compile; channels-last maps).
         self.dense_kernels = kernels and not compile and channels_last
         self.packed = None if compile else PackedWeights()  # the convs' weights in oneDNN's layout
-        self.backbone = FastBackbone(model.backbone, kernels and not compile, self.packed)
+        self.backbone = FastBackbone(model.backbone, self.dense_kernels, self.packed)
         if model.occupancy_head is not None:
             head = model.occupancy_head
             layers = [type(m) for m in head.shared]
