@@ -651,7 +651,7 @@ class InferenceStopNet(nn.Module):
         g = data.occupancy_grid
         out = torch.zeros(batch.batch_size, g.size, g.size, data.num_occupancy_classes, dtype=torch.bool)
         args = (np.float32(g.half_m), np.float32(g.cell_m), np.float32(RENDER_EPS_M), out.numpy())
-        render_boxes_hard(boxes.float().contiguous().numpy(), layer.contiguous().numpy(), *args)
+        call_kernel(render_boxes_hard, boxes.float().contiguous().numpy(), layer.contiguous().numpy(), *args)
         return out.permute(0, 3, 1, 2)  # [B, C, H, W], channels_last
 
     def _occupancy(self, features: torch.Tensor, occ_now: torch.Tensor) -> torch.Tensor:

@@ -195,6 +195,19 @@ def _log_f32(x):
 _ENTRY_POINTS: dict[tuple, object] = {}
 
 
+def _argument_key(a) -> object:
+    """What numba's type of a kernel argument depends on, read without ``numba.typeof`` (~15 us per
+    array: 116 us for the 8 arguments of a kernel call, ~0.8 ms per forward of the `paper` model):
+    an array's dtype, dimensions, layout, writability and alignment; an int's value (a literal); else
+    the argument's class (numpy scalars, floats)."""
+    if isinstance(a, np.ndarray):
+        f = a.flags
+        return a.dtype, a.ndim, f.c_contiguous, f.f_contiguous, f.writeable, f.aligned
+    if isinstance(a, int):
+        return int, a
+    return type(a)
+
+
 def call_kernel(kernel, *args) -> None:
     """``kernel(*args)`` through the compiled code for these argument types and literal ints.
 
@@ -202,11 +215,12 @@ def call_kernel(kernel, *args) -> None:
     measured here, vs 4.6 us through the compiled entry point), so the entry point is looked up
     once per (kernel, argument types, literal values) and reused."""
     args = tuple(int(a) if isinstance(a, np.integer) else a for a in args)
-    sig = tuple(types.literal(a) if isinstance(a, int) else numba.typeof(a) for a in args)
-    entry = _ENTRY_POINTS.get((kernel, sig))
+    key = (kernel, tuple(_argument_key(a) for a in args))
+    entry = _ENTRY_POINTS.get(key)
     if entry is None:
+        sig = tuple(types.literal(a) if isinstance(a, int) else numba.typeof(a) for a in args)
         kernel(*args)  # compiles, or loads from the disk cache, and runs
-        _ENTRY_POINTS[(kernel, sig)] = kernel.overloads[sig].entry_point
+        _ENTRY_POINTS[key] = kernel.overloads[sig].entry_point
         return
     entry(*args)
 

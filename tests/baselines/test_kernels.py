@@ -17,6 +17,7 @@ from stopnet.grid import Grid
 from stopnet.model.config import model_preset
 from stopnet.model.inference import FastPillarEncoder, optimize_for_inference
 from stopnet.model.kernels import (
+    _argument_key,
     _exp_f32,
     _log_f32,
     add_occupancy_relu,
@@ -257,3 +258,20 @@ def test_state_feature_folding_follows_agent_state_source(monkeypatch):
     monkeypatch.setattr(inference, "agent_state_source", lambda s: agent_state_source(s) ** 2)
     with pytest.raises(ValueError, match="not affine"):
         inference._fold_state_features(w)
+
+
+def test_call_kernel_argument_key_tells_apart_what_numba_types_tell_apart():
+    """``call_kernel`` reuses a compiled entry point per argument key: arguments that share a key must
+    get the same numba type (dtype, dimensions, layout, writability; ints: their literal value)."""
+    base = np.zeros((4, 6), np.float32)
+    readonly = base.copy()
+    readonly.flags.writeable = False
+    unaligned = np.frombuffer(bytes(4 * 24 + 1), np.uint8)[1:].view(np.float32).reshape(4, 6)
+    args = [base, base.copy(), base.T, base[:, ::2], base[0], base.astype(np.float64), base.astype(np.uint16),
+            base.reshape(2, 2, 6), readonly, unaligned, np.float32(1.0), 1.0, 3, 4]  # fmt: skip
+    types_of = [numba.types.literal(a) if isinstance(a, int) else numba.typeof(a) for a in args]
+    for a, type_a in zip(args, types_of):
+        for b, type_b in zip(args, types_of):
+            if _argument_key(a) == _argument_key(b):
+                assert type_a == type_b, (a, b)
+    assert len({_argument_key(a) for a in args}) >= len(set(types_of))
