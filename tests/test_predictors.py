@@ -80,3 +80,15 @@ def test_prediction_validation_catches_nan(crossing_scene):
     broken = Prediction(pred.occupancy, bad, pred.probabilities, pred.stddevs)
     with pytest.raises(PredictionError, match="NaN"):
         broken.validate(scene)
+
+
+def test_stopnet_predictor_occupancy_is_c_contiguous_on_both_paths():
+    """The heads return strided logits (``ModelOutput``: a different layout per path); the Prediction
+    is C-contiguous either way, with the same shape."""
+    from eval.scaling import synthetic_scenes
+
+    reference, fast = make_predictor("stopnet"), make_predictor("stopnet", fast=True)
+    scene = synthetic_scenes(0, 1, 20, reference.data_config)[0]
+    a, b = reference.predict(scene), fast.predict(scene)
+    assert a.occupancy.shape == b.occupancy.shape
+    assert a.occupancy.flags.c_contiguous and b.occupancy.flags.c_contiguous

@@ -47,9 +47,8 @@
    for three ``F.interpolate`` calls and two full-resolution adds). On the CPU both passes run from
    the two nonzeros per row and column of each U (``stopnet.model.kernels.upsample_sum_relu``; 30x
    fewer multiply-adds in the column pass, no broadcast copy or concatenation; interleaved, 4.4 ->
-   3.6 ms min). The occupancy head's per-step 1 x 1
-   conv is likewise one GEMM whose output is already in the [T * C, H * W] layout of the logits (the
-   conv's channels_last output needed a 6 ms transposing copy).
+   3.6 ms min). The occupancy head's per-step 1 x 1 conv runs channels-last too, and its logits are
+   returned as a view of that output ([B, H, W, T, C] in memory), with no transposing copy.
 7. **Patches by a numba kernel** (CPU): the trajectory decoder's bilinear patches are sampled from the
    bf16 maps straight into the channels-last bf16 input of its first conv
    (``stopnet.model.kernels.sample_patches_nhwc``), and its two convs run in bf16; ``grid_sample``
@@ -656,7 +655,10 @@ class InferenceStopNet(nn.Module):
 
     def _occupancy(self, features: torch.Tensor, occ_now: torch.Tensor) -> torch.Tensor:
         """``OccupancyHead`` on ``cat([features, occ_now])`` with its first conv split by input channel
-        (no concatenated full-resolution copy) and its per-step 1 x 1 conv as a GEMM -> fp32 [B, C, T, H, W].
+        (no concatenated full-resolution copy) -> fp32 [B, C, T, H, W], a view of the per-step 1 x 1
+        conv's output in the convs' memory format (channels_last: [B, H, W, T, C] in memory; no
+        transposing copy: paper preset, the 1 x 1 conv and widening 2.3-2.6 -> 1.7 ms p50 against
+        the [T * C, H * W] GEMM it replaced, 2 threads, interleaved, bit-identical logits).
 
         The occupancy part of the first conv: with the dense kernels the stamps of the occupied cells
         (``add_occupancy_relu``, which also applies the ReLU; 2 input channels at 400 x 400: the dense
@@ -682,11 +684,9 @@ class InferenceStopNet(nn.Module):
             h = conv2d_relu(occ_now, first, self.occupancy_w_now, first.bias, relu=False, packed=self.packed)
             h = conv2d_relu(features, first, self.occupancy_w_features, None, residual=h, packed=self.packed)
         h = conv2d_relu(h, second, packed=self.packed)  # [B, hidden, H, W]
-        B, hidden, H, W = h.shape
-        weight = head.per_step.weight.view(1, -1, hidden).expand(B, -1, -1)  # [B, T * C, hidden]
-        pixels = h.permute(0, 2, 3, 1).reshape(B, H * W, hidden)  # a view when channels_last
-        logits = torch.baddbmm(head.per_step.bias.view(1, -1, 1), weight, pixels.transpose(1, 2))  # [B, T * C, H * W]
-        return logits.float().view(B, head.future_steps, head.num_classes, H, W).transpose(1, 2)
+        logits = conv2d_relu(h, head.per_step, relu=False, packed=self.packed).float()  # [B, T * C, H, W]
+        B, _, H, W = logits.shape
+        return logits.view(B, head.future_steps, head.num_classes, H, W).transpose(1, 2)  # a view
 
     def _agent_features(
         self,

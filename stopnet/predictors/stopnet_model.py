@@ -156,7 +156,8 @@ class StopNetPredictor:
             std = torch.gather(out.log_std[0, :A].float(), 1, idx).exp().cpu().numpy()
             prob = (prob_k / prob_k.sum(-1, keepdim=True).clamp(min=1e-12)).cpu().numpy()
         if out.occupancy_logits is not None:
-            occ = torch.sigmoid(out.occupancy_logits[0].float()).cpu().numpy()
+            logits = out.occupancy_logits[0].float().cpu()  # a strided view (ModelOutput)
+            occ = torch.sigmoid(logits, out=torch.empty(logits.shape)).numpy()  # [C, T, H, W], C-contiguous
             if traj is not None and self.trajectory_type_ids.size:
                 t5 = time.perf_counter()
                 occ = self._render_classes(scene, occ, traj, prob, std)
