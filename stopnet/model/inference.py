@@ -510,7 +510,7 @@ class FastBackbone(nn.Module):
         x = torch.cat([m.reshape(B, -1) for m in lateral_maps], 1)  # [B, sum_k h_k w_k D] (small)
         out = torch.empty(B, S, S, D, dtype=x.dtype)
         kernel_threads()
-        call_kernel(upsample_sum_relu, bits_of(x.view(-1)), *taps, bits_of(out.view(-1)), B, S, D)
+        call_kernel(upsample_sum_relu, bits_of(x.view(-1)), *taps, bits_of(out.view(-1)), B, S, D, len(lateral_maps))
         return out
 
     def _conv(self, x: torch.Tensor, layer: nn.Module) -> torch.Tensor:

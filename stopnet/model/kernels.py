@@ -508,14 +508,15 @@ def sample_patches_nhwc(features, occupancy, origin, heading, offsets, half, cel
 
 # ---------------------------------------------------------------------- backbone upsampling
 @numba.njit(parallel=True, **_NJIT)
-def upsample_sum_relu(x, row_starts, row_stages, cols, col_weights, rows, row_weights, out, B, S, D) -> None:
+def upsample_sum_relu(x, row_starts, row_stages, cols, col_weights, rows, row_weights, out, B, S, D, K) -> None:
     """out[b, y, x] = ReLU(sum_k (U_yk X_k U_xk^T)[y, x]): the backbone's bilinear upsample-and-sum.
 
     ``stopnet.model.inference``, item 6, from the nonzeros of the separable interpolation matrices
     (bilinear: two per row): first every stage row is interpolated along x (2 taps per output cell)
-    into a float32 [B, R, S, D] buffer (R = sum_k h_k stage rows), then every output row sums its two
-    rows of each stage, in chunks that stay in L1 with each stage's two weights and rows in registers,
-    and applies the ReLU, rounded once to out's dtype. The dense GEMMs of the torch path do ~30x the
+    into a float32 [B, R, S, D] buffer (R = sum_k h_k stage rows), then every output cell sums its
+    2K rows' values in one loop over the row (K literal: the taps unroll; interleaved against the
+    earlier chunked sum of one stage at a time, paper preset, 2 threads: 1.70 -> 1.43 ms p50) and
+    applies the ReLU, rounded once to out's dtype. The dense GEMMs of the torch path do ~30x the
     multiply-adds of the first pass and need a broadcast copy and a concatenation. Stage rows, then
     output rows, are split over the threads.
 
@@ -526,11 +527,12 @@ def upsample_sum_relu(x, row_starts, row_stages, cols, col_weights, rows, row_we
         cols, col_weights: int64 and float32 [K, S, 2], each stage's two input columns per output column.
         rows, row_weights: int64 and float32 [K, S, 2], each stage's two stage rows (of R) per output row.
         out: [B * S * S * D] flat channels-last output, x's dtype.
-        B, S, D: batch, output size, channels (compile-time constants).
+        B, S, D, K: batch, output size, channels, stages (compile-time constants).
     """
     numba.literally(B)
     numba.literally(S)
     numba.literally(D)
+    numba.literally(K)
     R = row_starts.shape[0]
     d, L, line = np.uint64(D), np.uint64(x.shape[0] // B), np.uint64(S * D)
     along = np.empty(B * R * S * D, np.float32)  # every stage row interpolated along x
@@ -543,24 +545,20 @@ def upsample_sum_relu(x, row_starts, row_stages, cols, col_weights, rows, row_we
             w0, w1 = col_weights[k, c, 0], col_weights[k, c, 1]
             for ch in range(d):
                 along[o + ch] = w0 * _load(x, s0 + ch) + w1 * _load(x, s1 + ch)
-    zero, chunk = np.float32(0.0), np.uint64(1024)
+    zero = np.float32(0.0)
     for t in numba.prange(B * S):
         b, y = t // S, t % S
         base, o = np.uint64(b * R), np.uint64(t) * line
-        acc = np.empty(chunk, np.float32)  # a chunk of the output row, in L1
-        for first in range(np.uint64(0), line, chunk):
-            n = min(chunk, line - first)
-            for k in range(rows.shape[0]):  # stage k's two rows: weights and offsets in registers
-                w0, s0 = row_weights[k, y, 0], (base + np.uint64(rows[k, y, 0])) * line + first
-                w1, s1 = row_weights[k, y, 1], (base + np.uint64(rows[k, y, 1])) * line + first
-                if k == 0:
-                    for i in range(n):
-                        acc[i] = w0 * along[s0 + i] + w1 * along[s1 + i]
-                else:
-                    for i in range(n):
-                        acc[i] += w0 * along[s0 + i] + w1 * along[s1 + i]
-            for i in range(n):
-                _store(out, o + first + i, max(acc[i], zero))
+        weights, starts = np.empty(2 * K, np.float32), np.empty(2 * K, np.uint64)  # the 2K rows of output row y
+        for k in range(K):
+            for tap in range(2):
+                weights[2 * k + tap] = row_weights[k, y, tap]
+                starts[2 * k + tap] = (base + np.uint64(rows[k, y, tap])) * line
+        for i in range(line):
+            acc = zero
+            for j in range(2 * K):
+                acc += weights[j] * along[starts[j] + i]
+            _store(out, o + i, max(acc, zero))
 
 
 # ---------------------------------------------------------------------- MultiPath decoding
