@@ -296,6 +296,7 @@ class FastPillarEncoder(nn.Module):
             bits_of(out.view(-1)),
             C,
             g.size,
+            chunks,
         )
         return out
 

@@ -394,7 +394,7 @@ def _scatter_points(xy, rows, table, m_xy, half, inv_cell, zmax, count, sum_x, s
 @numba.njit(parallel=True, **_NJIT)
 def finish_pillars(
     road_xy, road_rows, light_xy, light_rows, table, m_xy, w_mean, v_centre, half, cell, part_max, part_sums, out,
-    channels, size,
+    channels, size, J,
 ) -> None:  # fmt: skip
     """The pillar map from the agents' chunks (``agent_pillar_max``), with the road and light points.
 
@@ -413,15 +413,20 @@ def finish_pillars(
         half, cell: float32 half width and cell size of the pillar grid [m].
         part_max: float32 [J, B * size^2, C], part_sums: float32 [J, 3, B * size^2] the agents' chunks.
         out: [B * size^2 * C] the pillar map, channels last: float32, or uint16 holding bfloat16 (``bits_of``).
-        channels, size: C, pillars per side (compile-time constants).
+        channels, size, J: C, pillars per side, chunks (compile-time constants: with J a runtime
+            bound, the loop over the chunks inside the channel loop kept LLVM from vectorising it;
+            paper preset, 200 agents, standalone, interleaved: 1.62 -> 0.40 ms p50).
     """
     numba.literally(channels)
     numba.literally(size)
+    numba.literally(J)
+    if part_max.shape[0] != J or part_sums.shape[0] != J:
+        raise ValueError("finish_pillars: J must be the number of chunks of part_max and part_sums")
     inv_cell = np.float32(1.0) / cell
     zmax, count, sum_x, sum_y = part_max[0], part_sums[0, 0], part_sums[0, 1], part_sums[0, 2]
     for xy, rows in ((road_xy, road_rows), (light_xy, light_rows)):
         _scatter_points(xy, rows, table, m_xy, half, inv_cell, zmax, count, sum_x, sum_y, channels, size)
-    J, Q, C = part_max.shape[0], size * size, np.uint64(channels)
+    Q, C = size * size, np.uint64(channels)
     zero, one = np.float32(0.0), np.float32(1.0)
     for q in numba.prange(part_max.shape[1]):
         n, sx, sy = zero, zero, zero
