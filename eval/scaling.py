@@ -2,8 +2,9 @@
 
     python -m eval.scaling --agents 10,50,100,200,500,1000 --json eval/results/scaling.json
 
-Measured side by side in one process (every timed round calls every model once, so load changes
-hit all models alike), batch 1, after warm-up: the end-to-end latency from a Scene to a ModelOutput
+Measured side by side in one process (every timed round calls every model once at every agent count,
+so load changes hit all models alike; a model's calls follow each other within a round, after an
+untimed one: ``round_calls``), batch 1, after warm-up: the end-to-end latency from a Scene to a ModelOutput
 (collation, point building or rendering, encoder, backbone, heads) of
 
 * ``stopnet`` / ``stopnet_small``: StopNet (M_TO) at the ``paper`` / ``small`` presets, the inference
@@ -372,12 +373,38 @@ def loadavg() -> list[float] | None:
         return None
 
 
+ORDERS = ("model", "agents")
+
+
+def round_calls(benches: list[Bench], agents: list[int], order: str) -> list[tuple[Bench, int, bool]]:
+    """One round's calls as (model, agent count, timed), in ``order``:
+
+    * ``"model"`` (the default): each model at every agent count in turn, after one untimed call of
+      that model, so that every timed call follows a call of the same model, as in a predictor's
+      control loop. Two calls of the same model seconds apart are also the fairest pair for the
+      agent-count ratios;
+    * ``"agents"``: every model at one agent count, then the next count, so that every call follows
+      other models, whose data has evicted the model's weights and buffers from the caches (paper
+      preset, 10 / 200 / 500 agents: 1.9 / 1.4 / 3.0 ms slower p50 with 600 MB written between
+      calls, ``bench/cache_flush.py``).
+    """
+    if order == "model":
+        return [(b, A, timed) for b in benches for A, timed in [(agents[0], False)] + [(A, True) for A in agents]]
+    if order == "agents":
+        return [(b, A, True) for A in agents for b in benches]
+    raise ConfigError(f"order must be one of {ORDERS}, got {order!r}")
+
+
 def measure(
-    benches: list[Bench], scenes: dict[int, dict[DataConfig, list[Scene]]], warmup: int, repeats: int
+    benches: list[Bench],
+    scenes: dict[int, dict[DataConfig, list[Scene]]],
+    warmup: int,
+    repeats: int,
+    order: str = "model",
 ) -> tuple[dict[tuple[str, int], tuple[list[float], list[float]]], dict[tuple[str, int], dict[str, list[float]]]]:
-    """Interleaved timing: each round calls every model once at every agent count, on the next scene of
-    that count (``scenes``: agents -> data config -> scenes), so a slow phase of a shared machine hits
-    every model and every agent count alike and the ratios between them stay fair.
+    """Interleaved timing: each round calls every model once at every agent count (``round_calls``), on
+    the next scene of that count (``scenes``: agents -> data config -> scenes), so a slow phase of a
+    shared machine hits every model and every agent count alike and the ratios between them stay fair.
 
     Returns:
         (name, agents) -> (wall times [s], process CPU times [s]); CPU time (all threads) is less
@@ -388,21 +415,21 @@ def measure(
         (b.name, A): ([], []) for b in benches for A in scenes
     }
     stages: dict[tuple[str, int], dict[str, list[float]]] = {}
+    calls = round_calls(benches, list(scenes), order)
     for r in tqdm(range(warmup + repeats), desc="rounds"):
-        for A, pools in scenes.items():
-            for b in benches:
-                pool = pools[b.cfg.data]
-                scene = pool[r % len(pool)]
-                timing: dict[str, float] = {}
-                kwargs = {"timing": timing} if isinstance(b.run, InferenceStopNet) else {}
-                t0, c0 = time.perf_counter(), time.process_time()
-                b.run(collate_scenes([scene]), **kwargs)
-                dt, dc = time.perf_counter() - t0, time.process_time() - c0
-                if r >= warmup:
-                    times[b.name, A][0].append(dt)
-                    times[b.name, A][1].append(dc)
-                    for stage, t in timing.items():
-                        stages.setdefault((b.name, A), {}).setdefault(stage, []).append(t)
+        for b, A, timed in calls:
+            pool = scenes[A][b.cfg.data]
+            scene = pool[r % len(pool)]
+            timing: dict[str, float] = {}
+            kwargs = {"timing": timing} if isinstance(b.run, InferenceStopNet) else {}
+            t0, c0 = time.perf_counter(), time.process_time()
+            b.run(collate_scenes([scene]), **kwargs)
+            dt, dc = time.perf_counter() - t0, time.process_time() - c0
+            if timed and r >= warmup:
+                times[b.name, A][0].append(dt)
+                times[b.name, A][1].append(dc)
+                for stage, t in timing.items():
+                    stages.setdefault((b.name, A), {}).setdefault(stage, []).append(t)
     return times, stages
 
 
@@ -546,6 +573,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num-scenes", type=int, default=3, help="scenes per agent count, cycled (default %(default)s)")
     p.add_argument("--warmup", type=int, default=3, help="untimed rounds per agent count (default %(default)s)")
     p.add_argument("--repeats", type=int, default=20, help="timed rounds per agent count (default %(default)s)")
+    p.add_argument(
+        "--order", choices=ORDERS, default="model", help="call order within a round (default %(default)s; round_calls)"
+    )
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch.get_num_threads())")
     p.add_argument(
         "--dtype",
@@ -601,7 +631,7 @@ def main(argv: list[str] | None = None) -> int:
         A: {c: make_scenes(args.scenes, args.seed + A, args.num_scenes, A, c) for c in configs}
         for A in tqdm(agents, desc="scenes")
     }
-    times, stage_times = measure(benches, scenes_by_agents, args.warmup, args.repeats)
+    times, stage_times = measure(benches, scenes_by_agents, args.warmup, args.repeats, args.order)
     for A, scenes in scenes_by_agents.items():
         for b in benches:
             scene = scenes[b.cfg.data][0]
@@ -646,6 +676,7 @@ def main(argv: list[str] | None = None) -> int:
         "command": "python -m eval.scaling " + " ".join(argv if argv is not None else sys.argv[1:]),
         "threads": threads,
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+        "order": args.order,
         "dtype": args.dtype,
         "scenes": args.scenes,
         "loadavg_before": load_before,

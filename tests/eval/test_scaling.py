@@ -1,4 +1,4 @@
-"""eval.scaling: the quick run writes the JSON rows and plots; the synthetic scenes are valid."""
+"""eval.scaling: the quick run writes the JSON rows and plots; the synthetic scenes are valid; the call orders."""
 
 from __future__ import annotations
 
@@ -7,8 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from eval.scaling import MODELS, main, synthetic_scenes
+from eval.scaling import MODELS, main, round_calls, synthetic_scenes
 from stopnet.config import data_preset
+from stopnet.errors import ConfigError
 
 
 def test_synthetic_scenes_valid():
@@ -40,6 +41,7 @@ def test_quick_run_writes_json(tmp_path):
     )
     assert rc == 0
     result = json.loads(out.read_text())
+    assert result["order"] == "model"
     assert result["threads"] >= 1 and len(result["loadavg_before"]) == 3
     assert result["gemm_peak"]["fp32_gflops_per_s"] > 0 and result["gemm_peak"]["bf16_gflops_per_s"] > 0
     rows = result["rows"]
@@ -83,3 +85,14 @@ def test_env_scenes_hold_exactly_the_requested_agents():
         ego = scene.ego_index
         assert ego is not None and abs(scene.agent_history[ego, -1, :2]).max() < 1e-5  # scene frame, ego at origin
         assert scene.road_points.shape[0] > 0 and scene.meta.source == "sim"
+
+
+def test_round_calls_orders():
+    """Model order: each model's timed calls at every count follow an untimed call of that model;
+    agents order: every model at one count, then the next; each (model, count) timed once either way."""
+    a, b = object(), object()
+    calls = round_calls([a, b], [10, 200], "model")
+    assert calls == [(a, 10, False), (a, 10, True), (a, 200, True), (b, 10, False), (b, 10, True), (b, 200, True)]
+    assert round_calls([a, b], [10, 200], "agents") == [(a, 10, True), (b, 10, True), (a, 200, True), (b, 200, True)]
+    with pytest.raises(ConfigError, match="order"):
+        round_calls([a], [10], "random")
