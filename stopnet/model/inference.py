@@ -90,6 +90,7 @@ from stopnet.model.config import ModelConfig
 from stopnet.model.frames import agent_pose
 from stopnet.model.fused_conv import PackedWeights, conv2d_relu
 from stopnet.model.kernels import (
+    add_agent_state_fc,
     add_occupancy_relu,
     agent_pillar_max,
     bits_of,
@@ -105,11 +106,13 @@ from stopnet.model.output import ModelOutput
 from stopnet.model.patches import NUM_AGENT_STATE, agent_state_features, patch_offsets, sample_patches
 from stopnet.model.pillars import NUM_AUGMENT, PillarEncoder
 from stopnet.model.points import (
+    EXTENT_SCALE,
     KIND_AGENT,
     KIND_LIGHT,
     KIND_ROAD,
     NUM_AGENT_TYPES,
     POSITION_SCALE,
+    VELOCITY_SCALE,
     agent_state_source,
     densify_roads,
     feature_layout,
@@ -699,7 +702,9 @@ class InferenceStopNet(nn.Module):
     ) -> torch.Tensor:
         """``AgentPatchEncoder`` on ``cat([features, occ_now])`` -> [B, A, F]: patches of both maps joined along
         channels in the channels-last layout the first conv is fastest in, its two convs in the dense part's
-        dtype (bf16: 1.9 -> 1.2 ms at 500 agents), its FC in fp32."""
+        dtype (bf16: 1.9 -> 1.2 ms at 500 agents), its FC in fp32; with the kernels on the CPU the FC's
+        agent-state part is ``add_agent_state_fc`` (one pass; the torch ops of ``agent_state_features``
+        were ~15 small ops)."""
         enc = self.model.patch_encoder
         B, A = batch.agent_mask.shape
         if self.kernels and features.device.type == "cpu":
@@ -717,7 +722,20 @@ class InferenceStopNet(nn.Module):
         z = conv2d_relu(conv2d_relu(z, first, packed=self.packed), second, packed=self.packed)  # [B * A, ch, p, p]
         z = z.permute(0, 2, 3, 1).reshape(B * A, -1).float()  # [B * A, p * p * ch]: a view when channels_last
         out = torch.addmm(self.patch_fc_bias, z, self.patch_fc_w_patch)  # the FC, split by input (no concat)
-        if enc.with_state:
+        if enc.with_state and self.kernels and out.device.type == "cpu":
+            current = batch.agent_history[:, :, -1].reshape(B * A, -1).float().contiguous()
+            call_kernel(
+                add_agent_state_fc,
+                current.numpy(),
+                bits_of(batch.agent_history_valid[:, :, -1].reshape(-1).contiguous()),
+                batch.agent_type.reshape(-1).contiguous().numpy(),
+                self.patch_fc_w_state.numpy(),
+                np.float32(VELOCITY_SCALE),
+                np.float32(EXTENT_SCALE),
+                out.numpy(),
+                NUM_AGENT_TYPES,
+            )
+        elif enc.with_state:
             out.addmm_(agent_state_features(batch).reshape(B * A, -1), self.patch_fc_w_state)
         return out.relu_().view(B, A, -1)
 

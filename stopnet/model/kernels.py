@@ -14,6 +14,7 @@ two nonzeros per row of an interpolation matrix, the ~1% of occupied cells of a 
   written in the dense part's dtype (bf16: no fp32 copy of the 400 x 400 maps) straight into the
   channels-last layout the first patch conv reads (``grid_sample`` wrote channels-first patches that
   had to be transposed and concatenated).
+* ``add_agent_state_fc`` — the agent-state part of the trajectory decoder's FC, from the t = 0 states.
 * ``decode_multipath`` — the MultiPath head after its MLP: logits, anchors + deltas rotated to the
   scene frame, clamped log stds mapped to scene-frame marginals (with float32 exp / log polynomials
   that vectorise, ``_exp_f32`` / ``_log_f32``).
@@ -49,8 +50,13 @@ from llvmlite import ir
 from numba.core import types
 from numba.extending import intrinsic, overload
 
+from stopnet.scene import AX as _AX
+from stopnet.scene import AY as _AY
+from stopnet.scene import HEADING as _HEADING
 from stopnet.scene import LENGTH as _LENGTH
 from stopnet.scene import NUM_STATE as _STATE_COLUMNS
+from stopnet.scene import VX as _VX
+from stopnet.scene import VY as _VY
 from stopnet.scene import WIDTH as _WIDTH
 from stopnet.scene import X as _X
 from stopnet.scene import Y as _Y
@@ -633,6 +639,44 @@ def decode_multipath(raw, anchors, origin, heading, log_std_min, log_std_max, lo
         for n in range(chunk * N // J, (chunk + 1) * N // J):
             _decode_agent(raw, anchors, origin, heading, log_std_min, log_std_max, logits, trajectories, log_std,
                           along, across, log_x, log_y, n, K, T)  # fmt: skip
+
+
+# ---------------------------------------------------------------------- trajectory decoder's agent state
+@numba.njit(**_NJIT)
+def add_agent_state_fc(current, valid, agent_type, w_state, velocity_scale, extent_scale, out, num_types) -> None:
+    """out[n] += agent_state_features(n) @ w_state: the agent-state part of the patch encoder's FC.
+
+    The features (``stopnet.model.patches.agent_state_features``) are the t = 0 velocity and
+    acceleration rotated into the agent's frame and divided by ``velocity_scale``, length and width
+    divided by ``extent_scale``, the class one-hot, all zero for an agent not valid at t = 0. One pass
+    per agent (the torch ops: ~15 small ops, 0.45 ms at 200 agents); serial: 10 x F multiply-adds per
+    agent.
+
+    Args:
+        current: float32 [N, 9] the agents' t = 0 states; valid: uint8 [N]; agent_type: int64 [N].
+        w_state: float32 [6 + num_types, F] the FC's state columns, transposed.
+        velocity_scale, extent_scale: float32 feature scales.
+        out: float32 [N, F] the FC's pre-activation (patch part and bias), added to in place.
+        num_types: agent classes (compile-time constant).
+    """
+    numba.literally(num_types)
+    F = w_state.shape[1]
+    features = np.empty(6, np.float32)
+    for n in range(current.shape[0]):
+        if not valid[n]:
+            continue
+        c, s = np.cos(current[n, _HEADING]), np.sin(current[n, _HEADING])
+        vx, vy = current[n, _VX] / velocity_scale, current[n, _VY] / velocity_scale
+        ax, ay = current[n, _AX] / velocity_scale, current[n, _AY] / velocity_scale
+        features[0], features[1] = c * vx + s * vy, c * vy - s * vx
+        features[2], features[3] = c * ax + s * ay, c * ay - s * ax
+        features[4], features[5] = current[n, _LENGTH] / extent_scale, current[n, _WIDTH] / extent_scale
+        one_hot = 6 + min(max(agent_type[n], 0), num_types - 1)
+        for f in range(F):
+            acc = w_state[one_hot, f]
+            for i in range(6):
+                acc += features[i] * w_state[i, f]
+            out[n, f] += acc
 
 
 # ---------------------------------------------------------------------- current occupancy

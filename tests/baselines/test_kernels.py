@@ -20,6 +20,7 @@ from stopnet.model.kernels import (
     _argument_key,
     _exp_f32,
     _log_f32,
+    add_agent_state_fc,
     add_occupancy_relu,
     bits_of,
     call_kernel,
@@ -27,7 +28,7 @@ from stopnet.model.kernels import (
     render_boxes_hard,
     sample_patches_nhwc,
 )
-from stopnet.model.patches import patch_offsets, sample_patches
+from stopnet.model.patches import agent_state_features, patch_offsets, sample_patches
 from stopnet.model.points import build_points
 from stopnet.model.registry import build_model
 from stopnet.model.render import RENDER_EPS_M, current_occupancy, render_boxes
@@ -275,3 +276,36 @@ def test_call_kernel_argument_key_tells_apart_what_numba_types_tell_apart():
             if _argument_key(a) == _argument_key(b):
                 assert type_a == type_b, (a, b)
     assert len({_argument_key(a) for a in args}) >= len(set(types_of))
+
+
+def test_add_agent_state_fc_equals_the_state_features_times_the_weights():
+    """The kernel adds ``agent_state_features(batch) @ w_state`` (invalid agents add nothing; classes out
+    of range are clamped, as the one-hot of the torch function does)."""
+    from types import SimpleNamespace
+
+    from stopnet.model.points import EXTENT_SCALE, NUM_AGENT_TYPES, VELOCITY_SCALE
+
+    g = torch.Generator().manual_seed(0)
+    A, H, F_out = 57, 3, 24
+    history = torch.randn(1, A, H, NUM_STATE, generator=g) * 5.0
+    batch = SimpleNamespace(
+        agent_history=history,
+        agent_history_valid=torch.rand(1, A, H, generator=g) > 0.3,
+        agent_type=torch.randint(-1, NUM_AGENT_TYPES + 2, (1, A), generator=g),
+    )
+    w_state = torch.randn(6 + NUM_AGENT_TYPES, F_out, generator=g)
+    base = torch.randn(A, F_out, generator=g)
+    want = base + agent_state_features(batch)[0] @ w_state
+    got = base.clone()
+    call_kernel(
+        add_agent_state_fc,
+        history[0, :, -1].contiguous().numpy(),
+        bits_of(batch.agent_history_valid[0, :, -1].contiguous()),
+        batch.agent_type[0].contiguous().numpy(),
+        w_state.numpy(),
+        np.float32(VELOCITY_SCALE),
+        np.float32(EXTENT_SCALE),
+        got.numpy(),
+        NUM_AGENT_TYPES,
+    )
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
