@@ -641,6 +641,10 @@ class InferenceStopNet(nn.Module):
         logits = None if model.occupancy_head is None else self._occupancy(features, occ_now)
         return features, occ_now, logits
 
+    def _kernels_on(self, t: torch.Tensor) -> bool:
+        """Whether the per-agent numba kernels run on t (``kernels``, and t on the CPU)."""
+        return self.kernels and t.device.type == "cpu"
+
     def _dense_kernels_on(self, t: torch.Tensor) -> bool:
         """Whether the dense part's numba kernels run on t (``dense_kernels``, and t on the CPU)."""
         return self.dense_kernels and t.device.type == "cpu"
@@ -649,7 +653,7 @@ class InferenceStopNet(nn.Module):
         """``current_occupancy`` (bool [B, C, H, W]); on the CPU by the numba kernel ``render_boxes_hard``
         (500 agents: each box over its own cells, not the largest box's window), channels_last."""
         data = self.cfg.data
-        if not (self.kernels and batch.agent_history.device.type == "cpu"):
+        if not self._kernels_on(batch.agent_history):
             return current_occupancy(batch, data)
         boxes, layer = current_boxes_and_layers(batch, data)
         g = data.occupancy_grid
@@ -708,7 +712,8 @@ class InferenceStopNet(nn.Module):
         were ~15 small ops)."""
         enc = self.model.patch_encoder
         B, A = batch.agent_mask.shape
-        if self.kernels and features.device.type == "cpu":
+        kernels = self._kernels_on(features)
+        if kernels:
             patches = self._patches_kernel(features, occ_now, origin, heading)
         else:  # grid_sample per map (fp32 channels_last, where it is fastest), joined channels-last
             patches = torch.cat(
@@ -723,7 +728,7 @@ class InferenceStopNet(nn.Module):
         z = conv2d_relu(conv2d_relu(z, first, packed=self.packed), second, packed=self.packed)  # [B * A, ch, p, p]
         z = z.permute(0, 2, 3, 1).reshape(B * A, -1).float()  # [B * A, p * p * ch]: a view when channels_last
         out = torch.addmm(self.patch_fc_bias, z, self.patch_fc_w_patch)  # the FC, split by input (no concat)
-        if enc.with_state and self.kernels and out.device.type == "cpu":
+        if enc.with_state and kernels:
             current = batch.agent_history[:, :, -1].reshape(B * A, -1).float().contiguous()
             call_kernel(
                 add_agent_state_fc,
@@ -792,7 +797,7 @@ class InferenceStopNet(nn.Module):
         if model.trajectory_head is not None:  # per-agent part in fp32, as in StopNet.heads
             origin, heading = agent_pose(batch.agent_history)  # [B, A, 2], [B, A]
             agent_features = self._agent_features(features, occ_now, batch, origin, heading)  # [B, A, F]
-            if self.kernels and agent_features.device.type == "cpu":
+            if self._kernels_on(agent_features):
                 out.anchor_logits, out.trajectories, out.log_std = self._decode_kernel(agent_features, origin, heading)
             else:
                 logits, deltas, log_std = model.trajectory_head(agent_features, model.anchors)
