@@ -99,6 +99,7 @@ from stopnet.model.kernels import (
     decode_multipath,
     finish_pillars,
     kernel_threads,
+    locality_order,
     render_boxes_hard,
     sample_patches_nhwc,
     upsample_sum_relu,
@@ -749,7 +750,8 @@ class InferenceStopNet(nn.Module):
         self, features: torch.Tensor, occ_now: torch.Tensor, origin: torch.Tensor, heading: torch.Tensor
     ) -> torch.Tensor:
         """The patches of ``sample_patches`` on both maps (channels-last [B, *, H, W]: features in the dense
-        part's dtype, occupancy in it or bool), by the numba kernel ``sample_patches_nhwc``, written once
+        part's dtype, occupancy in it or bool), by the numba kernel ``sample_patches_nhwc`` (agents in
+        ``locality_order``), written once
         into [B, A, P, P, D + C] of that dtype (channels last): bf16 maps are read and written as bf16,
         never converted."""
         enc = self.model.patch_encoder
@@ -772,6 +774,7 @@ class InferenceStopNet(nn.Module):
                 bits_of(maps[1][b].reshape(-1)),
                 origin[b].numpy(),
                 heading[b].numpy(),
+                locality_order(origin[b].numpy()),
                 offsets,
                 np.float32(g.half_m),
                 np.float32(g.cell_m),

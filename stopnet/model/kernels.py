@@ -452,6 +452,15 @@ def finish_pillars(
 
 
 # ---------------------------------------------------------------------- trajectory-decoder patches
+def locality_order(xy: np.ndarray, band_m: float = 8.0) -> np.ndarray:
+    """int64 [A]: an order of the agents at xy (float [A, 2], metres) in which agents near each other
+    follow each other: bands of ``band_m`` along y, each crossed along x, in alternating directions
+    (a serpentine; Morton order on 2 or 4 m cells and bands of 16 or 24 m measured the same)."""
+    band = np.floor(xy[:, 1] / band_m)
+    along = np.where(band % 2 == 0, xy[:, 0], -xy[:, 0])
+    return np.lexsort((along, band))
+
+
 @numba.njit(inline="always", **_NJIT)
 def _lerp_corners(m, channels, i00, i01, i10, i11, w00, w01, w10, w11, out, o):
     """out[o + ch] = the weighted sum of the flat channels-last map m at cells i00 .. i11, for ch < channels."""
@@ -461,13 +470,16 @@ def _lerp_corners(m, channels, i00, i01, i10, i11, w00, w01, w10, w11, out, o):
 
 
 @numba.njit(parallel=True, **_NJIT)
-def sample_patches_nhwc(features, occupancy, origin, heading, offsets, half, cell, out, D, C, size) -> None:
+def sample_patches_nhwc(features, occupancy, origin, heading, order, offsets, half, cell, out, D, C, size) -> None:
     """Bilinear patches of two channels-last maps around every agent, joined along channels into ``out``.
 
     Equals ``torch.nn.functional.grid_sample(mode="bilinear", padding_mode="zeros",
     align_corners=False)`` at the points of ``stopnet.model.patches.sample_patches``: patch row r
     runs along the agent's left, column c along its heading, ``offsets[k]`` metres from its centre.
-    Agents are split over the threads. Maps and output are float32, or uint16 holding bfloat16
+    Agents are visited in ``order`` (``locality_order``: agents near each other one after the other, so
+    the map cells their patches share are read from L2 once; in the model, 500 agents, 2 threads,
+    interleaved: 2.8 -> 2.5 ms p50 against the scene's own agent order) and split over the threads in
+    that order. Maps and output are float32, or uint16 holding bfloat16
     (``bits_of``), computed in float32. Per patch row, the corner cells and weights of its points are
     computed first, in a loop LLVM vectorises (``_floor_int``, no libm call), and shared by
     both maps' channel loops: 1.8x faster than one scalar setup per point and map (500 agents, 2 threads).
@@ -476,6 +488,7 @@ def sample_patches_nhwc(features, occupancy, origin, heading, offsets, half, cel
         features: [size * size * D] and occupancy: [size * size * C], flat channels-last maps of one scene
             (float32, bfloat16 bits, or bool bytes for the occupancy: ``bits_of``).
         origin: float32 [A, 2] agent positions, heading: float32 [A] agent headings (scene frame).
+        order: int64 [A], a permutation of the agents: the order they are sampled in.
         offsets: float32 [P] point offsets [m].
         half, cell: float32 half width and cell size of the maps' grid [m].
         out: [A * P * P * (D + C)], the patches [A, P, P, D + C] flat.
@@ -487,7 +500,8 @@ def sample_patches_nhwc(features, occupancy, origin, heading, offsets, half, cel
     P = offsets.shape[0]
     d, k, last = np.uint64(D), np.uint64(D + C), size - 1
     half_pixel, zero, one = np.float32(0.5), np.float32(0.0), np.float32(1.0)
-    for a in numba.prange(origin.shape[0]):
+    for i in numba.prange(origin.shape[0]):
+        a = order[i]
         cells = np.empty((4, P), np.uint64)  # corner cells (y0 x0, y0 x1, y1 x0, y1 x1) of a row's points
         weights = np.empty((4, P), np.float32)
         c, s = np.float32(math.cos(heading[a])), np.float32(math.sin(heading[a]))

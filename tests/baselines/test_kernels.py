@@ -25,6 +25,7 @@ from stopnet.model.kernels import (
     bits_of,
     call_kernel,
     decode_multipath,
+    locality_order,
     render_boxes_hard,
     sample_patches_nhwc,
 )
@@ -83,6 +84,7 @@ def _patches_by_kernel(features, occupancy, grid, origin, heading, size, spacing
         bits_of(occupancy.reshape(-1)),
         origin.numpy(),
         heading.numpy(),
+        locality_order(origin.numpy()),
         offsets,
         np.float32(grid.half_m),
         np.float32(grid.cell_m),
@@ -309,3 +311,11 @@ def test_add_agent_state_fc_equals_the_state_features_times_the_weights():
         NUM_AGENT_TYPES,
     )
     torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+
+
+def test_locality_order_is_a_permutation_of_near_neighbours():
+    xy = np.random.default_rng(0).uniform(-80, 80, (500, 2))
+    order = locality_order(xy)
+    assert order.dtype == np.int64 and np.array_equal(np.sort(order), np.arange(500))
+    step = np.linalg.norm(np.diff(xy[order], axis=0), axis=1)  # from one agent to the next
+    assert np.median(step) < 0.2 * np.median(np.linalg.norm(np.diff(xy, axis=0), axis=1))
