@@ -52,8 +52,9 @@
 7. **Patches by a numba kernel** (CPU): the trajectory decoder's bilinear patches are sampled from the
    bf16 maps straight into the channels-last bf16 input of its first conv
    (``stopnet.model.kernels.sample_patches_nhwc``), and its two convs run in bf16; ``grid_sample``
-   needed fp32 copies of both 400 x 400 maps and a transposing concatenation. The agent-state part of
-   its FC is one kernel pass too (``add_agent_state_fc``).
+   needed fp32 copies of both 400 x 400 maps and a transposing concatenation. The kernel visits the
+   agents in a spatial order (``locality_order``), so neighbours' patches share map cells in L2. The
+   agent-state part of its FC is one kernel pass too (``add_agent_state_fc``).
 8. **MultiPath decoding by a numba kernel** (CPU): after the head's MLP, the split into logits, deltas
    and log stds, the clamp, the anchors, the rotation to the scene frame and the marginal log stds in
    one pass per agent (``stopnet.model.kernels.decode_multipath``; the torch ops made ~10 passes).

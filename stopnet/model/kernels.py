@@ -13,7 +13,8 @@ two nonzeros per row of an interpolation matrix, the ~1% of occupied cells of a 
 * ``sample_patches_nhwc`` — the bilinear 11 x 11 patches of the trajectory decoder, read from and
   written in the dense part's dtype (bf16: no fp32 copy of the 400 x 400 maps) straight into the
   channels-last layout the first patch conv reads (``grid_sample`` wrote channels-first patches that
-  had to be transposed and concatenated).
+  had to be transposed and concatenated), the agents visited in ``locality_order`` (neighbours one
+  after the other).
 * ``add_agent_state_fc`` — the agent-state part of the trajectory decoder's FC, from the t = 0 states.
 * ``decode_multipath`` — the MultiPath head after its MLP: logits, anchors + deltas rotated to the
   scene frame, clamped log stds mapped to scene-frame marginals (with float32 exp / log polynomials
