@@ -752,9 +752,8 @@ class InferenceStopNet(nn.Module):
     ) -> torch.Tensor:
         """The patches of ``sample_patches`` on both maps (channels-last [B, *, H, W]: features in the dense
         part's dtype, occupancy in it or bool), by the numba kernel ``sample_patches_nhwc`` (agents in
-        ``locality_order``), written once
-        into [B, A, P, P, D + C] of that dtype (channels last): bf16 maps are read and written as bf16,
-        never converted."""
+        ``locality_order``), written once into [B, A, P, P, D + C] of that dtype (channels last): bf16
+        maps are read and written as bf16, never converted."""
         enc = self.model.patch_encoder
         dtype = features.dtype
         maps = [m.permute(0, 2, 3, 1).contiguous() for m in (features, occ_now)]  # [B, H, W, D_m], no copy
