@@ -6,6 +6,7 @@ Dimension letters: C occupancy classes, T future steps, H_occ x W_occ occupancy 
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
@@ -14,6 +15,42 @@ import numpy as np
 
 from stopnet.errors import PredictionError, StopNetError
 from stopnet.scene import Scene
+
+
+# The keys of ``Prediction.timing`` and of a network's ``forward(batch, timing)`` [s], one set for every
+# predictor. A network's stages carry the reference model's part names, whichever path computed them.
+ENCODER = "encoder"  # points (or the raster image) and the pillar encoder
+BACKBONE = "backbone"  # ResNet backbone and the current occupancy
+OCCUPANCY_HEAD = "occupancy_head"
+TRAJECTORY_HEAD = "trajectory_head"  # agent patches, MultiPath head, decoding to the scene frame
+NETWORK_STAGES = (ENCODER, BACKBONE, OCCUPANCY_HEAD, TRAJECTORY_HEAD)
+TRAJECTORIES = "trajectories"  # rule-based predictors (constant velocity, oracle): their two stages
+OCCUPANCY = "occupancy"
+RENDER = "render"  # trajectory modes rendered into occupancy grids
+POSTPROCESS = "postprocess"  # network output -> Prediction arrays
+TOTAL = "total"
+
+
+class StageClock:
+    """Records into ``timing`` the wall time [s] since the previous call, under a stage name (no-op without a dict).
+
+    On a CUDA device it synchronises first, so a stage's time includes its kernels.
+    """
+
+    def __init__(self, timing: dict[str, float] | None, cuda: bool = False) -> None:
+        self.timing, self.cuda = timing, cuda
+        self.last = time.perf_counter()
+
+    def __call__(self, stage: str) -> None:
+        if self.timing is None:
+            return
+        if self.cuda:
+            import torch
+
+            torch.cuda.synchronize()
+        now = time.perf_counter()
+        self.timing[stage] = self.timing.get(stage, 0.0) + now - self.last
+        self.last = now
 
 
 @dataclass(frozen=True, eq=False)
@@ -26,7 +63,8 @@ class Prediction:
         trajectories: float32 [A, K, T, 2] x, y [m], or None for occupancy-only models.
         probabilities: float32 [A, K], each row sums to 1 (None with trajectories).
         stddevs: float32 [A, K, T, 2] waypoint standard deviations [m] (None with trajectories).
-        timing: wall time per stage [s], e.g. {"encode": 0.01, "decode": 0.004, "total": 0.015}.
+        timing: wall time per stage [s], keys from this module (``ENCODER`` ... ``TOTAL``), e.g.
+            {"encoder": 0.01, "backbone": 0.02, "trajectory_head": 0.004, "total": 0.035}.
     """
 
     occupancy: np.ndarray | None
@@ -84,12 +122,19 @@ class Prediction:
 class Predictor(Protocol):
     """Anything that turns a Scene (scene frame) into a Prediction.
 
-    ``data_config`` says which grid, history and future the predictor works on.
+    ``data_config`` says which grid, history and future the predictor works on. A predictor that
+    reads the ground-truth future (the oracle) says so with a class attribute ``needs_future = True``;
+    its callers hand it scenes whose ``agent_future`` holds the truth (``needs_future``).
     """
 
     name: str
 
     def predict(self, scene: Scene) -> Prediction: ...
+
+
+def needs_future(predictor: object) -> bool:
+    """Whether ``predictor`` reads the scene's ground-truth future (``needs_future = True`` on its class)."""
+    return bool(getattr(predictor, "needs_future", False))
 
 
 PREDICTORS: dict[str, Callable[..., Predictor]] = {}
