@@ -16,7 +16,6 @@ import numpy as np
 from stopnet.errors import PredictionError, StopNetError
 from stopnet.scene import Scene
 
-
 # The keys of ``Prediction.timing`` and of a network's ``forward(batch, timing)`` [s], one set for every
 # predictor. A network's stages carry the reference model's part names, whichever path computed them.
 ENCODER = "encoder"  # points (or the raster image) and the pillar encoder
