@@ -68,6 +68,17 @@ class Grid:
         """[..., 2] (x, y) -> [..., 2] fractional (col, row) coordinates; cell centres at k + 0.5."""
         return (xy + self.half_m) / self.cell_m
 
+    def axis_index(self, v: Any) -> Any:
+        """[...] x (or y) [m] -> [...] column (or row) index ``floor((v + fov/2) / cell)``, as floats, not clipped.
+
+        For spans that may reach past the grid (a box's first and last cell); ``cell_of`` masks instead.
+        """
+        return _floor((v + self.half_m) / self.cell_m)
+
+    def axis_center(self, k: Any) -> Any:
+        """[...] column (or row) index -> [...] x (or y) [m] of the cell centres ``(k + 0.5) * cell - fov/2``."""
+        return (k + 0.5) * self.cell_m - self.half_m
+
     def cell_of(self, xy: Any) -> tuple[Any, Any, Any]:
         """[..., 2] positions -> (row i [...], col j [...], inside [...]); i, j are 0 where outside."""
         inside = self.contains(xy)

@@ -45,3 +45,14 @@ def test_bad_grid_is_config_error():
         Grid(0, 10.0)
     with pytest.raises(ConfigError):
         Grid(10, -1.0)
+
+
+def test_axis_index_and_center_agree_with_cell_of_on_numpy_and_torch():
+    g = Grid(size=4, fov_m=8.0)  # 2 m cells over [-4, 4)
+    v = np.array([-4.0, -2.1, -0.0, 1.9, 3.99, 5.0, -6.5])
+    assert g.axis_index(v).tolist() == [0.0, 0.0, 2.0, 2.0, 3.0, 4.0, -2.0]  # not clipped past the grid
+    assert g.axis_index(torch.tensor(v)).tolist() == g.axis_index(v).tolist()
+    xy = np.stack([v[:5], v[:5]], -1)
+    i, j, _ = g.cell_of(xy)
+    assert (g.axis_index(v[:5]) == j).all() and (g.axis_center(j) == g.center_of(i, j)[:, 0]).all()
+    assert g.axis_center(torch.tensor([0, 3])).tolist() == [-3.0, 3.0]
