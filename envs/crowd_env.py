@@ -23,7 +23,6 @@ from highway_env.envs.common.action import ContinuousAction
 from highway_env.road.road import Road
 from highway_env.vehicle.kinematics import Vehicle
 
-from envs.collision import boxes_overlap
 from envs.observations import OBSERVATIONS, DrivableRaster, kinematics, observation_space, occupancy_image
 from envs.rendering import CrowdRenderer
 from envs.replay import LogReplay
@@ -32,6 +31,7 @@ from envs.urban_map import SEG_ROAD, MapConfig, UrbanMap, build_map
 from envs.world import CROWD_REACTIONS, CrowdWorld, EgoObstacle, WorldConfig
 from stopnet.config import DataConfig, data_preset
 from stopnet.errors import ConfigError, StopNetError
+from stopnet.geometry import boxes_overlap
 from stopnet.occupancy import trajectories_to_occupancy
 from stopnet.prediction import Predictor, make_predictor
 from stopnet.scene import Scene

@@ -12,9 +12,9 @@ import copy
 
 import numpy as np
 
-from envs.collision import boxes_overlap
 from envs.scene_builder import Snapshot, StaticMap
 from stopnet.errors import ConfigError
+from stopnet.geometry import boxes_overlap
 from stopnet.scene import HEADING, LENGTH, WIDTH, X, Y
 
 _TOL = 1e-6

@@ -21,11 +21,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from envs.collision import boxes_overlap
 from envs.lights import LightConfig, group_states, walk_allowed
 from envs.scene_builder import Snapshot
 from envs.urban_map import EDGE_CROSSWALK, UrbanMap
 from stopnet.errors import ConfigError
+from stopnet.geometry import boxes_overlap
 from stopnet.types import AgentType, LightState
 
 VEH, PED, CYC = int(AgentType.VEHICLE), int(AgentType.PEDESTRIAN), int(AgentType.CYCLIST)

@@ -28,12 +28,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from planners.base import Planner
-from planners.geometry import box_distance, boxes_overlap
 from planners.no_prediction import NoPredictionPlanner
 from planners.occupancy_planner import OccupancyPlanner
 from planners.trajectory_planner import TrajectoryPlanner
 from stopnet.cli import rss_mb
 from stopnet.config import DataConfig
+from stopnet.geometry import box_distance, boxes_overlap
 from stopnet.prediction import Prediction, Predictor, make_predictor
 from stopnet.scene import HEADING, LENGTH, VX, VY, WIDTH, Scene, X, Y
 

@@ -33,9 +33,9 @@ import numpy as np
 
 from planners.base import EgoState
 from planners.candidates import Candidates
-from planners.geometry import footprint_points, place_points, point_box_distance
 from planners.scoring import CandidatePlanner
 from stopnet.errors import PredictionError
+from stopnet.geometry import footprint_points, place_points, point_box_distance
 from stopnet.occupancy import trajectories_to_occupancy
 from stopnet.prediction import Prediction
 from stopnet.scene import Scene

@@ -15,9 +15,9 @@ import numpy as np
 
 from planners.base import EgoState
 from planners.candidates import Candidates
-from planners.geometry import boxes_overlap
 from planners.scoring import CandidatePlanner
 from stopnet.errors import PredictionError
+from stopnet.geometry import boxes_overlap
 from stopnet.occupancy import agent_occupancy_class, heading_along, last_extent
 from stopnet.prediction import Prediction
 from stopnet.scene import HEADING, Scene, X, Y

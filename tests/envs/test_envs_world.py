@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from envs.collision import boxes_overlap
 from envs.lights import LightConfig, group_states
 from envs.urban_map import SEG_ROAD, MapConfig, build_map
 from envs.world import PED, VEH, CrowdWorld, EgoObstacle, WorldConfig
+from stopnet.geometry import boxes_overlap
 from stopnet.types import LightState
 
 

@@ -2,12 +2,12 @@ import numpy as np
 import pytest
 from planner_scenes import CFG, cv_prediction, grid_prediction, make_scene, occupancy_block
 
-from planners.geometry import boxes_overlap
 from planners.no_prediction import NoPredictionPlanner
 from planners.occupancy_planner import OccupancyPlanner
 from planners.scoring import ScoringConfig
 from planners.trajectory_planner import TrajectoryPlanner
 from stopnet.errors import PredictionError
+from stopnet.geometry import boxes_overlap
 from stopnet.types import AgentType
 
 ROUTE = np.array([[-20.0, 0.0], [200.0, 0.0]])
