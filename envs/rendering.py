@@ -19,6 +19,7 @@ from highway_env.vehicle.graphics import VehicleGraphics
 from highway_env.vehicle.kinematics import Vehicle
 
 from envs.urban_map import UrbanMap
+from stopnet.geometry import box_corners
 from stopnet.types import AgentType, LightState, RoadType
 
 _BG = (70, 95, 70)
@@ -39,17 +40,9 @@ _LIGHT = {
 }
 _ROAD = {int(RoadType.LANE_CENTER): (120, 120, 125), int(RoadType.ROAD_LINE): (230, 230, 230), int(RoadType.ROAD_EDGE): (30, 30, 30),
          int(RoadType.CROSSWALK): (240, 240, 240), int(RoadType.STOP_LINE): (255, 255, 255), int(RoadType.SIDEWALK): (175, 170, 160)}  # fmt: skip
+# Agent polygons are drawn clockwise from the front-left corner (FL, FR, RR, RL): box_corners' order reversed.
+_CLOCKWISE = [0, 3, 2, 1]
 _OCC_TINT = [(255, 40, 40), (255, 0, 255), (0, 255, 255)]
-
-
-def _box_corners(boxes: np.ndarray) -> np.ndarray:
-    """[n, 4, 2] corners of [n, 5] boxes."""
-    c, s = np.cos(boxes[:, 2]), np.sin(boxes[:, 2])
-    hl, hw = boxes[:, 3] / 2, boxes[:, 4] / 2
-    u = np.stack([c, s], -1) * hl[:, None]
-    v = np.stack([-s, c], -1) * hw[:, None]
-    ctr = boxes[:, None, :2]
-    return np.stack([ctr[:, 0] + u + v, ctr[:, 0] + u - v, ctr[:, 0] - u - v, ctr[:, 0] - u + v], 1)
 
 
 class CrowdRenderer:
@@ -111,7 +104,7 @@ class CrowdRenderer:
         for xy, st in zip(light_xy, light_state):
             pygame.draw.circle(sf, _LIGHT.get(int(st), (128, 128, 128)), sf.vec2pix(xy), max(2, sf.pix(0.9)))
         ped = kinds == int(AgentType.PEDESTRIAN)
-        corners = _box_corners(boxes[~ped])
+        corners = box_corners(boxes[~ped])[:, _CLOCKWISE]
         for k, c in zip(kinds[~ped], corners):
             self._poly(c, _AGENT.get(int(k), (150, 150, 150)))
             pygame.draw.polygon(sf, (20, 20, 20), [sf.vec2pix(p) for p in c], 1)

@@ -25,10 +25,10 @@ import numpy as np
 import rerun as rr
 
 from stopnet.config import DataConfig
+from stopnet.geometry import box_corners
 from stopnet.prediction import Prediction
 from stopnet.scene import HEADING, LENGTH, WIDTH, Scene, X, Y
 from stopnet.types import AGENT_TYPE_NAMES, LightState, RoadType
-from stopnet.viz import box_corners
 
 TIMELINE = "time"  # [s] since the start of the recording
 CLASS_COLOURS = {  # RGB per agent type name

@@ -25,6 +25,7 @@ from matplotlib.colors import to_rgba
 from matplotlib.figure import Figure
 
 from stopnet.config import DataConfig, data_preset
+from stopnet.geometry import box_corners
 from stopnet.prediction import Prediction
 from stopnet.scene import HEADING, LENGTH, WIDTH, Scene, X, Y
 from stopnet.scene_io import atomic_write_bytes
@@ -43,19 +44,6 @@ ROAD_GREY = {
 }
 TIME_CMAP = "rainbow_r"  # 0 -> red (near future), 1 -> purple (far future)
 AGENT_CMAP = "tab20"
-
-
-def box_corners(boxes: np.ndarray) -> np.ndarray:
-    """[N, 5] (x, y, heading, length, width) -> [N, 4, 2] corners, counter-clockwise from the front-left one."""
-    boxes = np.asarray(boxes, np.float64).reshape(-1, 5)
-    c, s = np.cos(boxes[:, 2]), np.sin(boxes[:, 2])
-    hl, hw = boxes[:, 3] / 2, boxes[:, 4] / 2
-    local = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], np.float64)  # (length, width) signs
-    lx = local[None, :, 0] * hl[:, None]  # [N, 4]
-    ly = local[None, :, 1] * hw[:, None]
-    x = boxes[:, None, 0] + c[:, None] * lx - s[:, None] * ly
-    y = boxes[:, None, 1] + s[:, None] * lx + c[:, None] * ly
-    return np.stack([x, y], -1)
 
 
 def current_boxes(scene: Scene) -> np.ndarray:

@@ -2,22 +2,15 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 from matplotlib.figure import Figure
 
 from stopnet.config import DataConfig
 from stopnet.occupancy import future_occupancy
 from stopnet.prediction import make_predictor
-from stopnet.viz import box_corners, plot_scene, save_scene_png
+from stopnet.viz import plot_scene, save_scene_png
 
 CFG = DataConfig(fov_m=40.0, num_pillars=10, occupancy_size=40, future_times=(1.0, 2.0, 3.0))
-
-
-def test_box_corners_of_a_rotated_box():
-    c = box_corners(np.array([[1.0, 2.0, np.pi / 2, 4.0, 2.0]]))[0]
-    # Length along +y after a 90 degree turn: front-left corner at (1 - 1, 2 + 2).
-    np.testing.assert_allclose(c, [[0.0, 4.0], [0.0, 0.0], [2.0, 0.0], [2.0, 4.0]], atol=1e-12)
 
 
 def test_plot_scene_panels_and_artists(crossing_scene):
