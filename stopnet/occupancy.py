@@ -1,10 +1,10 @@
 """Ground-truth occupancy: oriented agent boxes rasterised into per-class grids.
 
 A cell is occupied when any part of a box overlaps it with positive area (boxes that only touch a
-cell's edge do not occupy it). The overlap test is the separating-axis theorem between the box and
-the square cell, evaluated for every candidate cell of every box at once: each box gets a window
-of candidate cells around its bounding square (the same window size for all boxes, chunked to
-bound memory), so there is no Python loop over agents or cells.
+cell's edge do not occupy it: stopnet.geometry's rule). The overlap test is the separating-axis
+theorem between the box and the square cell, evaluated for every candidate cell of every box at
+once: each box gets a window of candidate cells around its bounding square (the same window size
+for all boxes, chunked to bound memory), so there is no Python loop over agents or cells.
 
 Box layout everywhere: ``[..., 5]`` = (x, y, heading, length, width) in the scene frame [m, rad].
 """
@@ -14,10 +14,11 @@ from __future__ import annotations
 import numpy as np
 
 from stopnet.config import DataConfig
+from stopnet.geometry import OVERLAP_EPS
 from stopnet.grid import Grid
 from stopnet.scene import HEADING, LENGTH, WIDTH, Scene, X, Y
 
-_EPS = 1e-6  # [m] touching is not overlapping
+_EPS = OVERLAP_EPS  # [m] touching is not overlapping
 _MAX_CANDIDATES = 4_000_000  # cells tested per chunk (bounds memory to ~100 MB)
 
 
@@ -54,16 +55,17 @@ def rasterize_boxes(
     if boxes.shape[0] == 0:
         return flat_out.reshape(num_layers, S, S).astype(np.float32 if w is not None else bool)
 
-    cell, half_cell = grid.cell_m, grid.cell_m / 2
+    half_cell = grid.cell_m / 2
     c, s = np.cos(boxes[:, 2]), np.sin(boxes[:, 2])
     hl, hw = boxes[:, 3] / 2, boxes[:, 4] / 2
     # Half extents of each box's axis-aligned bounding square.
     ex = np.abs(c) * hl + np.abs(s) * hw
     ey = np.abs(s) * hl + np.abs(c) * hw
-    j0 = np.floor((boxes[:, 0] - ex + grid.half_m) / cell).astype(np.int64)
-    i0 = np.floor((boxes[:, 1] - ey + grid.half_m) / cell).astype(np.int64)
-    j1 = np.floor((boxes[:, 0] + ex + grid.half_m) / cell).astype(np.int64)
-    i1 = np.floor((boxes[:, 1] + ey + grid.half_m) / cell).astype(np.int64)
+    # First and last column / row of each bounding square (unclipped: they may lie past the grid).
+    j0 = grid.axis_index(boxes[:, 0] - ex).astype(np.int64)
+    i0 = grid.axis_index(boxes[:, 1] - ey).astype(np.int64)
+    j1 = grid.axis_index(boxes[:, 0] + ex).astype(np.int64)
+    i1 = grid.axis_index(boxes[:, 1] + ey).astype(np.int64)
     win = int(min(S, max((j1 - j0).max(), (i1 - i0).max()) + 1))
     offs = np.arange(win)
 
@@ -73,8 +75,8 @@ def rasterize_boxes(
         ii = i0[sl, None, None] + offs[None, :, None]  # [n, win, 1]
         jj = j0[sl, None, None] + offs[None, None, :]  # [n, 1, win]
         # Cell centre relative to the box centre [m].
-        dx = (jj + 0.5) * cell - grid.half_m - boxes[sl, 0, None, None]
-        dy = (ii + 0.5) * cell - grid.half_m - boxes[sl, 1, None, None]
+        dx = grid.axis_center(jj) - boxes[sl, 0, None, None]
+        dy = grid.axis_center(ii) - boxes[sl, 1, None, None]
         cs, sn = c[sl, None, None], s[sl, None, None]
         hls, hws = hl[sl, None, None], hw[sl, None, None]
         # Separating axes: world x, world y, box length axis u, box width axis v.
