@@ -40,7 +40,7 @@ def pointnet_predictor(data_config: DataConfig, device: str = "cpu") -> Predicto
     try:
         import torch
 
-        from eval.scaling import random_init
+        from eval.model_zoo import random_init
         from stopnet.checkpoint import Checkpoint
         from stopnet.model.config import model_preset
         from stopnet.model.registry import build_model

@@ -85,7 +85,7 @@ def test_prediction_validation_catches_nan(crossing_scene):
 def test_stopnet_predictor_occupancy_is_c_contiguous_on_both_paths():
     """The heads return strided logits (``ModelOutput``: a different layout per path); the Prediction
     is C-contiguous either way, with the same shape."""
-    from eval.scaling import synthetic_scenes
+    from eval.scenes import synthetic_scenes
 
     reference, fast = make_predictor("stopnet"), make_predictor("stopnet", fast=True)
     scene = synthetic_scenes(0, 1, 20, reference.data_config)[0]

@@ -1,4 +1,4 @@
-"""eval.scaling: the quick run writes the JSON rows and plots; the synthetic scenes are valid; the call orders."""
+"""eval.scaling: the quick run writes the JSON rows and plots; the call orders."""
 
 from __future__ import annotations
 
@@ -7,16 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from eval.scaling import MODELS, main, round_calls, synthetic_scenes
-from stopnet.config import data_preset
+from eval.model_zoo import MODELS
+from eval.scaling import main, round_calls
 from stopnet.errors import ConfigError
-
-
-def test_synthetic_scenes_valid():
-    cfg = data_preset("small")
-    scenes = synthetic_scenes(0, 2, 30, cfg)
-    assert len(scenes) == 2 and all(s.num_agents == 30 for s in scenes)
-    assert abs(scenes[0].agent_history[0, -1, :2]).max() < 1e-6  # ego at the origin
 
 
 def test_quick_run_writes_json(tmp_path):
@@ -73,18 +66,6 @@ def test_quick_run_writes_json(tmp_path):
     assert "Fast-path stages" in out.with_suffix(".md").read_text()
     assert (tmp_path / "scaling_latency.png").stat().st_size > 0
     assert (tmp_path / "scaling_flops_params.png").stat().st_size > 0
-
-
-def test_env_scenes_hold_exactly_the_requested_agents():
-    from eval.scaling import env_scenes
-
-    cfg = data_preset("small")
-    for agents in (5, 60):
-        (scene,) = env_scenes(3, 1, agents, cfg)
-        assert scene.num_agents == agents and scene.current_valid.all()
-        ego = scene.ego_index
-        assert ego is not None and abs(scene.agent_history[ego, -1, :2]).max() < 1e-5  # scene frame, ego at origin
-        assert scene.road_points.shape[0] > 0 and scene.meta.source == "sim"
 
 
 def test_round_calls_orders():

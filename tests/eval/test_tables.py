@@ -7,7 +7,7 @@ import json
 import pytest
 import torch
 
-from eval.scaling import synthetic_scenes
+from eval.scenes import synthetic_scenes
 from eval.tables import main, markdown_eth_ucy, published_rows
 from stopnet.checkpoint import save_checkpoint
 from stopnet.model.config import model_preset
