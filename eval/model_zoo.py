@@ -2,9 +2,8 @@
 
 Rows (random weights: latency and FLOPs do not depend on the values):
 
-* ``stopnet`` / ``stopnet_small``: StopNet (M_TO) at two presets, the inference fast path; ``*_reference``
-  rows are the plain fp32 model; ``stopnet_no_kernels`` is ``stopnet``'s fast path with torch ops in
-  place of the numba CPU kernels;
+* ``stopnet`` / ``stopnet_small``: StopNet (M_TO) at two presets, the inference fast path (``stopnet.fast``);
+  ``*_reference`` rows are the plain fp32 model;
 * ``stopnet_occupancy``: M_O, the whole-scene part alone (no per-agent trajectory decoder), fast path;
 * ``agent_centric_pointnet`` / ``agent_centric_vectornet``: the agent-centric baselines under bf16 autocast;
 * ``raster``: the raster baseline, rendering included, with the same fast-path treatment as StopNet.
@@ -23,14 +22,13 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from stopnet.batch import SceneBatch
 from stopnet.errors import ConfigError
+from stopnet.fast import optimize_for_inference
 from stopnet.model.config import ModelConfig, model_preset
-from stopnet.model.inference import optimize_for_inference
 from stopnet.model.points import build_points
 from stopnet.model.registry import build_model
 
 MODELS = (
     "stopnet",
-    "stopnet_no_kernels",
     "stopnet_small",
     "stopnet_occupancy",
     "agent_centric_pointnet",
@@ -56,7 +54,6 @@ def stopnet_configs(preset: str, small_preset: str) -> dict[str, ModelConfig]:
     """The StopNet rows' configs: ``preset`` for ``stopnet`` (and M_O), ``small_preset`` for ``stopnet_small``."""
     return {
         "stopnet": model_preset(preset),
-        "stopnet_no_kernels": model_preset(preset),
         "stopnet_small": model_preset(small_preset),
         "stopnet_occupancy": model_preset(preset, variant="O"),
     }
@@ -104,17 +101,9 @@ def build_benches(
         if name in stopnet_configs:
             cfg = stopnet_configs[name]
             ref = random_init(build_model("stopnet", cfg), i)
-            benches.append(
-                Bench(
-                    name,
-                    "stopnet",
-                    cfg,
-                    ref,
-                    optimize_for_inference(ref, dtype=dtype, compile=compile, kernels=not name.endswith("_no_kernels")),
-                    "optimized",
-                )
-            )
-            if reference and not name.endswith("_no_kernels"):
+            fast = optimize_for_inference(ref, dtype=dtype, compile=compile)
+            benches.append(Bench(name, "stopnet", cfg, ref, fast, "optimized"))
+            if reference:
                 benches.append(Bench(f"{name}_reference", "stopnet", cfg, ref, AutocastModel(ref, None), "reference"))
         elif name == "raster":
             cfg = model_preset(baseline_preset)

@@ -8,9 +8,7 @@ untimed one: ``round_calls``), batch 1, after warm-up: the end-to-end latency fr
 (collation, point building or rendering, encoder, backbone, heads) of
 
 * ``stopnet`` / ``stopnet_small``: StopNet (M_TO) at the ``paper`` / ``small`` presets, the inference
-  fast path (``stopnet.model.inference.optimize_for_inference``); rows ``*_reference`` are the plain
-  fp32 model; ``stopnet_no_kernels`` is ``stopnet``'s fast path with torch ops in place of the numba
-  CPU kernels (``stopnet.model.kernels``);
+  fast path (``stopnet.fast.optimize_for_inference``); rows ``*_reference`` are the plain fp32 model;
 * ``stopnet_occupancy``: M_O at the ``paper`` preset, the whole-scene part alone (pillar encoder,
   backbone, occupancy head; no per-agent trajectory decoder), fast path;
 * ``agent_centric_pointnet`` / ``agent_centric_vectornet``: the agent-centric baselines (same
@@ -53,13 +51,13 @@ from eval.model_zoo import (
     preset_name,
     stopnet_configs,
 )
-from eval.scaling_report import format_table, plot, summarize
+from eval.scaling_report import format_table, ordered_stages, plot, summarize
 from eval.scenes import make_scenes
 from stopnet.batch import collate_scenes
 from stopnet.cli import run_main
 from stopnet.config import DataConfig
 from stopnet.errors import ConfigError
-from stopnet.model.inference import InferenceStopNet, tune_malloc
+from stopnet.fast import InferenceStopNet, tune_malloc
 from stopnet.scene import Scene
 from stopnet.scene_io import atomic_write_bytes, atomic_write_text
 
@@ -70,6 +68,7 @@ QUICK_AGENTS = (10, 50)
 
 
 def loadavg() -> list[float] | None:
+    """The 1, 5 and 15 minute load averages (Linux), or None."""
     try:
         return [float(v) for v in Path("/proc/loadavg").read_text().split()[:3]]
     except OSError:
@@ -87,9 +86,8 @@ def round_calls(benches: list[Bench], agents: list[int], order: str) -> list[tup
       control loop. Two calls of the same model seconds apart are also the fairest pair for the
       agent-count ratios;
     * ``"agents"``: every model at one agent count, then the next count, so that every call follows
-      other models, whose data has evicted the model's weights and buffers from the caches (paper
-      preset, 10 / 200 / 500 agents: 1.9 / 1.4 / 3.0 ms slower p50 with 600 MB written between
-      calls, ``bench/cache_flush.py``).
+      other models, whose data has evicted the model's weights and buffers from the caches
+      (``python -m eval.cache_flush`` measures what that costs).
     """
     if order == "model":
         return [(b, A, timed) for b in benches for A, timed in [(agents[0], False)] + [(A, True) for A in agents]]
@@ -220,7 +218,7 @@ def result_row(
         "preset": preset_name(bench.cfg),
     }
     if stages is not None:
-        row["stage_ms_p50"] = {k: 1000 * float(np.median(v)) for k, v in stages.items()}
+        row["stage_ms_p50"] = {k: 1000 * float(np.median(stages[k])) for k in ordered_stages(stages)}
     row.update(encoder_cost(bench, collate_scenes([scene])))
     return row
 

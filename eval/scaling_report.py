@@ -2,9 +2,18 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
+
+from stopnet.prediction import NETWORK_STAGES
+
+
+def ordered_stages(keys: Iterable[str]) -> list[str]:
+    """Stage names without repeats: ``stopnet.prediction.NETWORK_STAGES`` first (those present), then the rest."""
+    keys = list(dict.fromkeys(keys))
+    return [s for s in NETWORK_STAGES if s in keys] + [k for k in keys if k not in NETWORK_STAGES]
 
 
 def plot(rows: list[dict], out_dir: Path) -> list[Path]:
@@ -108,7 +117,7 @@ def format_table(rows: list[dict]) -> str:
         )
     staged = [r for r in rows if "stage_ms_p50" in r]
     if staged:
-        names = list(staged[0]["stage_ms_p50"])
+        names = ordered_stages(k for r in staged for k in r["stage_ms_p50"])
         lines += ["", "Fast-path stages, p50 wall [ms]:", ""]
         lines += ["| model | agents | " + " | ".join(names) + " |", "|---|---:|" + "---:|" * len(names)]
         for r in staged:

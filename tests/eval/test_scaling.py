@@ -10,6 +10,7 @@ import pytest
 from eval.model_zoo import MODELS
 from eval.scaling import main, round_calls
 from stopnet.errors import ConfigError
+from stopnet.prediction import NETWORK_STAGES
 
 
 def test_quick_run_writes_json(tmp_path):
@@ -50,13 +51,12 @@ def test_quick_run_writes_json(tmp_path):
     assert result["backbone"]["backbone_gflops_per_s"] > 0
     # The fast-path rows (only they) carry their stage times.
     stages = by[("stopnet", 12)]["stage_ms_p50"]
-    assert set(stages) == {"encoder", "dense", "agents"} and all(v > 0 for v in stages.values())
+    assert stages and all(v > 0 for v in stages.values())
+    network = [k for k in NETWORK_STAGES if k in stages]  # stopnet.prediction's names, in network order
+    assert list(stages)[: len(network)] == network
     # M_O: the whole-scene part alone, at the same preset (its FLOPs are the same encoder's).
     assert by[("stopnet_occupancy", 12)]["preset"] == "tiny" and "stage_ms_p50" in by[("stopnet_occupancy", 12)]
     assert by[("stopnet_occupancy", 12)]["flops"] == by[("stopnet", 12)]["flops"]
-    # The same fast path without the numba kernels, for their A/B.
-    assert by[("stopnet_no_kernels", 12)]["flops"] == by[("stopnet", 12)]["flops"]
-    assert "stage_ms_p50" in by[("stopnet_no_kernels", 12)]
     assert "agent_centric_pointnet" not in {r["model"] for r in rows if "stage_ms_p50" in r}
     # Per-round latencies (every agent count in every round) and the paired ratio computed from them.
     rounds = {a: by[("stopnet", a)]["latency_ms_rounds"] for a in (4, 12)}
