@@ -8,7 +8,7 @@ predictor); highway-v0 at its defaults (15 Hz simulation, 1 Hz policy) with ``ve
 vehicles. "sim_second_ms" is the wall time of one simulated second (StopNetCrowd: 5 steps;
 highway-v0: 1 step), the fair unit across policy frequencies; each highway-v0 count is also
 compared with a StopNetCrowd run made right after it ("paired" speed-ups, robust to a machine
-whose load changes). Writes bench/env_step.csv and .json.
+whose load changes). Writes eval/results/bench/env_step.csv and .json.
 """
 
 from __future__ import annotations
@@ -122,7 +122,10 @@ def main(argv: list[str] | None = None) -> int:
         "--highway-steps", type=int, default=None, help="timed highway-v0 steps per count (default 3, quick 2)"
     )
     p.add_argument(
-        "--out", type=Path, default=Path("bench"), help="folder for env_step.csv / env_step.json (default bench/)"
+        "--out",
+        type=Path,
+        default=Path("eval/results/bench"),
+        help="folder for env_step.csv / env_step.json (default %(default)s)",
     )
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")

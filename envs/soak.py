@@ -4,7 +4,7 @@
 
 The ego follows its route with a pure-pursuit steering and a gentle speed controller; episodes
 that end (collision, goal, time) are reset, so resets are soaked too. Writes a JSON record
-(default bench/env_soak.json) with RSS every ``--every`` steps and the growth after warm-up.
+(default eval/results/bench/env_soak.json) with RSS every ``--every`` steps and the growth after warm-up.
 """
 
 from __future__ import annotations
@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--observation", default="kinematics", help="observation mode (default kinematics)")
     p.add_argument("--seed", type=int, default=0, help="first episode seed (default 0)")
     p.add_argument(
-        "--out", type=Path, default=Path("bench/env_soak.json"), help="JSON record (default bench/env_soak.json)"
+        "--out", type=Path, default=Path("eval/results/bench/env_soak.json"), help="JSON record (default %(default)s)"
     )
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(message)s")
