@@ -1,28 +1,16 @@
+"""eval.train_sb3: a 64-step PPO run writes a policy that SB3Policy loads and the closed-loop harness drives."""
+
 import json
 
 import numpy as np
 import pytest
-import torch
-from gymnasium import spaces
 
-from planners.features import OccupancyExtractor
+from eval import closed_loop, train_sb3
 from planners.sb3_policy import ObservationPolicy, SB3Policy
-from stopnet.errors import CheckpointError, ConfigError
-
-
-def test_extractor_shapes_and_bad_space():
-    space = spaces.Box(0, 255, (23, 100, 100), np.uint8)
-    ext = OccupancyExtractor(space, features_dim=64)
-    out = ext(torch.rand(3, 23, 100, 100))
-    assert out.shape == (3, 64) and (out >= 0).all()
-    with pytest.raises(ConfigError, match="C, H, W"):
-        OccupancyExtractor(spaces.Box(0, 1, (10,), np.float32))
+from stopnet.errors import CheckpointError
 
 
 def test_train_64_steps_then_drive_it_in_the_harness(tmp_path):
-    from eval import closed_loop
-    from planners import train_sb3
-
     run = tmp_path / "sb3"
     args = ["--agents", "10", "--timesteps", "64", "--n-steps", "32", "--batch-size", "16", "--n-epochs", "1"]
     assert (

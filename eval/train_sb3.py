@@ -1,6 +1,6 @@
 """Train an SB3 policy on StopNetCrowd-v0's predicted-occupancy observations.
 
-    python -m planners.train_sb3 --algo ppo --agents 100 --timesteps 20000 --out runs/sb3
+    python -m eval.train_sb3 --algo ppo --agents 100 --timesteps 20000 --out runs/sb3
 
 The env observes ``observation="predicted_occupancy"`` (uint8 [C, H, W]: predicted occupancy per
 class and future step, current occupancy, drivable area) from ``--predictor`` (constant_velocity
@@ -27,12 +27,12 @@ from stopnet.config import DataConfig, data_preset
 from stopnet.prediction import make_predictor
 from stopnet.scene_io import atomic_write_text
 
-log = logging.getLogger("planners.train_sb3")
+log = logging.getLogger("eval.train_sb3")
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="python -m planners.train_sb3", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="python -m eval.train_sb3", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--algo", choices=sorted(algorithms()), default="ppo", help="SB3 algorithm (default ppo)")
     p.add_argument("--agents", type=int, default=100, help="background agents of the env (default 100)")
@@ -157,7 +157,7 @@ def train(args: argparse.Namespace) -> Path:
         "features_dim": args.features_dim,
         "data_config": data_config.to_dict(),
         "train_seconds": time.perf_counter() - t0,
-        "command": "python -m planners.train_sb3 " + " ".join(sys.argv[1:]),
+        "command": "python -m eval.train_sb3 " + " ".join(sys.argv[1:]),
     }
     atomic_write_text(args.out / "config.json", json.dumps(config, indent=1))
     env.close()
