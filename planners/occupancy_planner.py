@@ -18,7 +18,7 @@ vehicle that enters them later drives into a standing ego from the side or behin
 of the footprint ahead of it is unaffected). Pedestrian cells there still count: StopNet fills that
 grid from the pedestrians' own trajectory modes, with no self-occupancy, and a pedestrian walking
 into a standing ego can only be avoided by moving off (``follow`` seed 58, see
-eval/results/closed_loop.md).
+docs/closed_loop.md).
 
 Predictions without occupancy (trajectory-only models) are first rendered into grids with
 ``stopnet.occupancy.trajectories_to_occupancy`` (the ego's own modes left out); that step does

@@ -1,6 +1,6 @@
 """Trained SB3 policies behind the harness's "anything with predict(obs)" interface.
 
-``python -m planners.train_sb3 ... --out DIR`` writes DIR/model.zip and DIR/config.json (the
+``python -m eval.train_sb3 ... --out DIR`` writes DIR/model.zip and DIR/config.json (the
 algorithm, observation, predictor and data config it was trained with). ``SB3Policy.load(DIR)``
 restores it; ``predict(obs)`` returns the env action (deterministic by default). The closed-loop
 harness takes it as ``--planner sb3:DIR``.
@@ -58,7 +58,7 @@ class SB3Policy:
         if not model_file.is_file() or not config_file.is_file():
             raise CheckpointError(
                 f"SB3 policy {path}: needs {model_file} and {config_file}; train one with "
-                "python -m planners.train_sb3 --algo ppo --agents 100 --timesteps N --out DIR"
+                "python -m eval.train_sb3 --algo ppo --agents 100 --timesteps N --out DIR"
             )
         try:
             config = json.loads(config_file.read_text())

@@ -88,7 +88,7 @@ class ScoringConfig:
         The defaults of the risk and comfort terms (soft threshold 0.5 -> 0.9, discount 0.5 per
         second, speed_switch 1, jerk 2, rear_margin -2) were chosen on seeds 100-111 of the
         ``follow`` crowd at 200 agents with the 1,500-step ``crowd`` model, never on the evaluation
-        seeds 0-9 (eval/results/closed_loop.md). The fallback's emergency_risk 0.9 (mean over the
+        seeds 0-9 (docs/closed_loop.md). The fallback's emergency_risk 0.9 (mean over the
         first second) was chosen on seeds 100-129 of the same crowd with the 8,000-step model:
         with 0.5 it braked hard for diffuse occupancy (progress 58.0 m, RMS jerk 10.3 against
         67.6 m, 6.9 with 0.9 and 69.7 m, 5.5 without the fallback).
