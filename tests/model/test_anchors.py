@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from conftest import make_scene
+from tiny_stopnet import make_scene
 
 from stopnet.model.anchors import agent_frame_futures, assign_anchors, fit_anchors
 

@@ -6,7 +6,7 @@ import math
 
 import pytest
 import torch
-from conftest import make_scene, tiny_config
+from tiny_stopnet import make_scene, tiny_config
 
 from stopnet.batch import collate_scenes
 from stopnet.model.frames import agent_pose, from_agent_frame

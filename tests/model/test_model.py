@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import make_scene, tiny_config
+from tiny_stopnet import make_scene, tiny_config
 
 from stopnet.batch import collate_scenes
 from stopnet.errors import StopNetError

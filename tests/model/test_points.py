@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from conftest import TINY_DATA, make_scene, tiny_config
+from tiny_stopnet import TINY_DATA, make_scene, tiny_config
 
 from stopnet.batch import collate_scenes
 from stopnet.model.points import POSITION_SCALE, build_points, feature_layout, num_point_features

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from conftest import TINY_DATA, make_scene
+from tiny_stopnet import TINY_DATA, make_scene
 
 from stopnet.batch import collate_scenes
 from stopnet.grid import Grid

@@ -6,7 +6,7 @@ import dataclasses
 
 import pytest
 import torch
-from conftest import TINY_DATA, write_sim_dir
+from tiny_stopnet import TINY_DATA, write_sim_dir
 
 from stopnet.config import data_preset
 from stopnet.errors import ConfigError, DataFormatError

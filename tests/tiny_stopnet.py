@@ -1,4 +1,5 @@
-"""Hand-built scene-frame scenes and tiny configs for the model tests."""
+"""A tiny StopNet config and hand-built scene-frame scenes and sim datasets, shared by the tests of the
+model, checkpoints, training and the predictor (``from tiny_stopnet import ...``; tests/ is on sys.path)."""
 
 from __future__ import annotations
 
@@ -6,7 +7,6 @@ import json
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from stopnet.config import DataConfig
 from stopnet.model.config import ModelConfig
@@ -110,8 +110,3 @@ def write_sim_dir(directory: Path, num_scenes: int, cfg: DataConfig = TINY_DATA,
     }
     (directory / "manifest.json").write_text(json.dumps(manifest))
     return directory
-
-
-@pytest.fixture
-def tiny_cfg() -> ModelConfig:
-    return tiny_config()

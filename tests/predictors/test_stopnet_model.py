@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import make_scene, tiny_config, write_sim_dir
+from tiny_stopnet import make_scene, tiny_config, write_sim_dir
 
 from stopnet import train
 from stopnet.errors import CheckpointError, SceneError

@@ -7,9 +7,9 @@ import json
 
 import pytest
 import torch
-from conftest import make_scene, tiny_config
 from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
+from tiny_stopnet import make_scene, tiny_config
 
 from stopnet import checkpoint
 from stopnet.batch import collate_scenes

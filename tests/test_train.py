@@ -13,12 +13,12 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import tiny_config, write_sim_dir
+from tiny_stopnet import tiny_config, write_sim_dir
 
 from stopnet import train
 from stopnet.checkpoint import load_checkpoint
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture
