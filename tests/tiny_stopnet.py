@@ -1,13 +1,17 @@
-"""A tiny StopNet config and hand-built scene-frame scenes and sim datasets, shared by the tests of the
-model, checkpoints, training and the predictor (``from tiny_stopnet import ...``; tests/ is on sys.path)."""
+"""A tiny StopNet config, hand-built scene-frame scenes and sim datasets, and a timed-forward check, shared
+by the tests of the networks, checkpoints, training and the predictor (``from tiny_stopnet import ...``;
+pytest puts tests/ on sys.path)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
 import numpy as np
+import torch
 
+from stopnet.batch import SceneBatch
 from stopnet.config import DataConfig
 from stopnet.model.config import ModelConfig
 from stopnet.scene import Scene, SceneMeta, empty_map
@@ -110,3 +114,15 @@ def write_sim_dir(directory: Path, num_scenes: int, cfg: DataConfig = TINY_DATA,
     }
     (directory / "manifest.json").write_text(json.dumps(manifest))
     return directory
+
+
+def timed_forward(model: torch.nn.Module, batch: SceneBatch) -> dict[str, float]:
+    """The timing dict of ``model(batch, timing=...)`` [s], after checking its output equals ``model(batch)``'s bit for bit."""
+    timing: dict[str, float] = {}
+    with torch.no_grad():
+        timed, plain = model(batch, timing=timing), model(batch)
+    for f in dataclasses.fields(plain):
+        a, b = getattr(timed, f.name), getattr(plain, f.name)
+        assert (a is None and b is None) or torch.equal(a, b), f.name
+    assert all(v >= 0 for v in timing.values())
+    return timing

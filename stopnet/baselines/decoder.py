@@ -16,6 +16,7 @@ from stopnet.batch import SceneBatch
 from stopnet.model.config import ModelConfig
 from stopnet.model.output import ModelOutput
 from stopnet.model.trajectory_head import MultiPathHead, decode_to_scene
+from stopnet.prediction import ENCODER, TRAJECTORY_HEAD, StageClock
 
 
 def mlp(widths: list[int], final_activation: bool = False) -> nn.Sequential:
@@ -108,6 +109,12 @@ class AgentCentricModel(nn.Module):
         pose = agent_pose(batch)
         return torch.cat([self.encoder(batch, pose), self.state(batch, pose)], -1), pose
 
-    def forward(self, batch: SceneBatch) -> ModelOutput:
+    def forward(self, batch: SceneBatch, timing: dict[str, float] | None = None) -> ModelOutput:
+        """Batch -> ModelOutput (trajectories only); ``timing``, when given, accumulates ENCODER (the
+        agent-centric scene encoder) and TRAJECTORY_HEAD [s]."""
+        clock = StageClock(timing, cuda=batch.agent_history.is_cuda)
         feats, pose = self.encode(batch)
-        return self.decoder(feats, pose, self.anchors)
+        clock(ENCODER)
+        out = self.decoder(feats, pose, self.anchors)
+        clock(TRAJECTORY_HEAD)
+        return out

@@ -4,7 +4,7 @@ The scene is rendered at the occupancy resolution (paper: 400 x 400; ``stopnet.b
 and fed to a MultiPath-style CNN: a stride-2 conv stem, then the same ResNet backbone, occupancy head,
 per-agent 11 x 11 patch encoder and ``MultiPathHead`` as StopNet (``RasterModel`` reuses StopNet's
 modules and methods and replaces only its input encoder). So Table II's raster-vs-sparse comparison is about
-the input representation alone. Rendering is part of ``forward``, hence of any latency measured.
+the input representation alone. Rendering is part of ``forward`` (its ENCODER stage, with the stem).
 """
 
 from __future__ import annotations
@@ -16,8 +16,10 @@ from stopnet.baselines.render import raster_channels, render_batch
 from stopnet.batch import SceneBatch
 from stopnet.model.backbone import ResNetBackbone
 from stopnet.model.config import ModelConfig
+from stopnet.model.output import ModelOutput
 from stopnet.model.registry import register_model
 from stopnet.model.stopnet import StopNet
+from stopnet.prediction import BACKBONE, ENCODER, StageClock
 
 
 class RasterStem(nn.Module):
@@ -70,5 +72,11 @@ class RasterModel(nn.Module):
         """Batch -> scene features ++ current occupancy [B, D + C, H, W]."""
         return self.decode_features(self.encoder(self.render(batch)), batch)
 
-    def forward(self, batch: SceneBatch):
-        return self.heads(self.encode(batch), batch)
+    def forward(self, batch: SceneBatch, timing: dict[str, float] | None = None) -> ModelOutput:
+        """Batch -> ModelOutput; ``timing``, when given, accumulates the wall time [s] of each stage."""
+        clock = StageClock(timing, cuda=batch.agent_history.is_cuda)
+        x = self.encoder(self.render(batch))  # [B, c0, S/2, S/2]
+        clock(ENCODER)
+        scene = self.decode_features(x, batch)
+        clock(BACKBONE)
+        return self.heads(scene, batch, clock)

@@ -1,7 +1,8 @@
 """A plain dict registry of model classes: ``register_model(name)`` and ``build_model(name, cfg)``.
 
 Contract of a registered model: ``cls(cfg: ModelConfig)`` builds it; it has a buffer ``anchors``
-float32 [K, T, 2] (agent frame) and ``forward(batch: SceneBatch) -> ModelOutput`` (scene frame).
+float32 [K, T, 2] (agent frame) and ``forward(batch: SceneBatch, timing: dict | None = None) -> ModelOutput``
+(scene frame; ``timing`` receives its stages under ``stopnet.prediction``'s keys).
 "stopnet" lives in ``stopnet.model.stopnet``; "raster", "pointnet", "vectornet" in
 ``stopnet.baselines`` (imported lazily on the first lookup of an unknown name).
 """

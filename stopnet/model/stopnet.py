@@ -6,6 +6,9 @@
           ├─OccupancyHead──> occupancy logits [B, C, T, H, W]                 (variants O, TO)
           └─AgentPatchEncoder + MultiPathHead──> modes [B, A, K], trajectories [B, A, K, T, 2]  (T, TO)
 
+``forward(batch, timing)`` records its stages under ``stopnet.prediction``'s keys: ENCODER (points,
+pillars), BACKBONE (backbone, current occupancy), OCCUPANCY_HEAD, TRAJECTORY_HEAD (patches, head, decoding).
+
 Dimension letters: B batch, A agents, H history steps, T future steps, K anchors, C occupancy classes,
 M x N pillars, H x W occupancy cells, P points, F point features.
 """
@@ -27,6 +30,7 @@ from stopnet.model.points import build_points, num_point_features
 from stopnet.model.registry import register_model
 from stopnet.model.render import current_occupancy
 from stopnet.model.trajectory_head import MultiPathHead, decode_to_scene
+from stopnet.prediction import BACKBONE, ENCODER, OCCUPANCY_HEAD, TRAJECTORY_HEAD, StageClock
 
 
 @register_model("stopnet")
@@ -77,11 +81,13 @@ class StopNet(nn.Module):
         occ_now = current_occupancy(batch, self.cfg.data).to(features.dtype)  # [B, C, H, W]
         return torch.cat([features, occ_now], 1)  # [B, D + C, H, W]
 
-    def heads(self, scene: torch.Tensor, batch: SceneBatch) -> ModelOutput:
-        """Scene features [B, D + C, H, W] -> ModelOutput (scene frame)."""
+    def heads(self, scene: torch.Tensor, batch: SceneBatch, clock: StageClock | None = None) -> ModelOutput:
+        """Scene features [B, D + C, H, W] -> ModelOutput (scene frame); ``clock`` records each head's stage."""
+        clock = clock or StageClock(None)
         out = ModelOutput()
         if self.occupancy_head is not None:
             out.occupancy_logits = self.occupancy_head(scene)  # [B, C, T, H, W]
+            clock(OCCUPANCY_HEAD)
         if self.trajectory_head is not None:
             agent_features = self.patch_encoder(scene, batch)  # [B, A, F]
             logits, deltas, log_std = self.trajectory_head(
@@ -90,7 +96,14 @@ class StopNet(nn.Module):
             origin, heading = agent_pose(batch.agent_history)  # [B, A, 2], [B, A]
             out.anchor_logits = logits
             out.trajectories, out.log_std = decode_to_scene(self.anchors, deltas, log_std, origin, heading)
+            clock(TRAJECTORY_HEAD)
         return out
 
-    def forward(self, batch: SceneBatch) -> ModelOutput:
-        return self.heads(self.encode(batch), batch)
+    def forward(self, batch: SceneBatch, timing: dict[str, float] | None = None) -> ModelOutput:
+        """Batch -> ModelOutput; ``timing``, when given, accumulates the wall time [s] of each stage."""
+        clock = StageClock(timing, cuda=batch.agent_history.is_cuda)
+        pillars = self.encoder(build_points(batch, self.cfg))  # [B, Cp, M, N]
+        clock(ENCODER)
+        scene = self.decode_features(pillars, batch)
+        clock(BACKBONE)
+        return self.heads(scene, batch, clock)

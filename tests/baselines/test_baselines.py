@@ -1,10 +1,11 @@
-"""Baselines: shapes, padding invariance, agent-centric cost growing with A, rendering and polylines."""
+"""Baselines: shapes, stage timing, padding invariance, agent-centric cost growing with A, rendering and polylines."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import torch
+from tiny_stopnet import timed_forward
 from torch.utils.flop_counter import FlopCounterMode
 
 from stopnet.baselines.agent_frame import agent_pose, agent_to_scene, neighbours, polyline_chunks, to_agent_frame
@@ -13,6 +14,7 @@ from stopnet.batch import collate_scenes
 from stopnet.config import DataConfig
 from stopnet.model.config import model_preset
 from stopnet.model.registry import build_model
+from stopnet.prediction import BACKBONE, ENCODER, OCCUPANCY_HEAD, TRAJECTORY_HEAD
 from stopnet.scene import Scene, SceneMeta
 from stopnet.types import NUM_LIGHT_STATES, NUM_ROAD_TYPES, AgentType, RoadType
 
@@ -42,6 +44,19 @@ def test_output_shapes(name, cfg, scene_maker):
     if name == "raster":
         S = cfg.data.occupancy_size
         assert out.occupancy_logits.shape == (2, cfg.data.num_occupancy_classes, T, S, S)
+
+
+@pytest.mark.parametrize(
+    "name, stages",
+    [
+        ("pointnet", {ENCODER, TRAJECTORY_HEAD}),
+        ("vectornet", {ENCODER, TRAJECTORY_HEAD}),
+        ("raster", {ENCODER, BACKBONE, OCCUPANCY_HEAD, TRAJECTORY_HEAD}),
+    ],
+)
+def test_forward_timing_records_exactly_its_stages_and_changes_no_output(name, stages, cfg, scene_maker):
+    batch = collate_scenes([scene_maker(6, cfg.data, seed=1)])
+    assert set(timed_forward(_model(name, cfg), batch)) == stages
 
 
 @pytest.mark.parametrize("name", MODELS)

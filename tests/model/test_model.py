@@ -1,15 +1,16 @@
-"""StopNet end to end: shapes per variant, padding invariance, agent permutation, overfitting."""
+"""StopNet end to end: shapes per variant, stage timing, padding invariance, agent permutation, overfitting."""
 
 from __future__ import annotations
 
 import pytest
 import torch
-from tiny_stopnet import make_scene, tiny_config
+from tiny_stopnet import make_scene, timed_forward, tiny_config
 
 from stopnet.batch import collate_scenes
 from stopnet.errors import StopNetError
 from stopnet.model.losses import compute_losses
 from stopnet.model.registry import MODELS, build_model, register_model
+from stopnet.prediction import BACKBONE, ENCODER, OCCUPANCY_HEAD, TRAJECTORY_HEAD
 
 
 def _model(cfg, seed=0):
@@ -33,6 +34,20 @@ def test_output_shapes(variant):
         assert out.trajectories.shape == out.log_std.shape == (B, A, K, T, 2)
     else:
         assert out.trajectories is None
+
+
+@pytest.mark.parametrize(
+    "variant, stages",
+    [
+        ("TO", {ENCODER, BACKBONE, OCCUPANCY_HEAD, TRAJECTORY_HEAD}),
+        ("O", {ENCODER, BACKBONE, OCCUPANCY_HEAD}),
+        ("T", {ENCODER, BACKBONE, TRAJECTORY_HEAD}),
+    ],
+)
+def test_forward_timing_records_exactly_its_stages_and_changes_no_output(variant, stages):
+    model = _model(tiny_config(variant=variant)).eval()
+    batch = collate_scenes([make_scene(0), make_scene(1, num_agents=4)])
+    assert set(timed_forward(model, batch)) == stages
 
 
 def test_trajectories_are_anchors_plus_deltas_in_scene_frame():
