@@ -1,22 +1,20 @@
 """The StopNet predictor: a trained checkpoint behind the Predictor interface.
 
-    make_predictor("stopnet", model="crowd" | "eth_ucy" | PATH, device="cpu")
+    make_predictor("stopnet", model="crowd" | "eth_ucy" | PATH, device="cpu", fast=False)
 
-``model`` names a bundled checkpoint in ``stopnet/models/`` or a path to a ``.safetensors``
-checkpoint (or a run directory holding ``model.safetensors``). ``predict(scene)`` takes one
-scene-frame Scene and returns occupancy probabilities (sigmoid of the logits), the top-K modes
-sorted by probability (renormalised to sum to 1), waypoint standard deviations exp(log_std), and
-wall times per stage: "points", "encode", "decode", "postprocess", "total" [s] (with ``fast=True``
-the network is one stage, "network"). Trajectory-only models (M_T) render their occupancy with
-``stopnet.occupancy.trajectories_to_occupancy``; occupancy-only models (M_O) return no trajectories.
+``model`` names a bundled checkpoint in ``stopnet/models/`` or a ``.safetensors`` path (or a run
+directory holding ``model.safetensors``). ``predict(scene)`` runs the network (the reference model,
+or with ``fast=True`` its ``stopnet.fast`` copy) through ``forward(batch, timing)`` and turns its
+output into a Prediction: occupancy probabilities (sigmoid), the top-K modes sorted by probability
+(renormalised), waypoint standard deviations exp(log_std), and wall times under the
+``stopnet.prediction`` keys (the network's stages, RENDER, POSTPROCESS, TOTAL). Trajectory-only
+models (M_T) render their occupancy (RENDER) with ``stopnet.occupancy.trajectories_to_occupancy``;
+occupancy-only models (M_O) return no trajectories.
 
 ``trajectory_classes`` (M_TO models) names occupancy classes, or agent types, whose agents get the
-model's own trajectory modes rendered into their occupancy class's grid (the cell-wise max of both
-heads): for what the occupancy head has learnt poorly, e.g. pedestrians (the 1,500-step ``crowd``
-model's pedestrian occupancy stayed below p = 0.02 while its trajectory head predicted them; the
-8,000-step one still collides less with them rendered in, eval/results/closed_loop.md) or cyclists
-(an agent type inside the vehicle class, which the occupancy head loses after about a second). The
-rendering is O(agents selected), timed as "render".
+model's own trajectory modes rendered into their class's grid (the cell-wise max of both heads), for
+what the occupancy head has learnt poorly (e.g. pedestrians or cyclists of the bundled ``crowd``
+model, eval/results/closed_loop.md); timed as RENDER.
 """
 
 from __future__ import annotations
@@ -31,10 +29,8 @@ from stopnet.batch import collate_scenes
 from stopnet.checkpoint import Checkpoint, load_model
 from stopnet.config import DataConfig
 from stopnet.errors import CheckpointError, SceneError
-from stopnet.model.points import build_points
-from stopnet.model.stopnet import StopNet
 from stopnet.occupancy import output_occupancy_class, trajectories_to_occupancy
-from stopnet.prediction import Prediction, register_predictor
+from stopnet.prediction import POSTPROCESS, RENDER, TOTAL, Prediction, StageClock, register_predictor
 from stopnet.scene import Scene
 from stopnet.types import AGENT_TYPE_NAMES
 
@@ -101,11 +97,12 @@ class StopNetPredictor:
         self.k = k
         self.convolve_stddev = convolve_stddev
         self.model = model
-        self.fast_model = None
         if fast:
-            from stopnet.model.inference import optimize_for_inference
+            from stopnet.fast import optimize_for_inference
 
-            self.fast_model = optimize_for_inference(model)
+            self.network: torch.nn.Module = optimize_for_inference(model)
+        else:
+            self.network = model
 
     @property
     def data_config(self) -> DataConfig:
@@ -129,22 +126,8 @@ class StopNetPredictor:
         t_start = time.perf_counter()
         timing: dict[str, float] = {}
         batch = collate_scenes([scene]).to(self.device)
-        if self.fast_model is not None:
-            out = self.fast_model(batch)
-            timing["network"] = time.perf_counter() - t_start
-        elif isinstance(self.model, StopNet):
-            t0 = time.perf_counter()
-            points = build_points(batch, self.cfg)
-            t1 = time.perf_counter()
-            features = self.model.decode_features(self.model.encoder(points), batch)
-            t2 = time.perf_counter()
-            out = self.model.heads(features, batch)
-            t3 = time.perf_counter()
-            timing.update(points=t1 - t0, encode=t2 - t1, decode=t3 - t2)
-        else:  # baselines: one stage
-            out = self.model(batch)
-            timing["network"] = time.perf_counter() - t_start
-        t4 = time.perf_counter()
+        out = self.network(batch, timing=timing)
+        clock = StageClock(timing, cuda=self.device.type == "cuda")  # after the network's stages
         A = scene.num_agents
         traj = prob = std = None
         if out.trajectories is not None:
@@ -159,22 +142,25 @@ class StopNetPredictor:
             logits = out.occupancy_logits[0].float().cpu()  # a strided view (ModelOutput)
             occ = torch.sigmoid(logits, out=torch.empty(logits.shape)).numpy()  # [C, T, H, W], C-contiguous
             if traj is not None and self.trajectory_type_ids.size:
-                t5 = time.perf_counter()
+                clock(POSTPROCESS)
                 occ = self._render_classes(scene, occ, traj, prob, std)
-                timing["render"] = time.perf_counter() - t5
+                clock(RENDER)
         else:
+            clock(POSTPROCESS)
             occ = trajectories_to_occupancy(
                 scene, traj, prob, self.cfg.data, stddevs=std if self.convolve_stddev else None
             )
-        timing["postprocess"] = time.perf_counter() - t4
-        timing["total"] = time.perf_counter() - t_start
-        return Prediction(
+            clock(RENDER)
+        prediction = Prediction(
             occupancy=occ.astype(np.float32),
             trajectories=None if traj is None else traj.astype(np.float32),
             probabilities=None if prob is None else prob.astype(np.float32),
             stddevs=None if std is None else std.astype(np.float32),
             timing=timing,
         )
+        clock(POSTPROCESS)
+        timing[TOTAL] = time.perf_counter() - t_start
+        return prediction
 
     def _render_classes(
         self, scene: Scene, occ: np.ndarray, traj: np.ndarray, prob: np.ndarray, std: np.ndarray
@@ -210,7 +196,7 @@ def make_stopnet_predictor(
         device: torch device.
         k: keep the k most likely modes (default: all K anchors).
         convolve_stddev: M_T models: convolve the rendered boxes with the waypoint Gaussians (paper Fig. 7).
-        fast: use ``stopnet.model.inference.optimize_for_inference`` (bf16 dense part, folded BN).
+        fast: run ``stopnet.fast.optimize_for_inference(model)`` (bf16 dense part, folded BN, numba kernels).
         data_config: if given, must equal the checkpoint's data config (else CheckpointError).
         trajectory_classes: occupancy class or agent type names also rendered from the trajectory head
             (module docstring).

@@ -10,7 +10,19 @@ from tiny_stopnet import make_scene, tiny_config, write_sim_dir
 
 from stopnet import train
 from stopnet.errors import CheckpointError, SceneError
-from stopnet.prediction import make_predictor
+from stopnet.prediction import (
+    BACKBONE,
+    ENCODER,
+    NETWORK_STAGES,
+    OCCUPANCY_HEAD,
+    POSTPROCESS,
+    RENDER,
+    TOTAL,
+    TRAJECTORY_HEAD,
+    make_predictor,
+)
+
+PREDICTOR_KEYS = {*NETWORK_STAGES, RENDER, POSTPROCESS, TOTAL}  # what a network predictor may time
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +47,27 @@ def test_predict_to_model(runs):
     p = pred.predict(s).validate(s, (2, cfg.future_steps, cfg.occupancy_size, cfg.occupancy_size), name="stopnet")
     assert p.trajectories.shape == (5, 3, cfg.future_steps, 2)
     assert np.all(np.diff(p.probabilities, axis=1) <= 1e-7)  # sorted, most likely first
-    assert {"points", "encode", "decode", "total"} <= set(p.timing)
+    assert set(p.timing) == {ENCODER, BACKBONE, OCCUPANCY_HEAD, TRAJECTORY_HEAD, POSTPROCESS, TOTAL}
+    assert p.timing[TOTAL] >= sum(v for k, v in p.timing.items() if k != TOTAL)  # disjoint stages
+
+
+def test_timing_keys_are_prediction_keys(runs):
+    s = make_scene(7, num_agents=5)
+    for variant, options in (("TO", {}), ("TO", {"trajectory_classes": ("pedestrian",)}), ("T", {})):
+        timing = make_predictor("stopnet", model=str(runs[variant]), **options).predict(s).timing
+        assert set(timing) <= PREDICTOR_KEYS, (variant, options, timing)
+        assert (RENDER in timing) == bool(options or variant == "T")
+
+
+def test_fast_predictor_runs_the_fast_network(runs):
+    from stopnet.fast import InferenceStopNet
+
+    ref = make_predictor("stopnet", model=str(runs["TO"]))
+    fast = make_predictor("stopnet", model=str(runs["TO"]), fast=True)
+    assert ref.network is ref.model and isinstance(fast.network, InferenceStopNet)
+    s = make_scene(7, num_agents=5)
+    a, b = ref.predict(s), fast.predict(s).validate(s, name="stopnet")
+    np.testing.assert_allclose(b.occupancy, a.occupancy, atol=0.05)
 
 
 def test_trajectory_only_model_renders_occupancy(runs):
