@@ -44,7 +44,7 @@ class PillarEncoder(nn.Module):
         count = torch.zeros(n_pillars, device=key.device).index_add_(0, key, torch.ones_like(key, dtype=torch.float32))
         total = torch.zeros(n_pillars, 2, device=key.device).index_add_(0, key, points.xy)
         mean = total / count.clamp(min=1)[:, None]  # [B * M * N, 2]
-        centre = torch.stack([(j + 0.5) * g.cell_m - g.half_m, (i + 0.5) * g.cell_m - g.half_m], -1)  # [P, 2]
+        centre = torch.stack([g.axis_center(j), g.axis_center(i)], -1)  # [P, 2] (x, y) of the pillar centres
         aug = torch.cat([points.xy - mean[key], points.xy - centre], -1) / g.cell_m  # [P, 4]
         return aug, key
 

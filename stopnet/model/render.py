@@ -57,7 +57,7 @@ def render_boxes(
         bool [B, L, H, W] (hard) or float [B, L, H, W] in [0, 1] (soft, differentiable in boxes and weights).
     """
     B, N, _ = boxes.shape
-    S, cell, half = grid.size, grid.cell_m, grid.half_m
+    S, cell = grid.size, grid.cell_m
     device = boxes.device
     soft = softness_m is not None
     out_numel = B * num_layers * S * S
@@ -72,19 +72,19 @@ def render_boxes(
     ex = c.abs() * hl + s.abs() * hw  # half extents of the axis-aligned bounding square
     ey = s.abs() * hl + c.abs() * hw
     margin = 3.0 * softness_m if soft else 0.0  # [m] soft edges reach past the box
-    with torch.no_grad():
-        j0 = torch.floor((x - ex - margin + half) / cell).long()
-        i0 = torch.floor((y - ey - margin + half) / cell).long()
-        j1 = torch.floor((x + ex + margin + half) / cell).long()
-        i1 = torch.floor((y + ey + margin + half) / cell).long()
+    with torch.no_grad():  # first and last column / row of each bounding square (may lie outside the grid)
+        j0 = grid.axis_index(x - ex - margin).long()
+        i0 = grid.axis_index(y - ey - margin).long()
+        j1 = grid.axis_index(x + ex + margin).long()
+        i1 = grid.axis_index(y + ey + margin).long()
         span = torch.maximum(j1 - j0, i1 - i0)[keep].max()
         win = int(min(S, int(span) + 1))
     offs = torch.arange(win, device=device)
     ii = i0[..., None, None] + offs[:, None]  # [B, N, win, 1]
     jj = j0[..., None, None] + offs[None, :]  # [B, N, 1, win]
     # Cell centres relative to the box centre [m].
-    dx = (jj + 0.5) * cell - half - x[..., None, None]  # [B, N, 1, win]
-    dy = (ii + 0.5) * cell - half - y[..., None, None]  # [B, N, win, 1]
+    dx = grid.axis_center(jj) - x[..., None, None]  # [B, N, 1, win]
+    dy = grid.axis_center(ii) - y[..., None, None]  # [B, N, win, 1]
     cs, sn = c[..., None, None], s[..., None, None]
     u = dx * cs + dy * sn  # along the box length  [B, N, win, win]
     v = -dx * sn + dy * cs  # along the box width
