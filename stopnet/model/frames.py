@@ -28,8 +28,7 @@ def to_agent_frame(xy: torch.Tensor, origin: torch.Tensor, heading: torch.Tensor
 
 
 def _per_agent_matmul(values: torch.Tensor, matrix: torch.Tensor) -> torch.Tensor:
-    """[B, A, ..., 2] row vectors times a per-agent [B, A, 2, 2] matrix (one batched GEMM: at 500 agents x
-    16 modes x 10 steps 2-3x faster than the element-wise form, whose every op is a pass over memory)."""
+    """[B, A, ..., 2] row vectors times a per-agent [B, A, 2, 2] matrix (one batched GEMM, not element-wise ops)."""
     B, A = matrix.shape[:2]
     return torch.matmul(values.reshape(B, A, -1, 2), matrix).reshape(values.shape)
 

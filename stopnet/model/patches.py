@@ -45,10 +45,9 @@ def sample_patches(
 
     Patch row r runs along the agent's left (+y of its frame), column c along its heading.
 
-    ATen's CPU ``grid_sample`` parallelises over the batch only, so one scene ran on one thread. For a
-    single scene on CPU the agents are split into one chunk per thread, every chunk reading the same
-    map through a stride-0 ``expand`` (no copy): the same values, 2.3x faster on this 2-core CPU
-    (500 agents x 11 x 11 points x 32 channels: 3.4 -> 1.5 ms).
+    ATen's CPU ``grid_sample`` parallelises over the batch only, so for a single scene on the CPU the
+    agents are split into one chunk per thread, every chunk reading the same map through a stride-0
+    ``expand`` (no copy; the same values).
     """
     B, D, _, _ = features.shape
     A = origin.shape[1]

@@ -6,7 +6,7 @@ max-pooled per pillar with one flat-index ``scatter_reduce`` over the whole batc
 only real points, so padding changes nothing. Empty pillars are 0.
 
 The FC's input is ``[xy, source features, augmentation]`` (``stopnet.model.points.feature_layout``
-plus 4 columns); ``split_weight`` returns its column blocks for the per-agent-step fast path.
+plus 4 columns).
 """
 
 from __future__ import annotations
@@ -57,8 +57,3 @@ class PillarEncoder(nn.Module):
             x = torch.relu(self.norm(self.linear(torch.cat([points.features, aug], -1))))  # [P, C]
             out = out.scatter_reduce(0, key[:, None].expand(-1, C), x, reduce="amax", include_self=False)
         return out.reshape(B, S, S, C).permute(0, 3, 1, 2)  # [B, C, M, N]
-
-    def split_weight(self) -> dict[str, torch.Tensor]:
-        """Column blocks of the FC weight: "xy" [C, 2], "source" [C, F - 2], "augment" [C, 4]."""
-        w = self.linear.weight
-        return {"xy": w[:, :2], "source": w[:, 2:-NUM_AUGMENT], "augment": w[:, -NUM_AUGMENT:]}

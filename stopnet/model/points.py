@@ -18,8 +18,7 @@ Per-point feature layout (``feature_layout``), in this order:
 
 Because the first FC of the pillar encoder is linear, ``W @ [xy, source]`` = ``W_xy @ xy + W_src @
 source``: the source part can be computed once per agent step and shared by its points (the
-inference fast path in ``stopnet.model.inference`` does this); ``agent_source_features`` etc. are
-public for that reason.
+inference fast path, ``stopnet.fast``, does this); ``agent_source_features`` etc. are public for that reason.
 """
 
 from __future__ import annotations
