@@ -6,7 +6,7 @@ max-pooled per pillar with one flat-index ``scatter_reduce`` over the whole batc
 only real points, so padding changes nothing. Empty pillars are 0.
 
 The FC's input is ``[xy, source features, augmentation]`` (``stopnet.model.points.feature_layout``
-plus 4 columns); ``split_weight`` returns its column blocks for the per-agent-step fast path.
+plus 4 columns).
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ class PillarEncoder(nn.Module):
         count = torch.zeros(n_pillars, device=key.device).index_add_(0, key, torch.ones_like(key, dtype=torch.float32))
         total = torch.zeros(n_pillars, 2, device=key.device).index_add_(0, key, points.xy)
         mean = total / count.clamp(min=1)[:, None]  # [B * M * N, 2]
-        centre = torch.stack([(j + 0.5) * g.cell_m - g.half_m, (i + 0.5) * g.cell_m - g.half_m], -1)  # [P, 2]
+        centre = torch.stack([g.axis_center(j), g.axis_center(i)], -1)  # [P, 2] (x, y) of the pillar centres
         aug = torch.cat([points.xy - mean[key], points.xy - centre], -1) / g.cell_m  # [P, 4]
         return aug, key
 
@@ -57,8 +57,3 @@ class PillarEncoder(nn.Module):
             x = torch.relu(self.norm(self.linear(torch.cat([points.features, aug], -1))))  # [P, C]
             out = out.scatter_reduce(0, key[:, None].expand(-1, C), x, reduce="amax", include_self=False)
         return out.reshape(B, S, S, C).permute(0, 3, 1, 2)  # [B, C, M, N]
-
-    def split_weight(self) -> dict[str, torch.Tensor]:
-        """Column blocks of the FC weight: "xy" [C, 2], "source" [C, F - 2], "augment" [C, 4]."""
-        w = self.linear.weight
-        return {"xy": w[:, :2], "source": w[:, 2:-NUM_AUGMENT], "augment": w[:, -NUM_AUGMENT:]}
