@@ -14,7 +14,7 @@ occupancy-only models (M_O) return no trajectories.
 ``trajectory_classes`` (M_TO models) names occupancy classes, or agent types, whose agents get the
 model's own trajectory modes rendered into their class's grid (the cell-wise max of both heads), for
 what the occupancy head has learnt poorly (e.g. pedestrians or cyclists of the bundled ``crowd``
-model, eval/results/closed_loop.md); timed as RENDER.
+model, docs/closed_loop.md); timed as RENDER.
 """
 
 from __future__ import annotations
