@@ -1,18 +1,22 @@
-"""StopNetCrowd-v0: a highway-env ego car driving through a vectorised urban crowd.
+"""StopNetCrowd-v0: a highway-env ego car driving among background agents, one step at a time.
 
-The ego is a highway-env ``Vehicle`` (kinematic bicycle model) on highway-env's ``RoadNetwork``,
-driven by a continuous (acceleration, steering) action normalised like highway-env's
-``ContinuousAction``. The background crowd is ``envs.world.CrowdWorld`` (or, with ``scenario=``,
-``envs.replay.LogReplay``). ``step`` runs the fixed sequence of hooks ``_simulate`` ->
-``_rewards`` -> ``_terminated`` / ``_truncated`` -> ``_observe``, like highway-env's AbstractEnv.
+The ego is a highway-env ``Vehicle`` (kinematic bicycle model) driven by a continuous
+(acceleration, steering) action normalised like highway-env's ``ContinuousAction``. Around it is
+an ``envs.background.Background``: the vectorised urban crowd (``envs.world.CrowdWorld``) or, with
+``scenario=``, a replayed log (``envs.replay.LogReplay``). ``step`` runs a fixed sequence of
+small overridable hooks, like highway-env's AbstractEnv::
 
-See ``StopNetCrowdEnv.__init__`` for every keyword argument of ``gymnasium.make``.
+    _simulate -> _rewards -> _is_terminated -> _is_truncated -> _observe, _info
+
+Observations are built from the Scene cut around the ego (``current_scene``). See
+``StopNetCrowdEnv.__init__`` for every keyword argument of ``gymnasium.make``.
 """
 
 from __future__ import annotations
 
 import time
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 
 import gymnasium as gym
@@ -23,13 +27,15 @@ from highway_env.envs.common.action import ContinuousAction
 from highway_env.road.road import Road
 from highway_env.vehicle.kinematics import Vehicle
 
+from envs.background import CROWD_REACTIONS, EGO_LENGTH, EGO_WIDTH, Background, EgoObstacle, EgoStart, WarmUp
 from envs.collision import boxes_overlap
 from envs.observations import OBSERVATIONS, DrivableRaster, kinematics, observation_space, occupancy_image
 from envs.rendering import CrowdRenderer
 from envs.replay import LogReplay
-from envs.scene_builder import Snapshot, StaticMap, assemble_scene, ego_snapshot_row
-from envs.urban_map import SEG_ROAD, MapConfig, UrbanMap, build_map
-from envs.world import CROWD_REACTIONS, CrowdWorld, EgoObstacle, WorldConfig
+from envs.route import arc_length
+from envs.scene_builder import Snapshot, StaticMap, assemble_scene
+from envs.urban_map import MapConfig, build_map
+from envs.world import CrowdWorld, WorldConfig
 from stopnet.config import DataConfig, data_preset
 from stopnet.errors import ConfigError, StopNetError
 from stopnet.occupancy import trajectories_to_occupancy
@@ -39,7 +45,9 @@ from stopnet.types import AGENT_TYPE_NAMES, LightState
 
 ACCEL_RANGE = ContinuousAction.ACCELERATION_RANGE  # (-5, 5) [m/s^2]
 STEER_RANGE = ContinuousAction.STEERING_RANGE  # (-pi/4, pi/4) [rad]
-EGO_ID = 0
+REWARD_WEIGHTS = {"progress": 1.0, "collision": 10.0, "comfort": 0.1, "off_route": 5.0}
+PROGRESS_SPEED = 10.0  # [m/s] route progress at this speed earns the full progress reward
+OFF_ROUTE_M = 8.0  # [m] lateral distance from the route that ends the episode
 
 
 class ActionError(StopNetError):
@@ -49,8 +57,8 @@ class ActionError(StopNetError):
 class EgoVehicle(Vehicle):
     """highway-env's kinematic vehicle; its lane is not re-searched every step (the env tracks the route)."""
 
-    LENGTH = 4.8  # [m]
-    WIDTH = 2.0  # [m]
+    LENGTH = EGO_LENGTH  # [m]
+    WIDTH = EGO_WIDTH  # [m]
     MIN_SPEED = 0.0  # [m/s] no reversing
     MAX_SPEED = 25.0  # [m/s]
 
@@ -62,30 +70,6 @@ def auto_grid(agents: int) -> tuple[int, int]:
     """Intersections per side so that the density stays urban: 3 x 3 up to 405 agents, 5 x 5 at 1,000, at most 7 x 7."""
     side = int(np.clip(np.ceil(np.sqrt(max(agents, 1) / 45.0)), 3, 7))
     return (side, side)
-
-
-def plan_route(
-    umap: UrbanMap, rng: np.random.Generator, goal_m: float, straight_prob: float = 0.6
-) -> tuple[list[int], float]:
-    """A lane route (segment ids) starting mid-block, long enough for ``goal_m`` [m] plus 20 m, and its start s."""
-    roads = np.flatnonzero((umap.seg_kind == SEG_ROAD) & ~umap.seg_is_entry & (umap.seg_light >= 0))
-    best: tuple[list[int], float, float] = ([], 0.0, -1.0)
-    for _ in range(64):
-        seg = int(rng.choice(roads))
-        s0 = float(rng.uniform(5.0, max(6.0, umap.seg_len[seg] * 0.5)))
-        segs, length = [seg], umap.seg_len[seg] - s0
-        while length < goal_m + 20.0:
-            succ = umap.seg_succ[segs[-1]]
-            if succ[0] < 0:
-                break
-            nxt = int(succ[1] if succ[1] >= 0 and rng.random() > straight_prob else succ[0])
-            segs.append(nxt)
-            length += umap.seg_len[nxt]
-        if length >= goal_m + 20.0:
-            return segs, s0
-        if length > best[2]:
-            best = (segs, s0, length)
-    return best[0], best[1]
 
 
 class StopNetCrowdEnv(gym.Env):
@@ -129,10 +113,12 @@ class StopNetCrowdEnv(gym.Env):
             observation: "kinematics" | "occupancy" | "predicted_occupancy" (see envs.observations).
             predictor: a Predictor or a registered name (required for "predicted_occupancy").
             predictor_kwargs: keyword arguments for ``make_predictor`` when ``predictor`` is a name.
-            data_config: DataConfig or preset name; default the predictor's, else "small".
+            data_config: DataConfig or preset name; default the predictor's, else "small" (a predictor
+                named by ``predictor`` is built for it).
             render_size: (width, height) of rgb_array frames [px].
             render_mode: None or "rgb_array".
-            scenario: a Waymo Scenario TFRecord or AV2 scenario folder to replay (non-reactive).
+            scenario: a Waymo Scenario TFRecord or AV2 scenario folder to replay (non-reactive);
+                default a fresh synthetic crowd every episode.
             goal_distance: route distance to the goal [m] (synthetic map).
             kinematics_agents: agents in the kinematics observation.
             map_grid: intersections per side (default from ``agents``, see ``auto_grid``).
@@ -204,34 +190,16 @@ class StopNetCrowdEnv(gym.Env):
         self.goal_distance = float(goal_distance)
         self.render_mode = render_mode
         self.render_size = tuple(int(v) for v in render_size)
-        self.weights = {"progress": 1.0, "collision": 10.0, "comfort": 0.1, "off_route": 5.0}
-        unknown = set(reward_weights or {}) - set(self.weights)
+        unknown = set(reward_weights or {}) - set(REWARD_WEIGHTS)
         if unknown:
-            raise ConfigError(f"unknown reward_weights {sorted(unknown)}; choose from {sorted(self.weights)}")
-        self.weights.update(reward_weights or {})
-
-        self.log = None
-        if scenario is not None:
-            self.log = self._load_scenario(scenario)
-            if abs(self.sim_dt - self.log.dt) > 1e-6:
-                raise ConfigError(
-                    f"scenario {scenario}: replay steps at the log's {self.log.dt} s; set simulation_frequency={round(1 / self.log.dt)}"
-                )
-            self.umap = None
-            self.static = None
-        else:
-            self.umap = build_map(MapConfig(grid=tuple(map_grid) if map_grid else auto_grid(self.world_config.agents)))
-            self.static = StaticMap(
-                self.umap.road_points,
-                self.umap.road_type,
-                self.umap.road_polyline_id,
-                self.umap.light_xy.astype(np.float32),
-            )
-            self._drivable_world = _polygon_boxes(self.umap.asphalt)
+            raise ConfigError(f"unknown reward_weights {sorted(unknown)}; choose from {sorted(REWARD_WEIGHTS)}")
+        self.weights = {**REWARD_WEIGHTS, **(reward_weights or {})}
+        self._new_background = self._background_source(scenario, map_grid)
         self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
         self.observation_space = observation_space(observation, self.data_config, self.kinematics_agents)
         self._renderer: CrowdRenderer | None = None
-        self.world: CrowdWorld | LogReplay | None = None
+        self.background: Background | None = None
+        self.static: StaticMap | None = None  # the background's, from reset on
         self.ego: EgoVehicle | None = None
         self.predictor_latency_ms = 0.0
         self._overlay: np.ndarray | None = None
@@ -271,103 +239,80 @@ class StopNetCrowdEnv(gym.Env):
             raise ConfigError(f"data_config {cfg} differs from the predictor's data_config {own}")
         return cfg
 
-    @staticmethod
-    def _load_scenario(path) -> object:
-        from stopnet.data import load_logs
+    def _background_source(
+        self, scenario: str | Path | None, map_grid: tuple[int, int] | None
+    ) -> Callable[[np.random.Generator], Background]:
+        """How ``reset`` makes each episode's background: a replay of ``scenario``'s log, else a new crowd.
 
-        logs = load_logs(path)
-        if not logs:
-            raise ConfigError(f"scenario {path}: holds no log to replay")
-        return logs[0]
+        The one place that picks the source: a new kind of scenario is a ``Background`` and a line here.
+        """
+        if scenario is not None:
+            from stopnet.data import load_logs
+
+            logs = load_logs(scenario)
+            if not logs:
+                raise ConfigError(f"scenario {scenario}: holds no log to replay")
+            LogReplay(logs[0], self.sim_dt)  # a ConfigError now, not at reset, if it cannot be replayed
+            return lambda rng: LogReplay(logs[0], self.sim_dt)
+        umap = build_map(MapConfig(grid=tuple(map_grid) if map_grid else auto_grid(self.world_config.agents)))
+        return lambda rng: CrowdWorld(umap, self.world_config, int(rng.integers(2**31)))
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """A new episode: a new background (``_background_source``), the ego at its start, the warm-up."""
         super().reset(seed=seed)
         rng = self.np_random
         self._episode = f"s{seed}" if seed is not None else f"n{getattr(self, '_resets', 0)}"
         self._resets = getattr(self, "_resets", 0) + 1
         self.t = 0.0
         self.steps = 0
+        self._frame = 0
         self.progress_m = 0.0
+        self.step_progress_m = 0.0
         self.crashed = False
         self.collision_with = None
+        self.goal_reached = False
+        self.ran_red_light = False
+        self.off_route = False
         self._overlay = None
-        self._history: deque[Snapshot] = deque(maxlen=self.data_config.history_steps)
-        self._frame = 0
-        if self.log is not None:
-            self.world = LogReplay(self.log, self.sim_dt)
-            xy, heading, speed, length, width = self.world.ego_start()
-            self.static = self.world.static
-            if self._drivable is None:
-                self._drivable_world = _lane_boxes(self.static)
-            self.route = self.world.ego_route()
-            self.route_stops = np.zeros((0, 2))
-            self.ego_id = int(self.log.agent_id[self.log.ego_index])
-            self.ego = EgoVehicle(None, xy, heading, speed)  # no highway-env lanes: the log's map is points
-            self.ego.color = (50, 200, 0)
-            self.ego.LENGTH, self.ego.WIDTH = max(length, 1.0), max(width, 0.5)
-            self.goal = float(_arc_length(self.route)[-1]) if len(self.route) > 1 else 0.0
-        else:
-            self.world = CrowdWorld(self.umap, self.world_config, int(rng.integers(2**31)))
-            segs, s0 = plan_route(self.umap, rng, self.goal_distance)
-            self.route, self.route_stops = self._route_geometry(segs, s0)
-            self.goal = min(self.goal_distance, float(_arc_length(self.route)[-1]) - 5.0)
-            self.ego_id = EGO_ID
-            road = Road(network=self.umap.network, vehicles=[], np_random=rng)
-            xy, h = self.umap.segment_pose(np.array([segs[0]]), np.array([s0]))
-            self.ego = EgoVehicle(road, xy[0], float(h[0]), 0.0)
+        self.background = self._new_background(rng)
+        self.static = self.background.static
+        self._place_ego(self.background.ego_start(rng, self.goal_distance), rng)
+        how = WarmUp(self.sim_dt, self.warmup_steps, self.record_every, self.data_config.history_steps)
+        history = self.background.warm_up(self._ego_obstacle(), self.ego_id, self._ego_state(), how)
+        self._history: deque[Snapshot] = deque(history, maxlen=self.data_config.history_steps)
+        return self._observe(), self._info(dict.fromkeys(self.weights, 0.0))
+
+    def _place_ego(self, start: EgoStart, rng: np.random.Generator) -> None:
+        """The ego vehicle at ``start``, on highway-env's road where the source has one; its route."""
+        road = None if start.network is None else Road(network=start.network, vehicles=[], np_random=rng)
+        self.ego = EgoVehicle(road, start.xy, start.heading, start.speed)
+        if road is not None:
             road.vehicles.append(self.ego)
-            self.ego.color = (50, 200, 0)
-            self.world.populate(keep_clear=self._ego_obstacle())
-        self._cum = _arc_length(self.route)
+        self.ego.color = (50, 200, 0)
+        self.ego.LENGTH, self.ego.WIDTH = start.length, start.width
+        self.ego_id = start.ego_id
+        self.route, self.route_stops, self.goal = start.route, start.route_stops, start.goal_m
+        self._cum = arc_length(self.route)
         self._route_idx = 0
         self._prev_vel = self.ego.velocity.copy()
         self._ego_acc = np.zeros(2)
-        warm = self.warmup_steps if self.log is None else 0
-        for k in range(warm):
-            self.world.step(self.sim_dt, self._ego_obstacle())
-            if k == warm - 1:
-                # A vehicle turning into the standing ego's lane can end the warm-up inside it: a
-                # collision nobody caused at t = 0. It leaves before the last history record.
-                self.world.clear_box(self._ego_box())
-            if (warm - 1 - k) % self.record_every == 0:
-                self._record()
-        if self.log is not None:
-            self._prefill_replay_history()
-        self._record_if_empty()
-        return self._observe(), self._info(
-            {"progress": 0.0, "collision": 0.0, "comfort": 0.0, "off_route": 0.0}, False, False
-        )
 
     def _require_reset(self, what: str) -> None:
-        if self.world is None:
+        if self.background is None:
             raise StopNetError(f"call reset() before {what}()")
 
     def step(self, action):
+        """One policy step: the hooks of the module docstring, in order."""
         self._require_reset("step")
         accel, steer = self._check_action(action)
-        moved_before = self.progress_m
-        red_run = self._simulate(accel, steer)
-        lateral = self._update_progress()
-        off_route = lateral > 8.0
-        rewards = {
-            "progress": float(
-                np.clip((self.progress_m - moved_before) / (10.0 * self.sim_dt * self.frames_per_action), -1.0, 1.0)
-            )
-            * self.weights["progress"],
-            "collision": -self.weights["collision"] if self.crashed else 0.0,
-            "comfort": -self.weights["comfort"]
-            * float((accel / ACCEL_RANGE[1]) ** 2 + (steer / STEER_RANGE[1]) ** 2)
-            / 2,
-            "off_route": -self.weights["off_route"] if off_route else 0.0,
-        }
+        self._simulate(accel, steer)
         self.steps += 1
-        goal = self.progress_m >= self.goal
-        terminated = bool(self.crashed or goal or off_route)
-        truncated = bool(self.t >= self.duration - 1e-9 or (self.log is not None and self.world.done))
+        rewards = self._rewards(accel, steer)
+        terminated = self._is_terminated()
+        truncated = self._is_truncated()
         obs = self._observe()
-        info = self._info(rewards, goal, red_run)
-        info["off_route"] = bool(off_route)
+        info = self._info(rewards)
         return obs, float(sum(rewards.values())), terminated, truncated, info
 
     def render(self):
@@ -377,16 +322,17 @@ class StopNetCrowdEnv(gym.Env):
         self._require_reset("render")
         if self._renderer is None:
             self._renderer = CrowdRenderer(self.render_size, self.data_config.fov_m)
-        boxes, kinds, _, _ = self.world.boxes_kinds()
-        lights = self.world.lights
+        bg = self.background
+        boxes, kinds, _, _ = bg.boxes_kinds()
         overlay_pose = (self.ego.position.copy(), float(self.ego.heading), self.data_config.fov_m)
+        # The synthetic map draws itself; a logged one is drawn from its points.
         road_pts = (
             None
-            if self.umap is not None
+            if bg.map is not None
             else (self.static.road_points, self.static.road_type, self.static.road_polyline_id)
         )
         return self._renderer.render(
-            self.ego.position, self.umap, road_pts, boxes, kinds, self.static.light_xy, lights, self.ego,
+            self.ego.position, bg.map, road_pts, boxes, kinds, self.static.light_xy, bg.lights, self.ego,
             route=self.route, overlay=self._overlay, overlay_pose=overlay_pose,
         )  # fmt: skip
 
@@ -404,19 +350,19 @@ class StopNetCrowdEnv(gym.Env):
     def current_scene(self) -> Scene:
         """The scene-frame Scene now: history of the last history_steps records, no future."""
         self._require_reset("current_scene")
-        hist = [None] * (self.data_config.history_steps - len(self._history)) + list(self._history)
-        return assemble_scene(hist, None, self.ego_id, self.data_config, self.static, self._scene_id(), self._source())
+        return assemble_scene(
+            self._padded_history(), None, self.ego_id, self.data_config, self.static, self._scene_id(), self._source()
+        )
 
     def oracle_scene(self) -> Scene:
-        """``current_scene`` with agent_future from rolling a copy of the crowd forward (ego at constant velocity)."""
+        """``current_scene`` with agent_future from rolling a copy of the background forward (ego at constant velocity)."""
         self._require_reset("oracle_scene")
-        twin = self.world.clone()
+        twin = self.background.clone()
         ego_state = self._ego_state()
         v = ego_state[5:7].astype(np.float64)
         box = self._ego_box()
-        future: list[Snapshot | None] = []
         wanted = {k: i for i, k in enumerate(self.future_steps_idx)}
-        future = [None] * len(wanted)
+        future: list[Snapshot | None] = [None] * len(wanted)
         for k in range(1, max(self.future_steps_idx) + 1):
             box = box.copy()
             box[:2] += v * self.sim_dt
@@ -425,12 +371,11 @@ class StopNetCrowdEnv(gym.Env):
                 st = ego_state.copy()
                 st[:2] = box[:2]
                 st[7:9] = 0.0
-                future[wanted[k]] = _with_ego(twin.snapshot(), self.ego_id, st)
-            if isinstance(twin, LogReplay) and twin.done and k < max(self.future_steps_idx):
+                future[wanted[k]] = twin.snapshot().with_ego(self.ego_id, st)
+            if twin.done and k < max(self.future_steps_idx):
                 break
-        hist = [None] * (self.data_config.history_steps - len(self._history)) + list(self._history)
         return assemble_scene(
-            hist, future, self.ego_id, self.data_config, self.static, self._scene_id(), self._source()
+            self._padded_history(), future, self.ego_id, self.data_config, self.static, self._scene_id(), self._source()
         )
 
     def ego_route(self) -> np.ndarray:
@@ -444,6 +389,7 @@ class StopNetCrowdEnv(gym.Env):
 
     # ------------------------------------------------------------------ step hooks
     def _check_action(self, action) -> tuple[float, float]:
+        """(acceleration [m/s^2], steering [rad]) of a normalised action; ActionError when it is not one."""
         try:
             a = np.asarray(action, np.float64)
         except (TypeError, ValueError) as e:
@@ -458,9 +404,14 @@ class StopNetCrowdEnv(gym.Env):
             )
         return hw_utils.lmap(a[0], [-1, 1], list(ACCEL_RANGE)), hw_utils.lmap(a[1], [-1, 1], list(STEER_RANGE))
 
-    def _simulate(self, accel: float, steer: float) -> bool:
-        """Run frames_per_action sim steps; return whether the ego ran a red light."""
+    def _simulate(self, accel: float, steer: float) -> None:
+        """Run frames_per_action sim steps of the ego and the background, then update the route progress.
+
+        Records history every ``record_every`` frames and sets ``crashed`` / ``collision_with``,
+        ``ran_red_light``, ``step_progress_m`` [m], ``off_route`` and ``goal_reached``.
+        """
         red_run = False
+        progress_before = self.progress_m
         s_prev = self._route_progress_estimate()
         for _ in range(self.frames_per_action):
             self.ego.act({"acceleration": accel, "steering": steer})
@@ -469,7 +420,7 @@ class StopNetCrowdEnv(gym.Env):
             vel = self.ego.velocity.copy()
             self._ego_acc = (vel - self._prev_vel) / self.sim_dt
             self._prev_vel = vel
-            self.world.step(self.sim_dt, self._ego_seen())
+            self.background.step(self.sim_dt, self._ego_seen())
             self.t += self.sim_dt
             self._frame += 1
             if self._frame % self.record_every == 0:
@@ -479,10 +430,68 @@ class StopNetCrowdEnv(gym.Env):
             s_now = self._route_progress_estimate()
             red_run |= self._ran_red(s_prev, s_now)
             s_prev = s_now
-        return red_run
+        self.ran_red_light = red_run
+        self.off_route = self._update_progress() > OFF_ROUTE_M
+        self.step_progress_m = self.progress_m - progress_before
+        self.goal_reached = self.progress_m >= self.goal
 
+    def _rewards(self, accel: float, steer: float) -> dict[str, float]:
+        """The named, weighted reward terms of the last step (their sum is the reward; also in info)."""
+        w = self.weights
+        progress = self.step_progress_m / (PROGRESS_SPEED * self.sim_dt * self.frames_per_action)
+        return {
+            "progress": float(np.clip(progress, -1.0, 1.0)) * w["progress"],
+            "collision": -w["collision"] if self.crashed else 0.0,
+            "comfort": -w["comfort"] * float((accel / ACCEL_RANGE[1]) ** 2 + (steer / STEER_RANGE[1]) ** 2) / 2,
+            "off_route": -w["off_route"] if self.off_route else 0.0,
+        }
+
+    def _is_terminated(self) -> bool:
+        """A collision, the goal reached, or the ego off its route."""
+        return bool(self.crashed or self.goal_reached or self.off_route)
+
+    def _is_truncated(self) -> bool:
+        """The episode's duration is up, or the background has no further step (the end of a log)."""
+        return bool(self.t >= self.duration - 1e-9 or self.background.done)
+
+    def _observe(self) -> np.ndarray:
+        """The observation of ``observation_mode`` now (see ``envs.observations``)."""
+        if self.observation_mode == "kinematics":
+            snap = self._history[-1]
+            return kinematics(snap.ids, snap.kinds, snap.states, self.ego_id, self.data_config, self.kinematics_agents)
+        scene = self.current_scene()
+        if self._drivable is None:
+            self._drivable = DrivableRaster(self.background.drivable_boxes())
+        road = self._drivable.sample(self.ego.position, float(self.ego.heading), self.data_config.occupancy_grid)
+        predicted = None
+        if self.observation_mode == "predicted_occupancy":
+            predicted = self._predict(scene)
+        return occupancy_image(scene, self.data_config, road, predicted)
+
+    def _info(self, rewards: dict[str, float]) -> dict:
+        """What happened (collision, progress, speed, the reward terms, ...); "off_route" once a step has run."""
+        info = {
+            "collision": bool(self.crashed),
+            "collision_with": self.collision_with,
+            "progress_m": float(self.progress_m),
+            "goal_m": float(self.goal),
+            "ego_speed": float(self.ego.speed),
+            "rewards": rewards,
+            "goal_reached": bool(self.goal_reached),
+            "red_light_violation": bool(self.ran_red_light),
+            "time_s": float(self.t),
+            "agents": int(len(self._history[-1].ids) - 1) if self._history else 0,
+            "agent_collisions": int(len(self.background.collision_pairs())),
+        }
+        if self.predictor is not None and self.timing_in_info:
+            info["predictor_latency_ms"] = float(self.predictor_latency_ms)
+        if self.steps:
+            info["off_route"] = bool(self.off_route)
+        return info
+
+    # ------------------------------------------------------------------ collisions, lights, route progress
     def _check_collision(self) -> None:
-        boxes, kinds, ids, _ = self.world.boxes_kinds()
+        boxes, kinds, ids, _ = self.background.boxes_kinds()
         if len(boxes) == 0:
             return
         ego = self._ego_box()
@@ -503,12 +512,13 @@ class StopNetCrowdEnv(gym.Env):
         return float(self._project(self.ego.position)[0])
 
     def _ran_red(self, s_before: float, s_after: float) -> bool:
-        if self.umap is None or len(self.route_stops) == 0:
+        """Whether the ego crossed a stop line of its route at red between arc lengths ``s_before`` and ``s_after`` [m]."""
+        if len(self.route_stops) == 0:
             return False
         crossed = (self.route_stops[:, 0] > s_before) & (self.route_stops[:, 0] <= s_after)
         if not crossed.any():
             return False
-        groups = self.world.group_states()
+        groups = self.background.group_states()
         return bool((groups[self.route_stops[crossed, 1].astype(np.int64)] == int(LightState.RED)).any())
 
     def _project(self, xy: np.ndarray) -> tuple[float, float, int]:
@@ -527,12 +537,13 @@ class StopNetCrowdEnv(gym.Env):
         return float(self._cum[lo + k] + t[k] * np.sqrt(seg_len2[k])), float(dist[k]), lo + k
 
     def _update_progress(self) -> float:
+        """Advance ``progress_m`` (never backwards); the lateral distance [m] from the route."""
         s, lateral, idx = self._project(self.ego.position)
         self._route_idx = idx
         self.progress_m = max(self.progress_m, s)
         return lateral
 
-    # ------------------------------------------------------------------ state, history, observation
+    # ------------------------------------------------------------------ ego state, history, prediction
     def _ego_box(self) -> np.ndarray:
         return np.array([*self.ego.position, self.ego.heading, self.ego.LENGTH, self.ego.WIDTH], np.float64)
 
@@ -547,6 +558,7 @@ class StopNetCrowdEnv(gym.Env):
         return EgoObstacle(ego.box, ego.velocity, self.crowd_reaction)
 
     def _ego_state(self) -> np.ndarray:
+        """float32 [9] the ego's state row (``stopnet.scene`` columns, world frame)."""
         h = float(hw_utils.wrap_to_pi(self.ego.heading))
         v = self.ego.velocity
         return np.array(
@@ -554,50 +566,20 @@ class StopNetCrowdEnv(gym.Env):
         )
 
     def _record(self) -> None:
-        self._history.append(_with_ego(self.world.snapshot(), self.ego_id, self._ego_state()))
+        self._history.append(self.background.snapshot().with_ego(self.ego_id, self._ego_state()))
 
-    def _record_if_empty(self) -> None:
-        if not self._history:
-            self._record()
-
-    def _prefill_replay_history(self) -> None:
-        """For log replay: the logged past before the start, with the ego at its logged states."""
-        log, e = self.log, self.log.ego_index
-        start = self.world.index
-        for k in range(self.data_config.history_steps - 1, -1, -1):
-            i = start - k * self.record_every
-            if i < 0:
-                continue
-            replay = LogReplay(log, self.sim_dt)
-            replay.index = i
-            snap = replay.snapshot()
-            if log.valid[e, i]:
-                snap = _with_ego(snap, self.ego_id, log.states[e, i])
-            elif k > 0:
-                continue
-            self._history.append(snap)
-        self._history[-1] = _with_ego(self.world.snapshot(), self.ego_id, self._ego_state())
+    def _padded_history(self) -> list[Snapshot | None]:
+        """history_steps snapshots, oldest first, None where the episode has not recorded that far back."""
+        return [None] * (self.data_config.history_steps - len(self._history)) + list(self._history)
 
     def _scene_id(self) -> str:
         return f"crowd-{self._source()}-e{self._episode}-t{self.t:.1f}"
 
     def _source(self) -> str:
-        return "sim" if self.log is None else f"replay-{self.log.source}"
-
-    def _observe(self) -> np.ndarray:
-        if self.observation_mode == "kinematics":
-            snap = self._history[-1]
-            return kinematics(snap.ids, snap.kinds, snap.states, self.ego_id, self.data_config, self.kinematics_agents)
-        scene = self.current_scene()
-        if self._drivable is None:
-            self._drivable = DrivableRaster(self._drivable_world)
-        road = self._drivable.sample(self.ego.position, float(self.ego.heading), self.data_config.occupancy_grid)
-        predicted = None
-        if self.observation_mode == "predicted_occupancy":
-            predicted = self._predict(scene)
-        return occupancy_image(scene, self.data_config, road, predicted)
+        return self.background.source
 
     def _predict(self, scene: Scene) -> np.ndarray:
+        """float [C, T, H, W] predicted occupancy for the observation (rendered from trajectories if need be)."""
         cfg = self.data_config
         name = getattr(self.predictor, "name", type(self.predictor).__name__)
         inp = self.oracle_scene() if name == "oracle" else scene
@@ -611,75 +593,3 @@ class StopNetCrowdEnv(gym.Env):
             occ = trajectories_to_occupancy(inp, pred.trajectories, pred.probabilities, cfg, stddevs=pred.stddevs)
         self._overlay = occ.max(axis=1)
         return occ
-
-    def _info(self, rewards: dict[str, float], goal: bool, red_run: bool) -> dict:
-        info = {
-            "collision": bool(self.crashed),
-            "collision_with": self.collision_with,
-            "progress_m": float(self.progress_m),
-            "goal_m": float(self.goal),
-            "ego_speed": float(self.ego.speed),
-            "rewards": rewards,
-            "goal_reached": bool(goal),
-            "red_light_violation": bool(red_run),
-            "time_s": float(self.t),
-            "agents": int(len(self._history[-1].ids) - 1) if self._history else 0,
-            "agent_collisions": int(len(self.world.collision_pairs())),
-        }
-        if self.predictor is not None and self.timing_in_info:
-            info["predictor_latency_ms"] = float(self.predictor_latency_ms)
-        return info
-
-    def _route_geometry(self, segs: list[int], s0: float) -> tuple[np.ndarray, np.ndarray]:
-        """(route polyline [P, 2] from the ego start, stop lines [(arc length, light group)] along it)."""
-        um = self.umap
-        full = um.route_polyline(segs)
-        cum = _arc_length(full)
-        start = int(np.searchsorted(cum, s0))
-        route = full[start:]
-        stops, base = [], 0.0
-        for seg in segs:
-            if um.seg_light[seg] >= 0:
-                stops.append((base + um.seg_stop_s[seg] - s0, um.seg_light[seg]))
-            base += um.seg_len[seg]
-        return route, np.array(stops, np.float64).reshape(-1, 2)
-
-
-def _with_ego(snap: Snapshot, ego_id: int, state: np.ndarray) -> Snapshot:
-    keep = snap.ids != ego_id
-    ids, kinds, states = ego_snapshot_row(ego_id, state)
-    return Snapshot(
-        np.r_[snap.ids[keep], ids],
-        np.r_[snap.kinds[keep], kinds],
-        np.concatenate([snap.states[keep], states]),
-        snap.light_state,
-    )
-
-
-def _arc_length(line: np.ndarray) -> np.ndarray:
-    """float64 [P] cumulative length along a polyline [P, 2]."""
-    if len(line) == 0:
-        return np.zeros(1)
-    return np.r_[0.0, np.cumsum(np.hypot(*np.diff(line, axis=0).T))]
-
-
-def _polygon_boxes(polys: list[np.ndarray]) -> np.ndarray:
-    """[n, 5] oriented boxes of rectangles given by their 4 corners in order."""
-    out = []
-    for p in polys:
-        a, b = p[1] - p[0], p[2] - p[1]
-        out.append([*p.mean(0), np.arctan2(a[1], a[0]), np.hypot(*a), np.hypot(*b)])
-    return np.array(out, np.float64).reshape(-1, 5)
-
-
-def _lane_boxes(static: StaticMap) -> np.ndarray:
-    """[n, 5] drivable-area boxes around every lane-centre point of a logged map (4 m wide)."""
-    from stopnet.types import RoadType
-
-    pts, pid = static.road_points.astype(np.float64), static.road_polyline_id
-    lane = static.road_type == int(RoadType.LANE_CENTER)
-    p, q = pts[:-1], pts[1:]
-    ok = lane[:-1] & lane[1:] & (pid[:-1] == pid[1:])
-    d = q[ok] - p[ok]
-    length = np.hypot(*d.T)
-    return np.column_stack([(p[ok] + q[ok]) / 2, np.arctan2(d[:, 1], d[:, 0]), length + 0.5, np.full(ok.sum(), 4.0)])

@@ -36,6 +36,16 @@ class Snapshot:
     states: np.ndarray
     light_state: np.ndarray
 
+    def with_ego(self, ego_id: int, state: np.ndarray) -> Snapshot:
+        """This instant with the ego (a vehicle) in state ``state`` [9] under ``ego_id`` as its last row."""
+        keep = self.ids != ego_id
+        return Snapshot(
+            np.r_[self.ids[keep], np.array([ego_id], np.int64)],
+            np.r_[self.kinds[keep], np.array([int(AgentType.VEHICLE)], np.int8)],
+            np.concatenate([self.states[keep], state.reshape(1, 9).astype(np.float32)]),
+            self.light_state,
+        )
+
 
 @dataclass(frozen=True)
 class StaticMap:
@@ -138,12 +148,3 @@ def assemble_scene(
         meta=SceneMeta(scene_id, source, config.history_dt, tuple(config.future_times), frame="world", has_ego=True),
     )
     return to_scene_frame(scene).validate()
-
-
-def ego_snapshot_row(ego_id: int, state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(ids [1], kinds [1], states [1, 9]) of the ego, to append to a snapshot's agents."""
-    return (
-        np.array([ego_id], np.int64),
-        np.array([int(AgentType.VEHICLE)], np.int8),
-        state.reshape(1, 9).astype(np.float32),
-    )

@@ -31,7 +31,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from envs.world import CROWD_REACTIONS
+from envs.background import CROWD_REACTIONS
 from eval.closed_loop_bench import benchmark_summary, latency_benchmark
 from eval.closed_loop_episode import PLANNER_FACTORIES, EpisodeSpec, build_predictor, run_episode
 from eval.closed_loop_report import benchmark_table, plot_latency, plot_outcomes, summarise, table, write_csv

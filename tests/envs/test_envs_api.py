@@ -11,6 +11,7 @@ from gymnasium.utils.env_checker import check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import envs
+import envs.crowd_env
 from envs.crowd_env import ActionError
 from envs.scene_builder import FOV_MARGIN_M
 from stopnet.errors import ConfigError, PredictionError
@@ -146,7 +147,7 @@ def test_collision_with_a_pedestrian_is_reported():
     env = make(agents=10, pedestrian_share=1.0, cyclist_share=0.0)
     env.reset(seed=0)
     u = env.unwrapped
-    w = u.world
+    w = u.background
     k = int(np.flatnonzero(w.alive)[0])
     ahead = u.ego.position + 3.0 * np.array([np.cos(u.ego.heading), np.sin(u.ego.heading)])
     w.pos[k] = ahead
@@ -225,9 +226,51 @@ def test_non_reactive_crowd_ignores_the_ego():
             hit |= bool(info["collision"])
             if term or trunc:
                 break
-        return u.world.snapshot().states[:, :2].copy(), hit
+        return u.background.snapshot().states[:, :2].copy(), hit
 
     xy_r, hit_r = run("all")
     xy_n, _ = run("none")
     assert not hit_r
     assert xy_r.shape != xy_n.shape or not np.allclose(xy_r, xy_n)
+
+
+def background_members() -> set[str]:
+    """The names ``envs.background.Background`` asks of an implementation."""
+    from envs.background import Background
+
+    return {n for n in vars(Background) if not n.startswith("_")} | set(Background.__annotations__)
+
+
+def test_the_crowd_implements_the_background_protocol():
+    env = make(agents=10)
+    env.reset(seed=0)
+    bg = env.unwrapped.background
+    missing = sorted(n for n in background_members() if not hasattr(bg, n))
+    assert missing == []
+    assert bg.source == "sim" and bg.map is not None and not bg.done
+    twin = bg.clone()
+    twin.step(0.1, None, spawn=False)
+    assert twin.time > bg.time and twin.map is bg.map  # an independent copy sharing the map
+
+
+class ShortEnv(envs.crowd_env.StopNetCrowdEnv):
+    """A scenario variant made by overriding step hooks only (as highway-env envs do)."""
+
+    def _rewards(self, accel: float, steer: float) -> dict[str, float]:
+        return {**super()._rewards(accel, steer), "alive": 0.5}
+
+    def _is_truncated(self) -> bool:
+        return self.steps >= 2  # policy steps so far, this one included
+
+
+def test_step_is_made_of_overridable_hooks():
+    env = ShortEnv(agents=10)
+    _, info = env.reset(seed=0)
+    assert "off_route" not in info and set(info["rewards"]) == {"progress", "collision", "comfort", "off_route"}
+    a = env.control_to_action(1.0, 0.0)
+    _, r, terminated, truncated, info = env.step(a)
+    assert not truncated and info["rewards"]["alive"] == 0.5
+    assert r == pytest.approx(sum(info["rewards"].values()))
+    assert "off_route" in info
+    _, _, _, truncated, _ = env.step(a)
+    assert truncated

@@ -77,7 +77,7 @@ def test_womd_replay_runs_through_the_real_scene(shared_data):
     env = gym.make("StopNetCrowd-v0", scenario=str(path), observation="occupancy")
     obs, info = env.reset(seed=0)
     u = env.unwrapped
-    assert u.log.num_agents == 257
+    assert u.background.log.num_agents == 257 and u.background.source == "replay-womd"
     scene = u.current_scene()
     scene.validate()
     assert scene.agent_history_valid[scene.ego_index].all()
@@ -97,3 +97,24 @@ def test_replay_rejects_a_simulation_frequency_other_than_the_logs(shared_data):
         pytest.skip(f"{path} missing")
     with pytest.raises(ConfigError, match="simulation_frequency=10"):
         gym.make("StopNetCrowd-v0", scenario=str(path), simulation_frequency=20)
+
+
+def test_log_replay_implements_the_background_protocol(shared_data):
+    from envs.background import Background, WarmUp
+    from envs.replay import LogReplay
+    from stopnet.data import load_logs
+
+    path = shared_data / WOMD
+    if not path.exists():
+        pytest.skip(f"{path} missing")
+    bg = LogReplay(load_logs(path)[0], 0.1)
+    members = {n for n in vars(Background) if not n.startswith("_")} | set(Background.__annotations__)
+    assert sorted(n for n in members if not hasattr(bg, n)) == []
+    start = bg.ego_start(np.random.default_rng(0), 100.0)
+    assert start.network is None and len(start.route) > 1 and start.route_stops.shape == (0, 2)
+    history = bg.warm_up(None, start.ego_id, np.zeros(9, np.float32), WarmUp(0.1, 30, 1, 11))
+    assert len(history) == 11 and all(start.ego_id in snap.ids for snap in history)
+    np.testing.assert_array_equal(history[-1].states[-1], 0.0)  # now: the env's ego state
+    twin = bg.clone()
+    twin.step(0.1)
+    assert twin.index == bg.index + 1 and bg.group_states().size == 0
