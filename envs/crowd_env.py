@@ -8,7 +8,8 @@ small overridable hooks, like highway-env's AbstractEnv::
 
     _simulate -> _rewards -> _is_terminated -> _is_truncated -> _observe, _info
 
-Observations are built from the Scene cut around the ego (``current_scene``). See
+Observations are built from the Scene cut around the ego (``current_scene``); a predictor that
+reads the future (the oracle) gets ``oracle_scene`` instead (``scene_for``). See
 ``StopNetCrowdEnv.__init__`` for every keyword argument of ``gymnasium.make``.
 """
 
@@ -39,7 +40,7 @@ from envs.world import CrowdWorld, WorldConfig
 from stopnet.config import DataConfig, data_preset
 from stopnet.errors import ConfigError, StopNetError
 from stopnet.occupancy import trajectories_to_occupancy
-from stopnet.prediction import Predictor, make_predictor
+from stopnet.prediction import Predictor, make_predictor, needs_future
 from stopnet.scene import Scene
 from stopnet.types import AGENT_TYPE_NAMES, LightState
 
@@ -214,16 +215,17 @@ class StopNetCrowdEnv(gym.Env):
 
     @staticmethod
     def _resolve_predictor(predictor, kwargs: dict, data_config) -> Predictor | None:
-        if predictor is None or not isinstance(predictor, str):
+        """The Predictor object, or one built by name for ``data_config`` (None: the predictor's own)."""
+        if not isinstance(predictor, str):
             if predictor is not None and not callable(getattr(predictor, "predict", None)):
                 raise ConfigError(
                     f"predictor must be None, a registered name or an object with predict(scene), got {type(predictor).__name__}"
                 )
             return predictor
         kw = dict(kwargs)
-        if predictor in ("constant_velocity", "oracle") and "data_config" not in kw:
-            kw["data_config"] = data_config if data_config is not None else "small"
         try:
+            if "data_config" not in kw:
+                kw["data_config"] = data_preset(data_config) if isinstance(data_config, str) else data_config
             return make_predictor(predictor, **kw)
         except StopNetError as e:
             raise ConfigError(f"predictor {predictor!r}: {e}") from e
@@ -377,6 +379,12 @@ class StopNetCrowdEnv(gym.Env):
         return assemble_scene(
             self._padded_history(), future, self.ego_id, self.data_config, self.static, self._scene_id(), self._source()
         )
+
+    def scene_for(self, predictor: Predictor, scene: Scene | None = None) -> Scene:
+        """The scene ``predictor`` reads now: ``oracle_scene()`` if it needs the future, else ``scene`` (default ``current_scene()``)."""
+        if needs_future(predictor):
+            return self.oracle_scene()
+        return scene if scene is not None else self.current_scene()
 
     def ego_route(self) -> np.ndarray:
         """float32 [P, 2] the ego's route polyline in the current scene frame, from 10 m behind the ego on."""
@@ -582,7 +590,7 @@ class StopNetCrowdEnv(gym.Env):
         """float [C, T, H, W] predicted occupancy for the observation (rendered from trajectories if need be)."""
         cfg = self.data_config
         name = getattr(self.predictor, "name", type(self.predictor).__name__)
-        inp = self.oracle_scene() if name == "oracle" else scene
+        inp = self.scene_for(self.predictor, scene)
         t0 = time.perf_counter()
         pred = self.predictor.predict(inp)
         self.predictor_latency_ms = (time.perf_counter() - t0) * 1e3

@@ -108,17 +108,14 @@ def build_predictor(
     device: str = "cpu",
     trajectory_classes: tuple[str, ...] = (),
 ) -> Predictor:
-    """A predictor by name, cached per process (loading a model once per worker)."""
+    """A predictor by name for ``data_config`` (None: its own), cached per process (a model loads once per worker).
+
+    ``model``, ``device`` and ``trajectory_classes`` are the learned (``stopnet``) predictor's options.
+    """
     key = (name, model, device, data_config, tuple(trajectory_classes))
     if key not in _PREDICTORS:
-        if name == "stopnet":
-            _PREDICTORS[key] = make_predictor(
-                "stopnet", model=model, device=device, data_config=data_config, trajectory_classes=trajectory_classes
-            )
-        elif name in ("constant_velocity", "oracle"):
-            _PREDICTORS[key] = make_predictor(name, data_config=data_config)
-        else:
-            _PREDICTORS[key] = make_predictor(name)
+        options = dict(model=model, device=device, trajectory_classes=trajectory_classes) if name == "stopnet" else {}
+        _PREDICTORS[key] = make_predictor(name, data_config=data_config, **options)
     return _PREDICTORS[key]
 
 
@@ -276,7 +273,7 @@ def _run(spec: EpisodeSpec) -> dict:
                 plan_ms.append((time.perf_counter() - t0) * 1e3)
             else:
                 if predictor is not None:
-                    inp = u.oracle_scene() if spec.predictor == "oracle" else scene
+                    inp = u.scene_for(predictor, scene)  # the oracle reads the rolled-forward future
                     t0 = time.perf_counter()
                     prediction = predictor.predict(inp)  # output occupancy leaves the ego out
                     pred_ms.append((time.perf_counter() - t0) * 1e3)

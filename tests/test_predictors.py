@@ -92,3 +92,11 @@ def test_stopnet_predictor_occupancy_is_c_contiguous_on_both_paths():
     a, b = reference.predict(scene), fast.predict(scene)
     assert a.occupancy.shape == b.occupancy.shape
     assert a.occupancy.flags.c_contiguous and b.occupancy.flags.c_contiguous
+
+
+def test_only_the_oracle_needs_the_future_and_none_means_the_small_preset():
+    from stopnet.prediction import needs_future
+
+    oracle, cv = make_predictor("oracle", data_config=None), make_predictor("constant_velocity", data_config=None)
+    assert needs_future(oracle) and not needs_future(cv)
+    assert oracle.data_config == cv.data_config == data_preset("small")

@@ -23,9 +23,13 @@ from stopnet.occupancy import trajectories_to_occupancy
 from stopnet.prediction import Prediction, register_predictor
 from stopnet.scene import VX, VY, Scene, X, Y
 
+DEFAULT_PRESET = "small"  # the data config of the rule-based predictors when none is given
 
-def resolve_data_config(config: DataConfig | str) -> DataConfig:
-    """A DataConfig, or the preset of that name (ConfigError if unknown)."""
+
+def resolve_data_config(config: DataConfig | str | None) -> DataConfig:
+    """A DataConfig, the preset of that name (ConfigError if unknown), or for None the "small" preset."""
+    if config is None:
+        return data_preset(DEFAULT_PRESET)
     return data_preset(config) if isinstance(config, str) else config
 
 
@@ -62,11 +66,11 @@ class ConstantVelocityPredictor:
     """Constant-velocity trajectories and their rendered occupancy (see the module docstring).
 
     Attributes:
-        data_config: DataConfig or preset name; gives the occupancy grid and classes.
+        data_config: DataConfig or preset name (None: "small"); gives the occupancy grid and classes.
         stddev_growth_mps: growth of the waypoint standard deviation with the horizon [m/s].
     """
 
-    data_config: DataConfig | str = "small"
+    data_config: DataConfig | str | None = DEFAULT_PRESET
     stddev_growth_mps: float = 0.5  # [m/s]
     name: ClassVar[str] = "constant_velocity"
 

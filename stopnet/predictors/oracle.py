@@ -1,7 +1,8 @@
 """The ground-truth oracle: predicts exactly the scene's own future (an upper bound for planners).
 
-Use it on scenes whose ``agent_future`` holds the truth (e.g. ``env.oracle_scene()`` or logged
-data). Trajectories (K = 1, probability 1, standard deviation 0): ``agent_future`` where valid,
+It declares ``needs_future = True``, so the env and the closed-loop harness hand it scenes whose
+``agent_future`` holds the truth (``env.scene_for(oracle)`` is ``env.oracle_scene()``); logged data
+works too. Trajectories (K = 1, probability 1, standard deviation 0): ``agent_future`` where valid,
 the constant-velocity extrapolation where not. Occupancy: ``stopnet.occupancy.future_occupancy``,
 the ground-truth boxes (including agents not observed at t = 0), as float32.
 """
@@ -17,7 +18,12 @@ import numpy as np
 from stopnet.config import DataConfig
 from stopnet.occupancy import future_occupancy
 from stopnet.prediction import Prediction, register_predictor
-from stopnet.predictors.constant_velocity import constant_velocity_positions, require_scene_frame, resolve_data_config
+from stopnet.predictors.constant_velocity import (
+    DEFAULT_PRESET,
+    constant_velocity_positions,
+    require_scene_frame,
+    resolve_data_config,
+)
 from stopnet.scene import Scene
 
 
@@ -27,11 +33,13 @@ class OraclePredictor:
     """Ground-truth future as the prediction (see the module docstring).
 
     Attributes:
-        data_config: DataConfig or preset name; gives the occupancy grid and classes.
+        data_config: DataConfig or preset name (None: "small"); gives the occupancy grid and classes.
+        needs_future: callers hand it scenes with the true future (``stopnet.prediction.needs_future``).
     """
 
-    data_config: DataConfig | str = "small"
+    data_config: DataConfig | str | None = DEFAULT_PRESET
     name: ClassVar[str] = "oracle"
+    needs_future: ClassVar[bool] = True
 
     def __post_init__(self) -> None:
         self.data_config = resolve_data_config(self.data_config)

@@ -15,7 +15,7 @@ import envs.crowd_env
 from envs.crowd_env import ActionError
 from envs.scene_builder import FOV_MARGIN_M
 from stopnet.errors import ConfigError, PredictionError
-from stopnet.prediction import Prediction
+from stopnet.prediction import Prediction, make_predictor
 from stopnet.scene import X, Y
 from stopnet.types import AgentType
 
@@ -274,3 +274,14 @@ def test_step_is_made_of_overridable_hooks():
     assert "off_route" in info
     _, _, _, truncated, _ = env.step(a)
     assert truncated
+
+
+def test_scene_for_hands_the_oracle_the_future_and_others_the_present():
+    env = make(agents=30, observation="predicted_occupancy", predictor="oracle", timing_in_info=False)
+    env.reset(seed=1)
+    u = env.unwrapped
+    assert u.scene_for(u.predictor).agent_future_valid.any()
+    cv = make_predictor("constant_velocity", data_config=u.data_config)
+    now = u.current_scene()
+    assert u.scene_for(cv, now) is now
+    assert not u.scene_for(cv).agent_future_valid.any()

@@ -181,3 +181,14 @@ def test_crowd_reaction_reaches_the_env_and_the_results(tmp_path, flags, reactio
     assert u.oracle_scene().agent_future_valid.any()
     closed_loop.main(TINY + ["--configs", "no_prediction", "--episodes", "1", *flags, "--out", str(tmp_path / "cl")])
     assert _read(tmp_path / "cl")["settings"]["crowd_reaction"] == reaction
+
+
+def test_build_predictor_hands_every_predictor_the_data_config():
+    from stopnet.config import DataConfig
+    from stopnet.prediction import needs_future
+
+    cfg = DataConfig(fov_m=40.0, num_pillars=10, occupancy_size=40, future_times=(1.0, 2.0))
+    for name in ("constant_velocity", "oracle"):
+        p = closed_loop_episode.build_predictor(name, cfg)
+        assert p.data_config == cfg and needs_future(p) == (name == "oracle")
+        assert closed_loop_episode.build_predictor(name, cfg) is p  # cached
