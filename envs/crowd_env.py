@@ -35,7 +35,7 @@ from envs.rendering import CrowdRenderer
 from envs.replay import LogReplay
 from envs.route import arc_length
 from envs.scene_builder import Snapshot, StaticMap, assemble_scene
-from envs.urban_map import MapConfig, build_map
+from envs.urban_map import MapConfig, auto_grid, build_map
 from envs.world import CrowdWorld, WorldConfig
 from stopnet.config import DataConfig, data_preset
 from stopnet.errors import ConfigError, StopNetError
@@ -65,12 +65,6 @@ class EgoVehicle(Vehicle):
 
     def on_state_update(self) -> None:
         pass
-
-
-def auto_grid(agents: int) -> tuple[int, int]:
-    """Intersections per side so that the density stays urban: 3 x 3 up to 405 agents, 5 x 5 at 1,000, at most 7 x 7."""
-    side = int(np.clip(np.ceil(np.sqrt(max(agents, 1) / 45.0)), 3, 7))
-    return (side, side)
 
 
 class StopNetCrowdEnv(gym.Env):

@@ -13,9 +13,8 @@ import dataclasses
 
 import numpy as np
 
-from envs.crowd_env import auto_grid
 from envs.scene_builder import Snapshot, StaticMap, assemble_scene
-from envs.urban_map import MapConfig, build_map
+from envs.urban_map import MapConfig, auto_grid, build_map
 from envs.world import VEH, CrowdWorld, WorldConfig
 from stopnet.config import DataConfig
 from stopnet.errors import ConfigError

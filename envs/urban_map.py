@@ -91,6 +91,12 @@ class MapConfig:
         return self.road_half_m + self.sidewalk_m / 2
 
 
+def auto_grid(agents: int) -> tuple[int, int]:
+    """Intersections per side so that the density stays urban: 3 x 3 up to 405 agents, 5 x 5 at 1,000, at most 7 x 7."""
+    side = int(np.clip(np.ceil(np.sqrt(max(agents, 1) / 45.0)), 3, 7))
+    return (side, side)
+
+
 def _right(u: np.ndarray) -> np.ndarray:
     return np.array([u[1], -u[0]])
 
