@@ -1,4 +1,4 @@
-"""Shared fixtures: hand-built scenes and the path of the shared real data."""
+"""Shared fixtures: hand-built scenes, random scenes with a map, and the path of the shared real data."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from stopnet.config import DataConfig
 from stopnet.paths import shared_data_dir
 from stopnet.scene import Scene, SceneMeta, empty_map
 from stopnet.types import AgentType
@@ -83,3 +84,64 @@ def shared_data() -> Path:
     if not SHARED_DATA.is_dir():
         pytest.skip(f"shared data folder {SHARED_DATA} not present (set STOPNET_SHARED_DATA)")
     return SHARED_DATA
+
+
+def random_scene(num_agents: int, cfg: DataConfig, seed: int = 0, num_polylines: int = 6, num_lights: int = 2) -> Scene:
+    """A scene-frame scene: agents scattered over the FOV moving straight, polylines and lights."""
+    rng = np.random.default_rng(seed)
+    A, H, T = num_agents, cfg.history_steps, cfg.future_steps
+    half = cfg.fov_m / 2 * 0.8
+    pos = rng.uniform(-half, half, (A, 2)).astype(np.float32)
+    pos[0] = 0.0
+    heading = rng.uniform(-np.pi, np.pi, A).astype(np.float32)
+    heading[0] = 0.0
+    speed = rng.uniform(0, 8, A).astype(np.float32)
+    types = rng.choice([AgentType.VEHICLE, AgentType.PEDESTRIAN, AgentType.CYCLIST], A).astype(np.int8)
+    types[0] = AgentType.VEHICLE
+    vel = np.stack([np.cos(heading), np.sin(heading)], -1) * speed[:, None]
+    t_hist = (np.arange(H) - (H - 1)) * cfg.history_dt
+    hist = np.zeros((A, H, 9), np.float32)
+    hist[..., :2] = pos[:, None] + vel[:, None] * t_hist[None, :, None]
+    hist[..., 2] = heading[:, None]
+    hist[..., 3] = np.where(types == AgentType.PEDESTRIAN, 0.6, 4.5)[:, None]
+    hist[..., 4] = np.where(types == AgentType.PEDESTRIAN, 0.6, 2.0)[:, None]
+    hist[..., 5:7] = vel[:, None]
+    hvalid = np.ones((A, H), bool)
+    hvalid[1:, :2] = rng.random((A - 1, 2)) > 0.3  # some agents appear late
+    fut = np.zeros((A, T, 3), np.float32)
+    fut[..., :2] = pos[:, None] + vel[:, None] * np.asarray(cfg.future_times)[None, :, None]
+    fut[..., 2] = heading[:, None]
+    pts, ids, rtypes = [], [], []
+    for p in range(num_polylines):
+        n = int(rng.integers(5, 40))
+        start = rng.uniform(-half, half, 2)
+        d = rng.normal(size=2)
+        d /= np.linalg.norm(d)
+        pts.append(start + np.arange(n)[:, None] * 2.0 * d)
+        ids.append(np.full(n, p))
+        rtypes.append(np.full(n, p % 5))
+    L = num_lights
+    ego = np.zeros(A, bool)
+    ego[0] = True
+    return Scene(
+        agent_history=np.where(hvalid[..., None], hist, 0).astype(np.float32),
+        agent_history_valid=hvalid,
+        agent_future=fut,
+        agent_future_valid=np.ones((A, T), bool),
+        agent_type=types,
+        agent_is_ego=ego,
+        agent_id=np.arange(A, dtype=np.int64),
+        road_points=np.concatenate(pts).astype(np.float32),
+        road_type=np.concatenate(rtypes).astype(np.int8),
+        road_polyline_id=np.concatenate(ids).astype(np.int32),
+        light_points=np.repeat(rng.uniform(-half, half, (L, 1, 2)), H, 1).astype(np.float32),
+        light_state=rng.integers(0, 4, (L, H)).astype(np.int8),
+        light_valid=np.ones((L, H), bool),
+        meta=SceneMeta(f"rand{seed}", "test", cfg.history_dt, cfg.future_times, frame="scene"),
+    ).validate()
+
+
+@pytest.fixture
+def scene_maker():
+    """``random_scene``: random scenes with a map (baselines, fast path)."""
+    return random_scene

@@ -1,4 +1,4 @@
-"""Numba CPU kernels of the inference fast path (``stopnet.model.inference``): its per-agent loops,
+"""Numba CPU kernels of the inference fast path (``stopnet.fast.inference``): its per-agent loops,
 and the sparse passes over its maps.
 
 Each per-agent loop does a few hundred operations per agent. As chains of torch ops they pay for a
@@ -34,7 +34,7 @@ Kernels are compiled per shape (channels, grid size and points per side are lite
 patch kernel) on first use, and cached on disk (``cache=True``: beside this file, or in
 ``$NUMBA_CACHE_DIR``), so a later process loads them in well under a second.
 Indices are unsigned where they can be: numba wraps negative indices, and the check on every
-access had cost another 2x. ``tests/baselines/test_kernels.py`` compares each with the torch code it replaces.
+access had cost another 2x. ``tests/fast/test_kernels.py`` compares each with the torch code it replaces.
 """
 
 from __future__ import annotations
@@ -338,7 +338,7 @@ def agent_pillar_max(
 
     Agent step v (of A agents x H steps per scene, flat) is a box-step if ``valid[v]``. Its part of the
     folded FC is ``u = table[class * H + step] + w_state[:9] @ state[v] + sin w_state[9] + cos w_state[10]``
-    (``stopnet.model.inference`` item 2: the state features are affine in the state columns and the
+    (``stopnet.fast.inference`` item 2: the state features are affine in the state columns and the
     heading's sine and cosine, with their scales folded into ``w_state``). Its lattice point (r, c)
     lies at ``centre + offsets[r] * along + offsets[c] * across`` (along = length x heading, across =
     width x its left normal); its candidate is ``u + x * m_xy[0] + y * m_xy[1]``. A point enters the
@@ -537,7 +537,7 @@ def sample_patches_nhwc(features, occupancy, origin, heading, order, offsets, ha
 def upsample_sum_relu(x, row_starts, row_stages, cols, col_weights, rows, row_weights, out, B, S, D, K) -> None:
     """out[b, y, x] = ReLU(sum_k (U_yk X_k U_xk^T)[y, x]): the backbone's bilinear upsample-and-sum.
 
-    ``stopnet.model.inference``, item 6, from the nonzeros of the separable interpolation matrices
+    ``stopnet.fast.inference``, item 6, from the nonzeros of the separable interpolation matrices
     (bilinear: two per row): first every stage row is interpolated along x (2 taps per output cell)
     into a float32 [B, R, S, D] buffer (R = sum_k h_k stage rows), then every output cell sums its
     2K rows' values in one loop over the row (K literal: the taps unroll; interleaved against the

@@ -11,9 +11,7 @@ import torch
 from torch import nn
 
 from stopnet.batch import collate_scenes
-from stopnet.model.backbone import ResNetBackbone
-from stopnet.model.config import model_preset
-from stopnet.model.inference import (
+from stopnet.fast.inference import (
     OCCUPANCY_TOLERANCE,
     PROBABILITY_TOLERANCE,
     TRAJECTORY_TOLERANCE_M,
@@ -23,6 +21,8 @@ from stopnet.model.inference import (
     optimize_for_inference,
     tune_malloc,
 )
+from stopnet.model.backbone import ResNetBackbone
+from stopnet.model.config import model_preset
 from stopnet.model.points import build_points
 from stopnet.model.registry import build_model
 

@@ -13,10 +13,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from stopnet.batch import collate_scenes
-from stopnet.grid import Grid
-from stopnet.model.config import model_preset
-from stopnet.model.inference import FastPillarEncoder, optimize_for_inference
-from stopnet.model.kernels import (
+from stopnet.fast.inference import FastPillarEncoder, optimize_for_inference
+from stopnet.fast.kernels import (
     _argument_key,
     _exp_f32,
     _log_f32,
@@ -29,6 +27,8 @@ from stopnet.model.kernels import (
     render_boxes_hard,
     sample_patches_nhwc,
 )
+from stopnet.grid import Grid
+from stopnet.model.config import model_preset
 from stopnet.model.patches import agent_state_features, patch_offsets, sample_patches
 from stopnet.model.points import build_points
 from stopnet.model.registry import build_model
@@ -129,8 +129,8 @@ def _sample_in_child(conn) -> None:
 
 def test_parallel_kernels_run_on_tbb_where_installed():
     """The tbb wheel (a dependency on x86_64) is found off the loader path and numba runs on it: its
-    workqueue layer hardly runs two threads at once (module docstring of stopnet.model.kernels)."""
-    from stopnet.model import kernels
+    workqueue layer hardly runs two threads at once (module docstring of stopnet.fast.kernels)."""
+    from stopnet.fast import kernels
 
     if os.environ.get("NUMBA_THREADING_LAYER") or not kernels._load_tbb():
         pytest.skip("threading layer chosen by the environment, or no tbb installed")
@@ -249,7 +249,7 @@ def test_occupancy_stamp_kernel_equals_conv(dtype):
 def test_state_feature_folding_follows_agent_state_source(monkeypatch):
     """The pillar kernel's folded state weights reproduce agent_state_source @ W, and a state feature
     the fold cannot express (not affine in the state, sine and cosine) is refused, not mis-folded."""
-    from stopnet.model import inference
+    from stopnet.fast import inference
     from stopnet.model.points import agent_state_source
 
     w = torch.randn(10, 7)

@@ -7,8 +7,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from stopnet.model import fused_conv
-from stopnet.model.fused_conv import conv2d_relu
+from stopnet.fast import fused_conv
+from stopnet.fast.fused_conv import conv2d_relu
 
 
 @pytest.mark.parametrize("fused", [True, False])

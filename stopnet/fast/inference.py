@@ -25,7 +25,7 @@
    n^2 points at its centre to that pillar's mean and its corners' maximum, with no per-point work
    (about half the box-steps of a pedestrian crowd). The result equals the reference up to
    floating-point rounding. On the CPU this whole item, with the pillar sums of item 2, is one numba
-   kernel (``stopnet.model.kernels.agent_pillar_max``; ``eval.scaling``, paper preset, 500 agents: the
+   kernel (``stopnet.fast.kernels.agent_pillar_max``; ``eval.scaling``, paper preset, 500 agents: the
    encoder 21.9 -> 11.1 ms); elsewhere it is torch ops (``FastPillarEncoder._agent_pillars``). The
    road and light points are one-hots plus a position, so their part of the FC is a table row too;
    a second kernel scatters them and turns the maxima and sums into the map, in the dense part's
@@ -36,31 +36,31 @@
    GEMM-bound part; weights are converted once, unlike autocast which re-casts them on every call), and
    for the trajectory decoder's two patch convs (item 7); its FC and MLP stay fp32 (waypoints need
    metres of range at centimetre precision). The ReLUs and residual adds after the convs run as
-   oneDNN post-ops of the convs on the CPU (``stopnet.model.fused_conv``: no extra pass over each
+   oneDNN post-ops of the convs on the CPU (``stopnet.fast.fused_conv``: no extra pass over each
    output), and the convs' weights are kept in oneDNN's blocked layout (``PackedWeights``; oneDNN
    reordered every weight on every call: paper preset, 200 agents, interleaved, dense part 42.0 ->
-   37.8 ms p50, outputs bit-identical). ``tests/baselines/test_inference.py`` checks the tolerance below.
+   37.8 ms p50, outputs bit-identical). ``tests/fast/test_inference.py`` checks the tolerance below.
 6. **Upsample-and-sum as two GEMMs.** The backbone upsamples every stage's lateral map bilinearly to
    W x H and sums them. Bilinear interpolation is linear and separable (``U_y X U_x^T`` per channel),
    so the sum over stages is ``[U_y1 U_y2 U_y3] @ vstack(X_k U_xk^T)``: one GEMM over the stacked rows
    that writes the channels_last output once (paper preset, bf16, 2 threads: 4.3 ms instead of 21 ms
    for three ``F.interpolate`` calls and two full-resolution adds). On the CPU both passes run from
-   the two nonzeros per row and column of each U (``stopnet.model.kernels.upsample_sum_relu``; 30x
+   the two nonzeros per row and column of each U (``stopnet.fast.kernels.upsample_sum_relu``; 30x
    fewer multiply-adds in the column pass, no broadcast copy or concatenation; interleaved, 4.4 ->
    3.6 ms min). The occupancy head's per-step 1 x 1 conv runs channels-last too, and its logits are
    returned as a view of that output ([B, H, W, T, C] in memory), with no transposing copy.
 7. **Patches by a numba kernel** (CPU): the trajectory decoder's bilinear patches are sampled from the
    bf16 maps straight into the channels-last bf16 input of its first conv
-   (``stopnet.model.kernels.sample_patches_nhwc``), and its two convs run in bf16; ``grid_sample``
+   (``stopnet.fast.kernels.sample_patches_nhwc``), and its two convs run in bf16; ``grid_sample``
    needed fp32 copies of both 400 x 400 maps and a transposing concatenation. The kernel visits the
    agents in a spatial order (``locality_order``), so neighbours' patches share map cells in L2. The
    agent-state part of its FC is one kernel pass too (``add_agent_state_fc``).
 8. **MultiPath decoding by a numba kernel** (CPU): after the head's MLP, the split into logits, deltas
    and log stds, the clamp, the anchors, the rotation to the scene frame and the marginal log stds in
-   one pass per agent (``stopnet.model.kernels.decode_multipath``; the torch ops made ~10 passes).
+   one pass per agent (``stopnet.fast.kernels.decode_multipath``; the torch ops made ~10 passes).
 9. **The occupancy input as stamps** (CPU): the occupancy head's first conv reads the scene features
    and the current occupancy, a binary map with ~1% of its cells set; its occupancy part is added as
-   the 3 x 3 stamps of the occupied cells, with the ReLU (``stopnet.model.kernels.add_occupancy_relu``),
+   the 3 x 3 stamps of the occupied cells, with the ReLU (``stopnet.fast.kernels.add_occupancy_relu``),
    instead of a dense conv of that map and a residual add (paper preset, 200 agents, interleaved:
    8.2 -> 6.5 ms p50 for the first conv). The map is rendered channels-last and stays bool; the
    patch sampler reads it as it is.
@@ -87,11 +87,8 @@ from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
 
 from stopnet.batch import SceneBatch
-from stopnet.model.backbone import BasicBlock, ResNetBackbone
-from stopnet.model.config import ModelConfig
-from stopnet.model.frames import agent_pose
-from stopnet.model.fused_conv import PackedWeights, conv2d_relu
-from stopnet.model.kernels import (
+from stopnet.fast.fused_conv import PackedWeights, conv2d_relu
+from stopnet.fast.kernels import (
     add_agent_state_fc,
     add_occupancy_relu,
     agent_pillar_max,
@@ -105,6 +102,9 @@ from stopnet.model.kernels import (
     sample_patches_nhwc,
     upsample_sum_relu,
 )
+from stopnet.model.backbone import BasicBlock, ResNetBackbone
+from stopnet.model.config import ModelConfig
+from stopnet.model.frames import agent_pose
 from stopnet.model.output import ModelOutput
 from stopnet.model.patches import NUM_AGENT_STATE, agent_state_features, patch_offsets, sample_patches
 from stopnet.model.pillars import NUM_AUGMENT, PillarEncoder
@@ -871,7 +871,7 @@ def optimize_for_inference(
             rewrites — BN folding, decomposed pillar FC, pruning, buffers — are applied).
         channels_last: run the convolutions in NHWC memory format.
         compile: ``torch.compile`` the dense part (slow first call).
-        kernels: on the CPU, run the per-agent loops as numba kernels (``stopnet.model.kernels``;
+        kernels: on the CPU, run the per-agent loops as numba kernels (``stopnet.fast.kernels``;
             False: the torch ops that every device runs).
     """
     tune_malloc()
