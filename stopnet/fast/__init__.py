@@ -1,5 +1,30 @@
-"""The inference fast path (placeholder re-export; the package is being moved here)."""
+"""StopNet's inference fast path: the trained model's function, computed with less work on the CPU.
 
-from stopnet.fast.inference import InferenceStopNet, optimize_for_inference, tune_malloc
+``optimize_for_inference(model)`` returns an ``InferenceStopNet``: the same function as the reference
+``StopNet`` (``stopnet.model``) or raster model, from the same weights (BatchNorms folded; backbone,
+occupancy head and patch convs in bf16 by default, within the stated tolerances below; float32 with
+``dtype=None``). Each reference stage has one fast module here, named after it (``pillars``,
+``backbone``, ``render``, ``occupancy_head``, ``patches``, ``trajectory_head``), whose numba CPU kernels
+compute it; where the kernels cannot run (another device, ``compile=True``) the stage runs the
+reference module's code. The rewrites, their derivations and tolerances: docs/fast_path.md.
+"""
 
-__all__ = ["InferenceStopNet", "optimize_for_inference", "tune_malloc"]
+from stopnet.fast.model import (
+    OCCUPANCY_TOLERANCE,
+    PROBABILITY_TOLERANCE,
+    TRAJECTORY_TOLERANCE_M,
+    InferenceStopNet,
+    fold_batchnorm,
+    optimize_for_inference,
+    tune_malloc,
+)
+
+__all__ = [
+    "OCCUPANCY_TOLERANCE",
+    "PROBABILITY_TOLERANCE",
+    "TRAJECTORY_TOLERANCE_M",
+    "InferenceStopNet",
+    "fold_batchnorm",
+    "optimize_for_inference",
+    "tune_malloc",
+]

@@ -1,16 +1,11 @@
-"""Conv2d, optional residual add and ReLU as one oneDNN call on the CPU (inference fast path).
+"""Conv2d, optional residual add and ReLU as one oneDNN call on the CPU, with weights packed once.
 
-``torch.ops.mkldnn._convolution_pointwise`` is the op Inductor emits for its CPU conv fusions: the
-add of a residual and the ReLU are oneDNN post-ops, applied while the convolution writes its output,
-where separate torch ops make one more pass over it each (paper preset's 400 x 400 x 32 bf16 maps,
-2 threads, interleaved: conv + ReLU 5.1 -> 4.0 ms p50, conv + add + ReLU 6.6 -> 5.4 ms). The residual
-is added in fp32 before the one rounding to bf16 (the separate ops round twice). Off the CPU, without
-oneDNN, or for bf16 that is not channels_last or on a CPU without oneDNN bf16 support, the same
-function runs as torch ops.
-
-``PackedWeights`` keeps each weight reordered into oneDNN's blocked layout, as Inductor's freezing
-does: a plain weight is reordered on every call (``ONEDNN_VERBOSE``: 21 reorders per forward of the
-paper preset, 0.03-0.3 ms each). Outputs are bit-identical.
+``torch.ops.mkldnn._convolution_pointwise`` (the op Inductor emits for its CPU conv fusions) applies
+the residual add and the ReLU as oneDNN post-ops while the convolution writes its output; the residual
+is added in float32 before the one rounding to bf16. ``PackedWeights`` keeps each weight in oneDNN's
+blocked layout, as Inductor's freezing does (outputs bit-identical). Off the CPU, without oneDNN, or
+for bf16 that is not channels_last or on a CPU without oneDNN bf16 support, the same function runs as
+torch ops.
 """
 
 from __future__ import annotations
