@@ -79,6 +79,11 @@ class Grid:
         """[...] column (or row) index -> [...] x (or y) [m] of the cell centres ``(k + 0.5) * cell - fov/2``."""
         return (k + 0.5) * self.cell_m - self.half_m
 
+    def normalized(self, xy: Any) -> Any:
+        """[..., 2] (x, y) -> [..., 2] coordinates in [-1, 1) over the FOV: torch's ``grid_sample`` with
+        ``align_corners=False`` on an [H, W] grid of this layout (x -> columns, y -> rows, row 0 at -1)."""
+        return xy / self.half_m
+
     def cell_of(self, xy: Any) -> tuple[Any, Any, Any]:
         """[..., 2] positions -> (row i [...], col j [...], inside [...]); i, j are 0 where outside."""
         inside = self.contains(xy)

@@ -56,3 +56,12 @@ def test_axis_index_and_center_agree_with_cell_of_on_numpy_and_torch():
     i, j, _ = g.cell_of(xy)
     assert (g.axis_index(v[:5]) == j).all() and (g.axis_center(j) == g.center_of(i, j)[:, 0]).all()
     assert g.axis_center(torch.tensor([0, 3])).tolist() == [-3.0, 3.0]
+
+
+def test_normalized_puts_cell_centres_where_grid_sample_reads_them():
+    g = Grid(size=4, fov_m=8.0)
+    img = torch.arange(16.0).reshape(1, 1, 4, 4)  # value = flat index i * size + j
+    i, j = np.meshgrid(np.arange(4), np.arange(4), indexing="ij")
+    xy = torch.tensor(g.center_of(i, j), dtype=torch.float32)  # [4, 4, 2]
+    got = torch.nn.functional.grid_sample(img, g.normalized(xy)[None], align_corners=False)
+    assert got.flatten().tolist() == list(range(16))

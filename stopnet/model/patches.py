@@ -56,8 +56,7 @@ def sample_patches(
     local = torch.stack([gx, gy], -1)  # [size, size, 2] agent frame [m]
     c, s = torch.cos(heading)[..., None, None], torch.sin(heading)[..., None, None]  # [B, A, 1, 1]
     xy = rotate(local, c, s) + origin[:, :, None, None]  # [B, A, size, size, 2] scene frame
-    # grid_sample: x -> columns (+x), y -> rows (row 0 = -y = normalised -1), align_corners=False matches Grid.
-    norm = xy / grid.half_m  # [B, A, size, size, 2]
+    norm = grid.normalized(xy)  # [B, A, size, size, 2] grid_sample's coordinates
     chunks = torch.get_num_threads() if (B == 1 and features.device.type == "cpu") else 1
     chunks = max(1, min(chunks, A))
     per = -(-A // chunks)  # agents per chunk (the last one padded)
