@@ -29,7 +29,7 @@ from eval.scaling_report import ordered_stages
 from eval.scenes import env_scenes
 from stopnet.batch import collate_scenes
 from stopnet.cli import run_main
-from stopnet.fast import optimize_for_inference, tune_malloc
+from stopnet.fast import hardware_record, optimize_for_inference, tune_malloc
 from stopnet.model.config import model_preset
 from stopnet.model.registry import build_model
 from stopnet.prediction import TOTAL
@@ -54,12 +54,13 @@ def main(argv: list[str] | None = None) -> int:
     tune_malloc()
     torch.set_num_threads(2)
     cfg = model_preset("paper")
-    model = optimize_for_inference(random_init(build_model("stopnet", cfg), 0))
+    model = optimize_for_inference(random_init(build_model("stopnet", cfg), 0), check_speed=False)
     junk = torch.empty(args.flush_mb * 2**20 // 4)
     result: dict = {
         "flush_mb": args.flush_mb,
         "repeats": args.repeats,
         "omp_wait_policy": OMP_WAIT_POLICY,
+        "hardware": hardware_record(),
         "p50_ms": {},
     }
     with torch.inference_mode():

@@ -38,6 +38,7 @@ from eval.closed_loop_report import benchmark_table, plot_latency, plot_outcomes
 from stopnet.cli import run_main
 from stopnet.config import DataConfig, data_preset
 from stopnet.errors import CheckpointError, ConfigError
+from stopnet.fast import hardware_record
 from stopnet.scene_io import atomic_write_text
 
 log = logging.getLogger("eval.closed_loop")
@@ -284,6 +285,7 @@ def _write(out: Path, settings: dict, episodes: list[dict], bench: list[dict], c
         "format": RESULTS_FORMAT,
         "command": "python -m eval.closed_loop " + " ".join(command),
         "settings": settings,
+        "hardware": hardware_record(),
         "runs": runs,
         "latency_benchmark": {"rows": bench, "summary": benchmark_summary(bench)} if bench else None,
         "memory": memory_summary(episodes),

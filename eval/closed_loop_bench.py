@@ -126,6 +126,8 @@ def latency_benchmark(
         log.info(
             "latency benchmark: %d agents, %.0f in the scene", agents, np.mean([s.num_agents for s in scenes[agents]])
         )
+    for pred in predictors.values():  # one-off costs and the fast path's speed check, untimed
+        getattr(pred, "warm_up", lambda scene: None)(scenes[agent_counts[0]][0])
     ms: dict[tuple[str, str, int], list[float]] = {}
     for i in tqdm(range(steps + 1), desc="latency benchmark", unit="round", file=sys.stderr):
         for agents in agent_counts:

@@ -252,6 +252,8 @@ def _run(spec: EpisodeSpec) -> dict:
         rec = rerun_log.open_recording(spec.rerun)
     try:
         obs, info = env.reset(seed=spec.seed)
+        if hasattr(predictor, "warm_up"):  # one-off costs (and the fast path's speed check) outside the timing
+            predictor.warm_up(u.current_scene())
         pred_ms: list[float] = []
         plan_ms: list[float] = []
         speeds: list[float] = [float(info["ego_speed"])]
@@ -322,6 +324,7 @@ def _run(spec: EpisodeSpec) -> dict:
         "mean_speed": float(v.mean()),
         "red_light_violations": red,
         "scene_agents_mean": float(np.mean(scene_agents)) if scene_agents else 0.0,
+        "predictor_path": getattr(predictor, "path", None),  # StopNet: "fast-fp32" / "fast-bf16" / "reference"
         "predictor_latency_ms": _percentiles(pred_ms),
         "planner_latency_ms": _percentiles(plan_ms),
         "predictor_samples_ms": [round(x, 3) for x in pred_ms],

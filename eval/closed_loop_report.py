@@ -97,6 +97,7 @@ def summarise(episodes: list[dict]) -> list[dict]:
                 "rms_jerk": _mean([e["rms_jerk"] for e in ok]),
                 "red_light_violations": _mean([e["red_light_violations"] for e in ok]),
                 "scene_agents_mean": _mean([e["scene_agents_mean"] for e in ok]),
+                "predictor_path": sorted({str(e.get("predictor_path")) for e in ok if e.get("predictor_path")}),
                 "predictor_latency_ms": _pct(pred),
                 "planner_latency_ms": _pct(plan),
                 "predict_plan_ms": _pct(both),

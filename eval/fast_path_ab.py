@@ -40,7 +40,7 @@ from eval.scaling_report import ordered_stages
 from eval.scenes import env_scenes
 from stopnet.batch import collate_scenes
 from stopnet.cli import run_main
-from stopnet.fast import optimize_for_inference
+from stopnet.fast import fast_path_dtype, hardware_record, optimize_for_inference
 from stopnet.model.config import model_preset
 from stopnet.model.registry import build_model
 from stopnet.prediction import TOTAL
@@ -108,7 +108,11 @@ def main(argv: list[str] | None = None) -> int:
         base_cfg = importlib.import_module("stopnet_base.model.config").model_preset("paper")
         base_model = base_registry.build_model("stopnet", base_cfg, anchors).eval()
         base_model.load_state_dict(model.state_dict())
-        versions = {"new": optimize_for_inference(model), "base": base_fast.optimize_for_inference(base_model)}
+        dtype = fast_path_dtype()  # both versions in this CPU's dtype (a base may default to bf16 everywhere)
+        versions = {
+            "new": optimize_for_inference(model, dtype=dtype, check_speed=False),
+            "base": base_fast.optimize_for_inference(base_model, dtype=dtype),
+        }
         scenes = {a: env_scenes(0, 1, a, cfg.data) for a in agents}
         times: dict[tuple, list[dict]] = {}
         differences = {}
@@ -137,6 +141,7 @@ def main(argv: list[str] | None = None) -> int:
             "repeats": args.repeats,
             "threads": args.threads,
             "omp_wait_policy": OMP_WAIT_POLICY,
+            "hardware": hardware_record(),
             "rows": rows,
         }
         atomic_write_bytes(args.json, (json.dumps(result, indent=1) + "\n").encode())

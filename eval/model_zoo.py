@@ -5,7 +5,8 @@ Rows (random weights: latency and FLOPs do not depend on the values):
 * ``stopnet`` / ``stopnet_small``: StopNet (M_TO) at two presets, the inference fast path (``stopnet.fast``);
   ``*_reference`` rows are the plain fp32 model;
 * ``stopnet_occupancy``: M_O, the whole-scene part alone (no per-agent trajectory decoder), fast path;
-* ``agent_centric_pointnet`` / ``agent_centric_vectornet``: the agent-centric baselines under bf16 autocast;
+* ``agent_centric_pointnet`` / ``agent_centric_vectornet``: the agent-centric baselines, under bf16 autocast
+  where the fast path runs bf16 (the same dtype rule: ``stopnet.fast.hardware``);
 * ``raster``: the raster baseline, rendering included, with the same fast-path treatment as StopNet.
 """
 
@@ -101,7 +102,7 @@ def build_benches(
         if name in stopnet_configs:
             cfg = stopnet_configs[name]
             ref = random_init(build_model("stopnet", cfg), i)
-            fast = optimize_for_inference(ref, dtype=dtype, compile=compile)
+            fast = optimize_for_inference(ref, dtype=dtype, compile=compile, check_speed=False)
             benches.append(Bench(name, "stopnet", cfg, ref, fast, "optimized"))
             if reference:
                 benches.append(Bench(f"{name}_reference", "stopnet", cfg, ref, AutocastModel(ref, None), "reference"))
@@ -109,7 +110,14 @@ def build_benches(
             cfg = model_preset(baseline_preset)
             ref = random_init(build_model("raster", cfg), i)
             benches.append(
-                Bench(name, "raster", cfg, ref, optimize_for_inference(ref, dtype=dtype, compile=compile), "optimized")
+                Bench(
+                    name,
+                    "raster",
+                    cfg,
+                    ref,
+                    optimize_for_inference(ref, dtype=dtype, compile=compile, check_speed=False),
+                    "optimized",
+                )
             )
         elif name.startswith("agent_centric_"):
             kind = name.removeprefix("agent_centric_")
@@ -160,18 +168,6 @@ def encoder_cost(bench: Bench, batch: SceneBatch) -> dict[str, int]:
         "total_flops": total,
         "total_params": _params(m),
     }
-
-
-def gemm_peak(dtype: torch.dtype, n: int = 2048, repeats: int = 5) -> float:
-    """Best GFLOP/s of an n x n x n matmul in ``dtype``."""
-    a, b = torch.randn(n, n).to(dtype), torch.randn(n, n).to(dtype)
-    torch.mm(a, b)
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        torch.mm(a, b)
-        best = min(best, time.perf_counter() - t0)
-    return 2 * n**3 / best / 1e9
 
 
 def backbone_throughput(bench: Bench, batch: SceneBatch, repeats: int) -> dict[str, float]:

@@ -12,14 +12,17 @@ untimed one: ``round_calls``), batch 1, after warm-up: the end-to-end latency fr
 * ``stopnet_occupancy``: M_O at the ``paper`` preset, the whole-scene part alone (pillar encoder,
   backbone, occupancy head; no per-agent trajectory decoder), fast path;
 * ``agent_centric_pointnet`` / ``agent_centric_vectornet``: the agent-centric baselines (same
-  decoder, bf16 autocast for fairness);
+  decoder; bf16 autocast where the fast path runs bf16, for fairness);
 * ``raster``: the raster baseline, rendering included, with the same fast-path treatment as StopNet.
 
 Baselines use the ``paper`` preset (same FOV and grids as ``stopnet``). FLOPs come from
 ``torch.utils.flop_counter.FlopCounterMode`` on the fp32 reference models; ``flops`` / ``params`` are
 the encoder's (StopNet: pillar encoder + ResNet backbone; raster: stem + the same backbone;
 agent-centric: the per-agent scene encoder + state embedding), ``total_flops`` the whole forward.
-The run also measures this machine's fp32 and bf16 GEMM peak and the fraction the backbone reaches.
+The dtype of the fast path (``--dtype auto``) is chosen from this CPU (``stopnet.fast.hardware``: bf16 where
+its GEMMs run >= 1.5x faster than fp32); the JSON's ``hardware`` records the CPU, the measured GEMM peaks and
+that choice, and ``backbone`` the fraction of the peak the backbone reaches. ``--quick``: the paper model,
+its reference and the agent-centric rows at 10 / 200 / 500 agents, a few minutes on either kind of CPU.
 Scenes come from the simulator (``env_scenes``: its crowds on its map, exactly A agents in each preset's FOV).
 """
 
@@ -47,7 +50,6 @@ from eval.model_zoo import (
     backbone_throughput,
     build_benches,
     encoder_cost,
-    gemm_peak,
     preset_name,
     stopnet_configs,
 )
@@ -58,13 +60,16 @@ from stopnet.cli import run_main
 from stopnet.config import DataConfig
 from stopnet.errors import ConfigError
 from stopnet.fast import InferenceStopNet, tune_malloc
+from stopnet.fast.hardware import dtype_name, fast_path_dtype, gemm_peak, hardware_record
 from stopnet.scene import Scene
 from stopnet.scene_io import atomic_write_bytes, atomic_write_text
 
 log = logging.getLogger("eval.scaling")
 
 DEFAULT_AGENTS = (10, 50, 100, 200, 500, 1000)
-QUICK_AGENTS = (10, 50)
+QUICK_AGENTS = (10, 200, 500)
+QUICK_MODELS = ("stopnet", "agent_centric_pointnet", "agent_centric_vectornet")
+DTYPES = {"bf16": torch.bfloat16, "fp32": None}
 
 
 def loadavg() -> list[float] | None:
@@ -148,7 +153,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--json", type=Path, default=Path("eval/results/scaling.json"), help="output JSON (default %(default)s)"
     )
     p.add_argument("--plot-dir", type=Path, default=None, help="folder for the PNGs (default: the JSON's folder)")
-    p.add_argument("--models", default=",".join(MODELS), help="comma-separated subset of %(default)s")
+    p.add_argument(
+        "--models",
+        default=None,
+        help=f"comma-separated subset of {','.join(MODELS)} (default: all; with --quick {','.join(QUICK_MODELS)})",
+    )
     p.add_argument(
         "--stopnet-preset",
         default="paper",
@@ -168,28 +177,38 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch.get_num_threads())")
     p.add_argument(
         "--dtype",
-        choices=("bf16", "fp32"),
-        default="bf16",
-        help="dense-part dtype of the fast path (default %(default)s)",
+        choices=("auto", *DTYPES),
+        default="auto",
+        help="dense-part dtype of the fast path and the agent-centric autocast (default %(default)s: bf16 where "
+        "this CPU runs it >= 1.5x faster than fp32, stopnet.fast.hardware)",
     )
     p.add_argument("--no-reference", action="store_true", help="skip the fp32 reference rows of StopNet")
     p.add_argument("--compile", action="store_true", help="torch.compile the dense part (slow first call)")
     p.add_argument("--seed", type=int, default=0, help="scene seed (default %(default)s)")
     p.add_argument(
-        "--gemm-size", type=int, default=2048, help="n of the n x n x n GEMM peak probe (default %(default)s)"
+        "--gemm-size",
+        type=int,
+        default=2048,
+        help="largest n of the n x n x n GEMM peak probe (it stops growing n once a call takes 0.1 s; "
+        "default %(default)s)",
     )
     p.add_argument(
-        "--quick", action="store_true", help=f"short run: agents {QUICK_AGENTS}, 1 warm-up, 3 repeats, 1 scene"
+        "--quick",
+        action="store_true",
+        help=f"short run: models {','.join(QUICK_MODELS)} (+ reference), agents {QUICK_AGENTS}, 1 warm-up, "
+        "5 repeats, 1 scene",
     )
     return p
 
 
 def agent_counts(args: argparse.Namespace) -> list[int]:
-    """The agent counts of ``--agents``; ``--quick`` keeps the small ones and shortens the run (sets ``args``)."""
+    """The agent counts of ``--agents`` (``--quick`` without ``--agents``: ``QUICK_AGENTS``); ``--quick`` also
+    shortens the run (sets ``args``)."""
     agents = [int(a) for a in args.agents.split(",") if a.strip()]
     if args.quick:
-        agents = [a for a in agents if a <= max(QUICK_AGENTS)] or list(QUICK_AGENTS)
-        args.warmup, args.repeats, args.num_scenes, args.gemm_size = 1, 2, 1, 1024
+        if args.agents == ",".join(map(str, DEFAULT_AGENTS)):
+            agents = list(QUICK_AGENTS)
+        args.warmup, args.repeats, args.num_scenes, args.gemm_size = 1, 5, 1, 1024
     if not agents or min(agents) < 1:
         raise ConfigError(f"--agents needs positive counts, got {args.agents!r}")
     return agents
@@ -252,16 +271,17 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     tune_malloc()
     agents = agent_counts(args)
-    models = [m.strip() for m in args.models.split(",") if m.strip()]
+    names = args.models or ",".join(QUICK_MODELS if args.quick else MODELS)
+    models = [m.strip() for m in names.split(",") if m.strip()]
     threads = args.threads or torch.get_num_threads()
     torch.set_num_threads(threads)
-    dtype = torch.bfloat16 if args.dtype == "bf16" else None
+    dtype = fast_path_dtype() if args.dtype == "auto" else DTYPES[args.dtype]
     load_before = loadavg()
     configs = stopnet_configs(args.stopnet_preset, args.small_preset)
     benches = build_benches(configs, args.baseline_preset, models, dtype, not args.no_reference, args.compile)
     peaks = {
-        "fp32_gflops_per_s": gemm_peak(torch.float32, args.gemm_size),
-        "bf16_gflops_per_s": gemm_peak(torch.bfloat16, args.gemm_size),
+        "fp32_gflops_per_s": gemm_peak(torch.float32, budget_s=0.4, max_n=args.gemm_size, repeats=5),
+        "bf16_gflops_per_s": gemm_peak(torch.bfloat16, budget_s=0.4, max_n=args.gemm_size, repeats=5),
     }
     log.info("GEMM peak: %s", peaks)
     data_configs = {b.cfg.data for b in benches}
@@ -281,7 +301,8 @@ def main(argv: list[str] | None = None) -> int:
         "threads": threads,
         "omp_wait_policy": OMP_WAIT_POLICY,
         "order": args.order,
-        "dtype": args.dtype,
+        "dtype": dtype_name(dtype),
+        "hardware": {**hardware_record(), "fast_path_dtype": dtype_name(dtype)},
         "scenes": args.scenes,
         "loadavg_before": load_before,
         "loadavg_after": loadavg(),

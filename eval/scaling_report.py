@@ -102,6 +102,9 @@ def summarize(rows: list[dict], agents: list[int]) -> dict:
         out["raster_over_stopnet_encoder_flops"] = ra[a]["flops"] / st[a]["flops"]
     if 200 in st:
         out["stopnet_latency_ms_p50_at_200"] = st[200]["latency_ms_p50"]
+    ref = {r["agents"]: r for r in rows if r["model"] == "stopnet_reference"}
+    for a in sorted(set(st) & set(ref)):  # how much faster the fast path is than the fp32 reference
+        out[f"stopnet_reference_over_fast_p50_at_{a}"] = ref[a]["latency_ms_p50"] / st[a]["latency_ms_p50"]
     return out
 
 

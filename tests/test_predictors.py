@@ -87,7 +87,7 @@ def test_stopnet_predictor_occupancy_is_c_contiguous_on_both_paths():
     is C-contiguous either way, with the same shape."""
     from eval.scenes import synthetic_scenes
 
-    reference, fast = make_predictor("stopnet"), make_predictor("stopnet", fast=True)
+    reference, fast = make_predictor("stopnet", fast=False), make_predictor("stopnet")
     scene = synthetic_scenes(0, 1, 20, reference.data_config)[0]
     a, b = reference.predict(scene), fast.predict(scene)
     assert a.occupancy.shape == b.occupancy.shape

@@ -12,6 +12,7 @@ import copy
 import ctypes
 import ctypes.util
 import logging
+import time
 
 import torch
 from torch import nn
@@ -20,6 +21,7 @@ from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
 from stopnet.batch import SceneBatch
 from stopnet.fast.backbone import FastBackbone
 from stopnet.fast.fused_conv import PackedWeights
+from stopnet.fast.hardware import cpu_model, dtype_name, fast_path_dtype
 from stopnet.fast.occupancy_head import FastOccupancyHead
 from stopnet.fast.patches import FastPatchEncoder, LowPrecisionConvs
 from stopnet.fast.pillars import FastPillarEncoder
@@ -99,11 +101,27 @@ class InferenceStopNet(nn.Module):
             kernels need it; without it those two stages run the reference code).
         compile: ``torch.compile`` the backbone and the occupancy head (as two functions, the reference
             code: numba kernels cannot be traced).
+        reference: the model this one was made from; given, the first calls also time it on the same
+            batches (``SPEED_CHECK_CALLS``, after one warm-up call) and, if the fast path was not faster,
+            every later call runs it instead, with a warning (``path`` says which runs).
     """
 
-    def __init__(self, model: nn.Module, dtype: torch.dtype | None, channels_last: bool, compile: bool) -> None:
+    SPEED_CHECK_CALLS = 3  # timed calls of both paths after the warm-up call
+
+    def __init__(
+        self,
+        model: nn.Module,
+        dtype: torch.dtype | None,
+        channels_last: bool,
+        compile: bool,
+        reference: nn.Module | None = None,
+    ) -> None:
         super().__init__()
         self.model, self.dtype, self.channels_last = model, dtype, channels_last
+        self._reference = [reference]  # a list: not a registered submodule (no second state_dict)
+        self._speed: list[tuple[float, float]] = []  # (fast, reference) wall times [s] of the checked calls
+        self._calls = 0
+        self.fell_back = False
         self.cfg: ModelConfig = model.cfg
         reference_only = compile or not channels_last  # for the backbone and the occupancy head
         self.packed = None if compile else PackedWeights()  # the convs' weights in oneDNN's layout
@@ -142,10 +160,48 @@ class InferenceStopNet(nn.Module):
             x = x.contiguous(memory_format=torch.channels_last)
         return x if self.fast_encoder is not None else self.model.encoder(x)
 
+    @property
+    def path(self) -> str:
+        """What computes the outputs: "fast-bf16" / "fast-fp32", or "reference" after the speed check
+        found the fast path slower."""
+        return "reference" if self.fell_back else f"fast-{dtype_name(self.dtype)}"
+
     @torch.inference_mode()
     def forward(self, batch: SceneBatch, timing: dict[str, float] | None = None) -> ModelOutput:
         """Batch -> ModelOutput (float32, scene frame); ``timing``, when given, receives the wall time [s]
         of each stage (``stopnet.prediction`` keys; the current occupancy counts to the backbone's)."""
+        reference = self._reference[0]
+        if self.fell_back:
+            return reference(batch, timing=timing)
+        self._calls += 1
+        if reference is None or self._calls == 1 or len(self._speed) >= self.SPEED_CHECK_CALLS:
+            return self._forward(batch, timing)
+        t0 = time.perf_counter()
+        out = self._forward(batch, timing)
+        t1 = time.perf_counter()
+        reference(batch)
+        self._speed.append((t1 - t0, time.perf_counter() - t1))
+        if len(self._speed) == self.SPEED_CHECK_CALLS:
+            self._decide()
+        return out
+
+    def _decide(self) -> None:
+        """After the checked calls: keep the fast path if its median time beat the reference's, else fall back."""
+        fast, ref = (sorted(t)[len(t) // 2] for t in zip(*self._speed))
+        if fast >= ref:
+            self.fell_back = True
+            log.warning(
+                "stopnet.fast: the fast path (%s) took %.1f ms against the reference's %.1f ms on this CPU (%s, "
+                "torch capability %s); running the reference model instead",
+                dtype_name(self.dtype),
+                fast * 1e3,
+                ref * 1e3,
+                cpu_model(),
+                torch.backends.cpu.get_cpu_capability(),
+            )
+
+    def _forward(self, batch: SceneBatch, timing: dict[str, float] | None) -> ModelOutput:
+        """The fast path's forward (see ``forward``)."""
         clock = StageClock(timing, cuda=batch.agent_history.device.type == "cuda")
         x = self._encode(batch)
         clock(ENCODER)
@@ -166,19 +222,27 @@ class InferenceStopNet(nn.Module):
 
 def optimize_for_inference(
     model: nn.Module,
-    dtype: torch.dtype | None = torch.bfloat16,
+    dtype: torch.dtype | None | str = "auto",
     channels_last: bool = True,
     compile: bool = False,
+    check_speed: bool = True,
 ) -> InferenceStopNet:
     """A fast, eval-only copy of a StopNet (or raster) model; the original is left untouched.
 
     Args:
         model: a ``StopNet`` (``stopnet.model.stopnet``) or ``RasterModel``.
-        dtype: dtype of the backbone, the occupancy head, the raster stem and the patch convs (None keeps
-            float32: only the exact rewrites apply).
+        dtype: dtype of the backbone, the occupancy head, the raster stem and the patch convs: "auto"
+            (``stopnet.fast.hardware.fast_path_dtype``: bf16 where this CPU runs it fast, else float32),
+            ``torch.bfloat16``, or None (float32: only the exact rewrites apply).
         channels_last: run the convolutions in NHWC memory format.
         compile: ``torch.compile`` the backbone and the occupancy head (slow first call).
+        check_speed: time the original model beside the first calls and fall back to it where the fast
+            path is not faster (``InferenceStopNet``; False: always the fast path, e.g. in benchmarks).
     """
+    if isinstance(dtype, str):
+        if dtype != "auto":
+            raise ValueError(f"optimize_for_inference: dtype must be 'auto', torch.bfloat16 or None, got {dtype!r}")
+        dtype = fast_path_dtype()
     tune_malloc()
     fast = copy.deepcopy(model).eval()
     for p in fast.parameters():
@@ -196,4 +260,7 @@ def optimize_for_inference(
             fast.patch_encoder.convs = LowPrecisionConvs(*fast.patch_encoder.convs).to(dtype)
     if channels_last:
         fast = fast.to(memory_format=torch.channels_last)
-    return InferenceStopNet(fast, dtype, channels_last, compile).eval()
+    reference = None
+    if check_speed:  # its own copy: the caller's model keeps its mode and is never called from here
+        reference = copy.deepcopy(model).eval().requires_grad_(False)
+    return InferenceStopNet(fast, dtype, channels_last, compile, reference).eval()

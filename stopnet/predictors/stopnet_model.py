@@ -1,10 +1,11 @@
 """The StopNet predictor: a trained checkpoint behind the Predictor interface.
 
-    make_predictor("stopnet", model="crowd" | "eth_ucy" | PATH, device="cpu", fast=False)
+    make_predictor("stopnet", model="crowd" | "eth_ucy" | PATH, device="cpu", fast=True)
 
 ``model`` names a bundled checkpoint in ``stopnet/models/`` or a ``.safetensors`` path (or a run
-directory holding ``model.safetensors``). ``predict(scene)`` runs the network (the reference model,
-or with ``fast=True`` its ``stopnet.fast`` copy) through ``forward(batch, timing)`` and turns its
+directory holding ``model.safetensors``). ``predict(scene)`` runs the network (by default its
+``stopnet.fast`` copy, dtype chosen from this CPU; ``fast=False``: the reference model; ``path`` says
+which) through ``forward(batch, timing)`` and turns its
 output into a Prediction: occupancy probabilities (sigmoid), the top-K modes sorted by probability
 (renormalised), waypoint standard deviations exp(log_std), and wall times under the
 ``stopnet.prediction`` keys (the network's stages, RENDER, POSTPROCESS, TOTAL). Trajectory-only
@@ -29,6 +30,7 @@ from stopnet.batch import collate_scenes
 from stopnet.checkpoint import Checkpoint, load_model
 from stopnet.config import DataConfig
 from stopnet.errors import CheckpointError, SceneError
+from stopnet.model.stopnet import StopNet
 from stopnet.occupancy import output_occupancy_class, trajectories_to_occupancy
 from stopnet.prediction import POSTPROCESS, RENDER, TOTAL, Prediction, StageClock, register_predictor
 from stopnet.scene import Scene
@@ -75,7 +77,7 @@ class StopNetPredictor:
         device: str | torch.device = "cpu",
         k: int | None = None,
         convolve_stddev: bool = False,
-        fast: bool = False,
+        fast: bool = True,
         trajectory_classes: tuple[str, ...] = (),
     ) -> None:
         self.checkpoint = checkpoint
@@ -97,12 +99,18 @@ class StopNetPredictor:
         self.k = k
         self.convolve_stddev = convolve_stddev
         self.model = model
-        if fast:
+        self._warm = False
+        self.network: torch.nn.Module = model
+        if fast and isinstance(model, StopNet):  # the fast path covers StopNet and the raster model
             from stopnet.fast import optimize_for_inference
 
-            self.network: torch.nn.Module = optimize_for_inference(model)
-        else:
-            self.network = model
+            self.network = optimize_for_inference(model)
+
+    @property
+    def path(self) -> str:
+        """Which network computes the predictions: "fast-bf16" / "fast-fp32" (``stopnet.fast``), or
+        "reference" (the model as trained; also where the fast path's speed check fell back)."""
+        return getattr(self.network, "path", "reference")
 
     @property
     def data_config(self) -> DataConfig:
@@ -119,6 +127,16 @@ class StopNetPredictor:
                 f"scene {scene.meta.scene_id!r} has H={scene.history_steps}, T={scene.future_steps}; "
                 f"this StopNet model needs H={d.history_steps}, T={d.future_steps}"
             )
+
+    def warm_up(self, scene: Scene) -> None:
+        """Run ``predict`` on ``scene`` until the network is warm: the first call's one-off costs (kernel
+        compilation, caches) and the fast path's speed check (``InferenceStopNet``) happen here, not in a
+        timed loop. Calls after the first warm-up return at once."""
+        if self._warm:
+            return
+        for _ in range(1 + getattr(self.network, "SPEED_CHECK_CALLS", 1)):
+            self.predict(scene)
+        self._warm = True
 
     @torch.inference_mode()
     def predict(self, scene: Scene) -> Prediction:
@@ -185,7 +203,7 @@ def make_stopnet_predictor(
     device: str = "cpu",
     k: int | None = None,
     convolve_stddev: bool = False,
-    fast: bool = False,
+    fast: bool = True,
     data_config: DataConfig | None = None,
     trajectory_classes: tuple[str, ...] = (),
 ) -> StopNetPredictor:
@@ -196,7 +214,8 @@ def make_stopnet_predictor(
         device: torch device.
         k: keep the k most likely modes (default: all K anchors).
         convolve_stddev: M_T models: convolve the rendered boxes with the waypoint Gaussians (paper Fig. 7).
-        fast: run ``stopnet.fast.optimize_for_inference(model)`` (bf16 dense part, folded BN, numba kernels).
+        fast: run ``stopnet.fast.optimize_for_inference(model)`` (StopNet and raster models; dtype from this
+            CPU, numba kernels, falls back to the reference where that is faster; False: the reference).
         data_config: if given, must equal the checkpoint's data config (else CheckpointError).
         trajectory_classes: occupancy class or agent type names also rendered from the trajectory head
             (module docstring).

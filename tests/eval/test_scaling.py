@@ -29,12 +29,15 @@ def test_quick_run_writes_json(tmp_path):
             "--baseline-preset",
             "tiny",
             "--no-reference",
+            "--models",
+            ",".join(MODELS),
             "--json",
             str(out),
         ]
     )
     assert rc == 0
     result = json.loads(out.read_text())
+    assert result["hardware"]["fast_path_dtype"] in ("bf16", "fp32") and result["hardware"]["cpu_capability"]
     assert result["order"] == "model"
     assert result["threads"] >= 1 and len(result["loadavg_before"]) == 3
     assert result["gemm_peak"]["fp32_gflops_per_s"] > 0 and result["gemm_peak"]["bf16_gflops_per_s"] > 0

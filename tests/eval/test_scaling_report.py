@@ -36,7 +36,10 @@ def test_format_table_has_every_rows_stages():
 
 def test_summary_ratios():
     rows = [_row("stopnet", 10, 4.0), _row("stopnet", 200, 6.0), _row("raster", 10, 8.0), _row("raster", 200, 8.0)]
+    rows.append(_row("stopnet_reference", 200, 15.0))
     summary = summarize(rows, [10, 200])
+    assert summary["stopnet_reference_over_fast_p50_at_200"] == pytest.approx(2.5)
+    assert "stopnet_reference_over_fast_p50_at_10" not in summary
     assert summary["range"] == [10, 200]
     assert summary["stopnet_latency_ratio_200_vs_10"] == pytest.approx(1.5)
     assert summary["stopnet_latency_ratio_200_vs_10_paired"] == pytest.approx(1.5)

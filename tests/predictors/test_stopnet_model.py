@@ -62,9 +62,10 @@ def test_timing_keys_are_prediction_keys(runs):
 def test_fast_predictor_runs_the_fast_network(runs):
     from stopnet.fast import InferenceStopNet
 
-    ref = make_predictor("stopnet", model=str(runs["TO"]))
-    fast = make_predictor("stopnet", model=str(runs["TO"]), fast=True)
+    ref = make_predictor("stopnet", model=str(runs["TO"]), fast=False)
+    fast = make_predictor("stopnet", model=str(runs["TO"]))  # the default
     assert ref.network is ref.model and isinstance(fast.network, InferenceStopNet)
+    assert ref.path == "reference" and fast.path in ("fast-fp32", "fast-bf16")
     s = make_scene(7, num_agents=5)
     a, b = ref.predict(s), fast.predict(s).validate(s, name="stopnet")
     np.testing.assert_allclose(b.occupancy, a.occupancy, atol=0.05)
@@ -113,3 +114,16 @@ def test_trajectory_classes_take_agent_types(runs):
     assert (b.occupancy[0] >= a.occupancy[0]).all() and b.occupancy[0].max() > a.occupancy[0].max()
     none = s.replace(agent_type=np.where(s.agent_type == 2, 0, s.agent_type).astype(s.agent_type.dtype))
     np.testing.assert_array_equal(cyclists.predict(none).occupancy, plain.predict(none).occupancy)
+
+
+def test_warm_up_runs_the_speed_check_once(runs):
+    from stopnet.fast import InferenceStopNet
+
+    pred = make_predictor("stopnet", model=str(runs["TO"]))
+    s = make_scene(7, num_agents=5)
+    pred.warm_up(s)
+    assert len(pred.network._speed) == InferenceStopNet.SPEED_CHECK_CALLS or pred.network.fell_back
+    calls = pred.network._calls
+    pred.warm_up(s)  # already warm: nothing runs
+    assert pred.network._calls == calls
+    make_predictor("stopnet", model=str(runs["TO"]), fast=False).warm_up(s)  # the reference warms up too
