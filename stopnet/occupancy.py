@@ -3,8 +3,9 @@
 A cell is occupied when any part of a box overlaps it with positive area (boxes that only touch a
 cell's edge do not occupy it: stopnet.geometry's rule). The overlap test is the separating-axis
 theorem between the box and the square cell, evaluated for every candidate cell of every box at
-once: each box gets a window of candidate cells around its bounding square (the same window size
-for all boxes, chunked to bound memory), so there is no Python loop over agents or cells.
+once: each box gets a window of candidate cells around its bounding square clipped to the grid (the
+same window size for all boxes, chunked to bound memory), so there is no Python loop over agents or
+cells, and a box larger than the FOV fills every cell it covers.
 
 Box layout everywhere: ``[..., 5]`` = (x, y, heading, length, width) in the scene frame [m, rad].
 """
@@ -61,12 +62,21 @@ def rasterize_boxes(
     # Half extents of each box's axis-aligned bounding square.
     ex = np.abs(c) * hl + np.abs(s) * hw
     ey = np.abs(s) * hl + np.abs(c) * hw
-    # First and last column / row of each bounding square (unclipped: they may lie past the grid).
-    j0 = grid.axis_index(boxes[:, 0] - ex).astype(np.int64)
-    i0 = grid.axis_index(boxes[:, 1] - ey).astype(np.int64)
-    j1 = grid.axis_index(boxes[:, 0] + ex).astype(np.int64)
-    i1 = grid.axis_index(boxes[:, 1] + ey).astype(np.int64)
-    win = int(min(S, max((j1 - j0).max(), (i1 - i0).max()) + 1))
+    # First and last column / row of each bounding square, clipped to the grid (a box larger than the
+    # FOV covers the whole span, not a window from its far-off first cell); boxes whose square misses
+    # the grid entirely are dropped. Clipping only removes cells outside the grid, so boxes inside it
+    # are tested on the same cells, in the same order, as before.
+    j0, j1 = grid.axis_index(boxes[:, 0] - ex), grid.axis_index(boxes[:, 0] + ex)
+    i0, i1 = grid.axis_index(boxes[:, 1] - ey), grid.axis_index(boxes[:, 1] + ey)
+    hits = (j1 >= 0) & (j0 <= S - 1) & (i1 >= 0) & (i0 <= S - 1)  # False for NaN too
+    if not hits.all():
+        boxes, layer, c, s, hl, hw, ex, ey = (a[hits] for a in (boxes, layer, c, s, hl, hw, ex, ey))
+        j0, j1, i0, i1 = j0[hits], j1[hits], i0[hits], i1[hits]
+        w = None if w is None else w[hits]
+        if boxes.shape[0] == 0:
+            return flat_out.reshape(num_layers, S, S).astype(np.float32 if w is not None else bool)
+    j0, j1, i0, i1 = (np.clip(a, 0, S - 1).astype(np.int64) for a in (j0, j1, i0, i1))
+    win = int(max((j1 - j0).max(), (i1 - i0).max()) + 1)
     offs = np.arange(win)
 
     chunk = max(1, _MAX_CANDIDATES // (win * win))

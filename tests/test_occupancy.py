@@ -48,6 +48,33 @@ def test_box_on_grid_border_is_clipped_not_wrapped():
     assert not far.any()
 
 
+def test_box_larger_than_the_fov_fills_every_cell_it_covers():
+    # A 30 m x 1 m box over the 10 m grid: all of row 5 (y in [0, 1]), every column.
+    occ = rasterize_boxes(np.array([[0.0, 0.5, 0.0, 30.0, 1.0]]), np.array([0]), 1, G)
+    assert cells(occ[0]) == [(5, j) for j in range(10)]
+    # The case: a 120 m box over an 80 m, 100-column grid fills all 100 columns.
+    wide = rasterize_boxes(np.array([[0.0, 0.0, 0.0, 120.0, 2.0]]), np.array([0]), 1, Grid(100, 80.0))
+    assert wide[0].any(axis=0).sum() == 100
+    # A 1e6 m square covers the whole grid, boolean and weighted alike.
+    huge = np.array([[0.0, 0.0, 0.3, 1e6, 1e6]])
+    assert rasterize_boxes(huge, np.array([0]), 1, G).all()
+    assert (rasterize_boxes(huge, np.array([0]), 1, G, weights=np.array([0.5])) == np.float32(0.5)).all()
+
+
+def test_box_reaching_in_from_far_outside_fills_exactly_its_cells():
+    # x in [-198, -2], y in [0, 1]: columns 0..2 of row 5 (column 3 starts at x = -2: touching only).
+    occ = rasterize_boxes(np.array([[-100.0, 0.5, 0.0, 196.0, 1.0]]), np.array([0]), 1, G)
+    assert cells(occ[0]) == [(5, 0), (5, 1), (5, 2)]
+    # A 100 m thin box along the diagonal covers every diagonal cell, never the far corners.
+    diag = rasterize_boxes(np.array([[0.0, 0.0, np.pi / 4, 100.0, 0.1]]), np.array([0]), 1, G)
+    assert all(diag[0, k, k] for k in range(10)) and not diag[0, 0, 9] and not diag[0, 9, 0]
+    # A huge box and an ordinary one in the same call: the ordinary box keeps its exact cells.
+    both = rasterize_boxes(
+        np.array([[-100.0, 0.5, 0.0, 196.0, 1.0], [1.0, -2.5, 0.0, 2.0, 1.0]]), np.array([0, 1]), 2, G
+    )
+    assert cells(both[0]) == [(5, 0), (5, 1), (5, 2)] and cells(both[1]) == [(2, 5), (2, 6)]
+
+
 def test_layers_and_skipped_boxes():
     boxes = np.array([[0.5, 0.5, 0, 1, 1], [-0.5, -0.5, 0, 1, 1], [2.5, 2.5, 0, 1, 1]], float)
     occ = rasterize_boxes(boxes, np.array([1, 0, -1]), 2, G)
