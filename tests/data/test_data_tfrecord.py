@@ -46,6 +46,16 @@ def test_crc32c_matches_bitwise_reference(data):
     assert crc32c(data) == _reference_crc32c(data)
 
 
+def test_crc32c_is_google_crc32c(monkeypatch):
+    # The CRC is the google-crc32c package's (C, hardware-accelerated), not a hand-written one.
+    import google_crc32c
+
+    calls = []
+    real = google_crc32c.value
+    monkeypatch.setattr(google_crc32c, "value", lambda data: calls.append(len(data)) or real(data))
+    assert crc32c(b"123456789") == 0xE3069283 and calls == [9]
+
+
 def test_masked_crc_definition():
     c = crc32c(b"abc")
     assert masked_crc32c(b"abc") == ((((c >> 15) | (c << 17)) & 0xFFFFFFFF) + 0xA282EAD8) & 0xFFFFFFFF
