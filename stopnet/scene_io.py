@@ -3,6 +3,10 @@
 A shard holds N scenes, their arrays concatenated along the first axis with per-scene offsets,
 plus a JSON list of SceneMeta. Files are written atomically (temp file + rename), and loading
 never unpickles anything (``allow_pickle=False``).
+
+Also the commands' output checks (``output_dir``, ``output_file``): every ``--out`` / ``--json`` /
+``--plot-dir`` is checked before any work, so a path that cannot be written is a one-line
+ConfigError naming the option, not a traceback after the run.
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stopnet.errors import DataFormatError
+from stopnet.errors import ConfigError, DataFormatError
 from stopnet.scene import _DTYPES, Scene, SceneMeta
 
 _FORMAT = "stopnet-scenes-v1"
@@ -44,6 +48,65 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
 
 def atomic_write_text(path: str | Path, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
+
+
+# ---------------------------------------------------------------------- output paths of the commands
+def _unwritable(folder: Path) -> str | None:
+    """Why files cannot be created in the existing folder ``folder`` (None when they can: a probe file is made)."""
+    try:
+        fd, probe = tempfile.mkstemp(dir=folder, prefix=".write-check-")
+    except OSError as e:
+        return f"cannot create files in {folder} ({e.strerror or e})"
+    os.close(fd)
+    Path(probe).unlink(missing_ok=True)
+    return None
+
+
+def output_dir(path: str | Path, option: str) -> Path:
+    """The output folder ``path`` of command option ``option`` (e.g. "--out"), created if missing.
+
+    Raises:
+        ConfigError: naming the option and path when it is an existing file, cannot be created
+            (a parent is a file, no permission, /proc) or files cannot be written in it.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"{option} {path}: exists and is not a folder; name a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ConfigError(f"{option} {path}: cannot create the folder ({e.strerror or e})") from None
+    problem = _unwritable(path)
+    if problem:
+        raise ConfigError(f"{option} {path}: {problem}")
+    return path
+
+
+def output_file(path: str | Path, option: str) -> Path:
+    """The output file ``path`` of command option ``option`` (e.g. "--json"); its folder is created if missing.
+
+    An existing regular file is fine (it is replaced atomically, as the option asks).
+
+    Raises:
+        ConfigError: naming the option and path when it is a folder or another non-regular file
+            (a device, /proc entry), or its folder cannot be created or written.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise ConfigError(f"{option} {path}: is a folder; name a file to write")
+    if path.exists() and not path.is_file():
+        raise ConfigError(f"{option} {path}: exists and is not a regular file")
+    parent = path.parent
+    if parent.exists() and not parent.is_dir():
+        raise ConfigError(f"{option} {path}: {parent} is not a folder")
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ConfigError(f"{option} {path}: cannot create its folder {parent} ({e.strerror or e})") from None
+    problem = _unwritable(parent)
+    if problem:
+        raise ConfigError(f"{option} {path}: {problem}")
+    return path
 
 
 def save_scenes(path: str | Path, scenes: list[Scene]) -> None:
