@@ -10,7 +10,8 @@ episode), ``OUT/results.csv``, ``OUT/outcomes.png`` (collision rate and progress
 configuration) and ``OUT/latency_vs_agents.png`` with a planner latency benchmark section
 (``eval.closed_loop_bench``). Episodes run in a process pool; every finished episode is written
 at once (atomically), a crashing episode is recorded with its seed and the others go on, and
-``--resume`` skips the episodes already in OUT/results.json.
+``--resume`` skips the episodes already in OUT/results.json. An OUT that already holds results is
+never replaced silently: give ``--resume`` to continue it or ``--overwrite`` to start over.
 
 Configurations: ``--configs occupancy+stopnet,trajectory+constant_velocity,no_prediction,sb3:DIR``
 or the cross product of ``--planner`` and ``--predictor`` lists. The episode metrics are
@@ -38,7 +39,7 @@ from eval.closed_loop_report import benchmark_table, plot_latency, plot_outcomes
 from stopnet.cli import run_main
 from stopnet.config import DataConfig, data_preset
 from stopnet.errors import CheckpointError, ConfigError
-from stopnet.scene_io import atomic_write_text
+from stopnet.scene_io import atomic_write_text, output_dir, output_file
 
 log = logging.getLogger("eval.closed_loop")
 
@@ -63,8 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--agents",
         type=_int_list,
-        default=[200],
-        help="background agents: one number or a list for a sweep, e.g. 10,50,100,200,500 (default 200)",
+        default=None,
+        help="background agents: one number or a list for a sweep, e.g. 10,50,100,200,500 (default 200; "
+        "with --scenario the log's own agents, so not allowed there)",
     )
     p.add_argument(
         "--episodes", type=int, default=3, help="episodes (seeds) per configuration and agent count (default 3)"
@@ -121,6 +123,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--resume", action="store_true", help="keep the episodes already in OUT/results.json and run only the rest"
     )
     p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the results already in OUT (without it, or --resume, an OUT holding results is an error)",
+    )
+    p.add_argument(
         "--max-steps",
         type=int,
         default=250,
@@ -137,7 +144,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--scenario",
         default=None,
-        help="replay a logged scene (Waymo Scenario TFRecord or AV2 folder) around the ego instead of the simulated crowd: non-reactive agents",
+        help="replay a logged scene (Waymo Scenario TFRecord or AV2 folder) around the ego instead of the simulated "
+        "crowd: non-reactive agents; the agents column is then the log's tracks other than the SDC",
     )
     p.add_argument(
         "--crowd-reaction",
@@ -189,12 +197,21 @@ def parse_configs(args: argparse.Namespace) -> list[tuple[str, str]]:
         items = list(dict.fromkeys(items))
     else:
         items = (args.configs or DEFAULT_CONFIGS).split(",")
+    import stopnet.predictors  # noqa: F401  (registers the built-in predictors)
+    from stopnet.prediction import PREDICTORS
+
     out = []
     for item in (i.strip() for i in items if i.strip()):
         if item.startswith("sb3:"):
             from planners.sb3_policy import SB3Policy
 
-            out.append((item, SB3Policy.load(item[4:]).predictor))
+            folder = Path(item[4:])
+            if not folder.exists():
+                raise ConfigError(
+                    f"config {item!r}: {folder} does not exist (an SB3 policy folder, written by "
+                    "python -m eval.train_sb3 --out DIR)"
+                )
+            out.append((item, SB3Policy.load(folder).predictor))
             continue
         planner, _, predictor = item.partition("+")
         if planner not in PLANNER_FACTORIES:
@@ -207,9 +224,39 @@ def parse_configs(args: argparse.Namespace) -> list[tuple[str, str]]:
             out.append((planner, "none"))
         elif not predictor:
             raise ConfigError(f"config {item!r}: planner {planner!r} needs a predictor, e.g. {planner}+stopnet")
+        elif predictor not in PREDICTORS:
+            raise ConfigError(f"config {item!r}: unknown predictor {predictor!r}; choose one of {sorted(PREDICTORS)}")
         else:
             out.append((planner, predictor))
+    if not out:
+        raise ConfigError("--configs: no configuration given")
     return list(dict.fromkeys(out))
+
+
+def replay_agents(scenario: str) -> int:
+    """The agents a --scenario log replays around the ego (its tracks other than the SDC); ConfigError if none."""
+    from stopnet.data import load_logs
+
+    logs = load_logs(scenario)
+    if not logs:
+        raise ConfigError(f"--scenario {scenario}: holds no log to replay")
+    first = logs[0]
+    return int(first.num_agents - (first.ego_index is not None))
+
+
+def check_outputs(args: argparse.Namespace) -> None:
+    """Every output option is writable, and OUT's earlier results are only continued or replaced on request."""
+    if args.resume and args.overwrite:
+        raise ConfigError("give --resume (continue OUT's results) or --overwrite (replace them), not both")
+    out = output_dir(args.out, "--out")
+    if args.rerun is not None:
+        output_file(args.rerun, "--rerun")
+    results = out / "results.json"
+    if results.exists() and not (args.resume or args.overwrite):
+        raise ConfigError(
+            f"--out {out} already holds results ({results}); use --resume to continue them, "
+            "--overwrite to replace them, or another --out"
+        )
 
 
 def resolve_data_config(configs: list[tuple[str, str]], model: str, device: str) -> DataConfig:
@@ -359,9 +406,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.episodes < 1 or args.max_steps < 1 or args.workers < 1:
         raise ConfigError("--episodes, --max-steps and --workers must be >= 1")
     configs = parse_configs(args)
+    if args.scenario:
+        if args.agents is not None:
+            raise ConfigError("--agents does not apply with --scenario: the log's own agents are replayed")
+        args.agents = [replay_agents(args.scenario)]
+        print(f"replaying {args.scenario}: {args.agents[0]} logged agents around the ego")
+    elif args.agents is None:
+        args.agents = [200]
+    check_outputs(args)
     cfg = resolve_data_config(configs, args.model, args.device)
     out: Path = args.out
-    out.mkdir(parents=True, exist_ok=True)
     settings = _settings(args, cfg)
     episodes = load_previous(out / "results.json", settings) if args.resume else []
     done = {(e["planner"], e["predictor"], e["agents"], e["seed"]) for e in episodes}

@@ -192,3 +192,74 @@ def test_build_predictor_hands_every_predictor_the_data_config():
         p = closed_loop_episode.build_predictor(name, cfg)
         assert p.data_config == cfg and needs_future(p) == (name == "oracle")
         assert closed_loop_episode.build_predictor(name, cfg) is p  # cached
+
+
+QUICK = ["--agents", "10", "--max-steps", "3", "--no-benchmark", "--workers", "1", "--configs", "no_prediction"]
+
+
+def test_existing_results_are_never_replaced_without_resume_or_overwrite(tmp_path):
+    out = tmp_path / "cl"
+    assert closed_loop.main(QUICK + ["--episodes", "2", "--out", str(out)]) == 0
+    before = (out / "results.json").read_bytes()
+    with pytest.raises(ConfigError, match=r"already holds results.*--resume.*--overwrite"):
+        closed_loop.main(QUICK + ["--episodes", "1", "--out", str(out)])
+    assert (out / "results.json").read_bytes() == before  # nothing lost
+    with pytest.raises(ConfigError, match="not both"):
+        closed_loop.main(QUICK + ["--episodes", "1", "--out", str(out), "--resume", "--overwrite"])
+    assert closed_loop.main(QUICK + ["--episodes", "1", "--out", str(out), "--overwrite"]) == 0
+    assert len(_read(out)["episodes"]) == 1
+
+
+@pytest.mark.parametrize(
+    ("flags", "match"),
+    [
+        (["--configs", "occupancy+stopnett"], r"unknown predictor 'stopnett'.*constant_velocity"),
+        (["--planner", "occupancy", "--predictor", "oracle,stopnett"], r"unknown predictor 'stopnett'.*oracle"),
+        (["--configs", "occupancyy+stopnet"], r"unknown planner 'occupancyy'.*no_prediction"),
+        (["--configs", ","], "no configuration"),
+    ],
+)
+def test_config_names_are_validated_before_any_work(tmp_path, monkeypatch, flags, match):
+    monkeypatch.setattr(closed_loop, "run_episode", lambda spec: pytest.fail("an episode ran"))
+    out = tmp_path / "cl"
+    with pytest.raises(ConfigError, match=match):
+        closed_loop.main(TINY + flags + ["--out", str(out)])
+    assert not out.exists()  # no empty results, no plots
+
+
+def test_missing_sb3_folder_is_named_itself(tmp_path):
+    missing = tmp_path / "no_such_run"
+    with pytest.raises(ConfigError) as e:
+        closed_loop.main(TINY + ["--configs", f"sb3:{missing}", "--out", str(tmp_path / "cl")])
+    assert f"{missing} does not exist" in str(e.value) and "model.zip" not in str(e.value)
+
+
+def test_output_options_that_cannot_be_written_are_clear_errors(tmp_path):
+    a_file = tmp_path / "f"
+    a_file.write_text("mine")
+    cases = [
+        (["--out", str(a_file)], "exists and is not a folder"),
+        (["--out", str(a_file / "sub")], "cannot create the folder"),
+        (["--out", "/proc"], "cannot create files in /proc"),
+        (["--out", str(tmp_path / "cl"), "--rerun", str(tmp_path)], "is a folder"),
+    ]
+    for flags, match in cases:
+        with pytest.raises(ConfigError, match=match):
+            closed_loop.main(QUICK + flags)
+    assert a_file.read_text() == "mine"
+
+
+def test_log_replay_records_the_agents_it_read(tmp_path, shared_data, capsys):
+    from stopnet.data import load_logs
+
+    path = shared_data / "womd_sample/womd_scenario_input.tfrecord"
+    log = load_logs(path)[0]
+    n = log.num_agents - 1  # the tracks around the ego (the SDC is the env's ego)
+    assert closed_loop.replay_agents(str(path)) == n != 200
+    with pytest.raises(ConfigError, match="--agents does not apply"):
+        closed_loop.main(QUICK + ["--scenario", str(path), "--out", str(tmp_path / "x")])
+    flags = ["--max-steps", "2", "--no-benchmark", "--workers", "1", "--configs", "no_prediction", "--episodes", "1"]
+    assert closed_loop.main(flags + ["--scenario", str(path), "--out", str(tmp_path / "cl")]) == 0
+    doc = _read(tmp_path / "cl")
+    assert doc["runs"][0]["agents"] == n and doc["episodes"][0]["agents"] == n
+    assert f"{n} logged agents" in capsys.readouterr().out
