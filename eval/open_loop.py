@@ -41,7 +41,7 @@ from stopnet.metrics import (
 from stopnet.occupancy import agent_occupancy_class, future_occupancy, trajectories_to_occupancy
 from stopnet.prediction import PREDICTORS, Prediction, Predictor, make_predictor
 from stopnet.scene import Scene, to_scene_frame
-from stopnet.scene_io import atomic_write_text
+from stopnet.scene_io import atomic_write_text, output_dir, output_file
 
 log = logging.getLogger("eval.open_loop")
 
@@ -165,7 +165,29 @@ def load_dataset(args: argparse.Namespace, config: DataConfig) -> list[Scene]:
 
     if args.data_dir is None:
         raise ConfigError(f"--dataset {args.dataset} needs --data-dir (a file or folder)")
+    check_data_format(args.dataset, Path(args.data_dir))
     return load_scenes(args.data_dir, config)
+
+
+def check_data_format(dataset: str, path: Path) -> None:
+    """ConfigError when ``path`` (a file or folder) holds data files of another format than ``dataset``.
+
+    The format of each file found is detected by content (``stopnet.data.detect_format``), so AV2
+    files passed as ``--dataset womd`` are refused instead of being read and labelled "womd".
+    """
+    from stopnet.data import detect_format, supported_files
+
+    if not path.exists():
+        return  # the loader names the missing path
+    is_scenario_dir = path.is_dir() and any(path.glob("scenario_*.parquet"))
+    files = supported_files(path) if path.is_dir() and not is_scenario_dir else [path]
+    other = [(f, fmt) for f in files if (fmt := detect_format(f)) != dataset]
+    if other:
+        listed = ", ".join(f"{f} ({fmt})" for f, fmt in other[:3]) + (" ..." if len(other) > 3 else "")
+        raise ConfigError(
+            f"--dataset {dataset}, but --data-dir {path} holds {len(other)} of {len(files)} data files "
+            f"of another format: {listed}; pass the matching --dataset or another --data-dir"
+        )
 
 
 def build_predictor(args: argparse.Namespace) -> tuple[Predictor, DataConfig]:
@@ -277,7 +299,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="sim: generator seed (default: 0)")
     p.add_argument("--scenes", type=int, default=20, help="sim: number of scenes to generate (default: 20)")
     p.add_argument("--agents", default="200", help="sim: agents per scene, N or LO:HI (default: 200)")
-    p.add_argument("--limit", type=int, help="evaluate only the first N scenes")
+    p.add_argument("--limit", type=int, help="evaluate only the first N >= 1 scenes (default: every scene)")
     p.add_argument("--json", help="write the result JSON here (atomically)")
     p.add_argument("--plot-dir", help="save Fig. 8-style PNGs (stopnet.viz) of the first --plot-scenes scenes here")
     p.add_argument("--plot-scenes", type=int, default=4, help="how many scenes --plot-dir draws (default: 4)")
@@ -285,10 +307,25 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def check_args(args: argparse.Namespace) -> None:
+    """ConfigError naming the option for a count out of range or an output that cannot be written."""
+    for option, value, low in (("--limit", args.limit, 1), ("--k", args.k, 1), ("--scenes", args.scenes, 1)):
+        if value is not None and value < low:
+            hint = " (omit it to evaluate every scene)" if option == "--limit" else ""
+            raise ConfigError(f"{option} must be >= {low}, got {value}{hint}")
+    if args.plot_scenes < 0:
+        raise ConfigError(f"--plot-scenes must be >= 0, got {args.plot_scenes}")
+    if args.json is not None:
+        output_file(args.json, "--json")
+    if args.plot_dir is not None:
+        output_dir(args.plot_dir, "--plot-dir")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
+        check_args(args)
         predictor, config = build_predictor(args)
         k = args.k if args.k is not None else (20 if args.dataset == "eth_ucy" else 6)
         scenes = load_dataset(args, config)
@@ -311,7 +348,6 @@ def main(argv: list[str] | None = None) -> int:
     }
     print(format_table(result))
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         atomic_write_text(args.json, json.dumps(_json_safe(result), indent=2) + "\n")
         log.info("wrote %s", args.json)
     return 0

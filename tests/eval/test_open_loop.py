@@ -166,3 +166,49 @@ def test_main_on_generated_sim_scenes(tmp_path):
     assert r["num_agents"] > 0 and r["minADE"] == 0.0 and r["minFDE"] == 0.0
     for m in r["occupancy"].values():
         assert m["overall"]["valid_steps"] == 0 or m["overall"]["SoftIoU"] == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize(
+    ("flags", "match"),
+    [
+        (["--limit", "-1"], "--limit must be >= 1, got -1 (omit it to evaluate every scene)"),
+        (["--limit", "0"], "--limit must be >= 1, got 0"),
+        (["--k", "0"], "--k must be >= 1"),
+        (["--plot-scenes", "-2"], "--plot-scenes must be >= 0"),
+    ],
+)
+def test_counts_out_of_range_are_errors_naming_the_option(scene_factory, tmp_path, caplog, flags, match):
+    save_scenes(tmp_path / "shards" / "shard-00000.npz", [_scene(scene_factory, 1.5), _scene(scene_factory, 0.0)])
+    out = tmp_path / "r.json"
+    assert (
+        main(["--dataset", "sim", "--data-dir", str(tmp_path / "shards"), "--json", str(out), "--quiet", *flags]) == 2
+    )
+    assert match in caplog.text and not out.exists()  # -1 used to drop the last scene silently
+    assert main(["--dataset", "sim", "--data-dir", str(tmp_path / "shards"), "--json", str(out), "--quiet"]) == 0
+    assert json.loads(out.read_text())["num_scenes"] == 2
+
+
+def test_output_options_that_cannot_be_written_are_errors(scene_factory, tmp_path, caplog):
+    save_scenes(tmp_path / "shards" / "shard-00000.npz", [_scene(scene_factory, 1.5)])
+    base = ["--dataset", "sim", "--data-dir", str(tmp_path / "shards"), "--quiet"]
+    a_file = tmp_path / "f"
+    a_file.write_text("mine")
+    for flags, match in [
+        (["--json", str(tmp_path)], "is a folder"),
+        (["--json", "/proc/r.json"], "cannot create files in /proc"),
+        (["--plot-dir", str(a_file)], "exists and is not a folder"),
+    ]:
+        caplog.clear()
+        assert main(base + flags) == 2
+        assert f"{flags[0]} " in caplog.text and match in caplog.text
+    assert a_file.read_text() == "mine"
+
+
+def test_a_dataset_flag_that_does_not_match_the_files_is_refused(shared_data, caplog):
+    av2 = shared_data / "av2_sample"
+    assert main(["--dataset", "womd", "--data-dir", str(av2), "--quiet"]) == 2
+    assert "--dataset womd, but --data-dir" in caplog.text and "(av2)" in caplog.text
+    caplog.clear()
+    womd = shared_data / "womd_sample" / "womd_scenario_input.tfrecord"
+    assert main(["--dataset", "av2", "--data-dir", str(womd), "--quiet"]) == 2
+    assert "(womd)" in caplog.text
