@@ -59,7 +59,7 @@ from stopnet.config import DataConfig
 from stopnet.errors import ConfigError
 from stopnet.fast import InferenceStopNet, tune_malloc
 from stopnet.scene import Scene
-from stopnet.scene_io import atomic_write_bytes, atomic_write_text
+from stopnet.scene_io import atomic_write_bytes, atomic_write_text, output_dir, output_file
 
 log = logging.getLogger("eval.scaling")
 
@@ -250,6 +250,9 @@ def machine_facts() -> dict:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    output_file(args.json, "--json")
+    output_file(args.json.with_suffix(".md"), "--json (its .md table)")
+    output_dir(args.plot_dir or args.json.parent, "--plot-dir")
     tune_malloc()
     agents = agent_counts(args)
     models = [m.strip() for m in args.models.split(",") if m.strip()]
@@ -291,7 +294,6 @@ def main(argv: list[str] | None = None) -> int:
         "rows": rows,
         "summary": summarize(rows, agents),
     }
-    args.json.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(args.json, json.dumps(result, indent=2))
     pngs = plot(rows, args.plot_dir or args.json.parent)
     table = format_table(rows)

@@ -42,7 +42,7 @@ from stopnet.errors import ConfigError, StopNetError
 from stopnet.paths import shared_data_dir
 from stopnet.prediction import Predictor, make_predictor
 from stopnet.scene import Scene
-from stopnet.scene_io import atomic_write_text
+from stopnet.scene_io import atomic_write_text, output_file
 
 log = logging.getLogger("eval.tables")
 
@@ -361,6 +361,14 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
+        output_file(args.out, "--out")
+        if args.out.suffix == ".json":
+            raise ConfigError(f"--out {args.out}: the Markdown output; its JSON is written beside it (name it .md)")
+        output_file(args.out.with_suffix(".json"), "--out (its .json beside)")
+    except ConfigError as e:
+        log.error("%s", e)
+        return 2
+    try:
         runs = json.loads(args.runs.read_text())
     except (OSError, json.JSONDecodeError) as e:
         log.error("--runs %s: %s", args.runs, e)
@@ -386,7 +394,6 @@ def main(argv: list[str] | None = None) -> int:
         log.error("%s", e)
         return 2
     text = render(result)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(args.out, text)
     atomic_write_text(args.out.with_suffix(".json"), json.dumps(_json_safe(result), indent=2) + "\n")
     print(text)

@@ -21,7 +21,7 @@ import numpy as np
 from stopnet.cli import run_main
 from stopnet.data import Log, load_logs, supported_files
 from stopnet.errors import DataFormatError
-from stopnet.scene_io import atomic_write_text
+from stopnet.scene_io import atomic_write_text, output_file
 from stopnet.types import AGENT_TYPE_NAMES, AgentType
 
 
@@ -89,6 +89,8 @@ def main(argv: list[str] | None = None) -> int:
     s.add_argument("--json", type=Path, default=None, help="write the summary as JSON to this file (default: none)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if args.json is not None:
+        output_file(args.json, "--json")  # a folder, /proc, ...: a ConfigError before the work
     try:
         rows, errors = summarize(args.path)
     except DataFormatError as e:
