@@ -9,8 +9,10 @@ small overridable hooks, like highway-env's AbstractEnv::
     _simulate -> _rewards -> _is_terminated -> _is_truncated -> _observe, _info
 
 Observations are built from the Scene cut around the ego (``current_scene``); a predictor that
-reads the future (the oracle) gets ``oracle_scene`` instead (``scene_for``). See
-``StopNetCrowdEnv.__init__`` for every keyword argument of ``gymnasium.make``.
+reads the future (the oracle) gets ``oracle_scene`` instead (``scene_for``). Options are set as
+in highway-env: ``gymnasium.make("StopNetCrowd-v0", config={...})`` or as keywords,
+``env.unwrapped.configure({...})`` (applied at the next reset); ``StopNetCrowdEnv.default_config()``
+lists every option with its default.
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ from envs.rendering import CrowdRenderer
 from envs.replay import LogReplay
 from envs.route import arc_length
 from envs.scene_builder import Snapshot, StaticMap, assemble_scene
-from envs.urban_map import MapConfig, auto_grid, build_map
+from envs.urban_map import MAX_MAP_GRID, MapConfig, auto_grid, build_map
 from envs.world import CrowdWorld, WorldConfig
 from stopnet.config import DataConfig, data_preset
 from stopnet.errors import ConfigError, StopNetError
@@ -49,6 +51,7 @@ STEER_RANGE = ContinuousAction.STEERING_RANGE  # (-pi/4, pi/4) [rad]
 REWARD_WEIGHTS = {"progress": 1.0, "collision": 10.0, "comfort": 0.1, "off_route": 5.0}
 PROGRESS_SPEED = 10.0  # [m/s] route progress at this speed earns the full progress reward
 OFF_ROUTE_M = 8.0  # [m] lateral distance from the route that ends the episode
+SHORT_OF_AGENTS = 0.9  # warn at reset when fewer than this share of the requested agents fit on the map
 
 
 class ActionError(StopNetError):
@@ -68,130 +71,193 @@ class EgoVehicle(Vehicle):
 
 
 class StopNetCrowdEnv(gym.Env):
-    """A crowded urban driving env; see the module docstring."""
+    """A crowded urban driving env; see the module docstring.
+
+    Configured like highway-env's envs: ``gymnasium.make("StopNetCrowd-v0", config={...})`` (or the
+    same options as keywords, ``gymnasium.make("StopNetCrowd-v0", agents=200)``),
+    ``env.unwrapped.configure({...})`` to change options from the next ``reset`` on (also
+    ``reset(options={"config": {...}})``), and ``StopNetCrowdEnv.default_config()`` for every option
+    and its default (documented in ``default_config``). An unknown key is a ConfigError naming it.
+    """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
-    def __init__(
-        self,
-        agents: int = 200,
-        pedestrian_share: float = 0.4,
-        cyclist_share: float = 0.05,
-        jaywalker_share: float = 0.1,
-        duration: float = 40.0,
-        simulation_frequency: int = 10,
-        policy_frequency: int = 5,
-        observation: str = "kinematics",
-        predictor: Predictor | str | None = None,
-        predictor_kwargs: dict | None = None,
-        data_config: DataConfig | str | None = None,
-        render_size: tuple[int, int] = (600, 600),
-        render_mode: str | None = None,
-        scenario: str | Path | None = None,
-        goal_distance: float = 200.0,
-        kinematics_agents: int = 16,
-        map_grid: tuple[int, int] | None = None,
-        warmup: float = 3.0,
-        reward_weights: dict[str, float] | None = None,
-        timing_in_info: bool = True,
-        crowd_reaction: str = "all",
-    ) -> None:
+    @classmethod
+    def default_config(cls) -> dict:
+        """Every option and its default (a fresh dict). The options:
+
+        agents: target number of background agents (0 .. 5000); ``info["agents"]`` is how many are
+            there, ``info["agents_requested"]`` this target (a full map holds fewer: warned at reset).
+        pedestrian_share, cyclist_share: shares of pedestrians and cyclists in [0, 1].
+        jaywalker_share: share of pedestrians who sometimes cross mid-block.
+        duration: episode length [s] (truncation).
+        simulation_frequency: simulation steps per second [Hz] (1 .. 100); history is recorded
+            every ``data_config.history_dt``, which must be a whole number of sim steps.
+        policy_frequency: actions per second [Hz]; must divide simulation_frequency.
+        observation: "kinematics" | "occupancy" | "predicted_occupancy" (see envs.observations).
+        predictor: a Predictor or a registered name (required for "predicted_occupancy").
+        predictor_kwargs: keyword arguments for ``make_predictor`` when ``predictor`` is a name.
+        data_config: DataConfig or preset name; default the predictor's, else "small" (a predictor
+            named by ``predictor`` is built for it).
+        render_size: (width, height) of rgb_array frames [px].
+        scenario: a Waymo Scenario TFRecord or AV2 scenario folder to replay (non-reactive);
+            default a fresh synthetic crowd every episode.
+        goal_distance: route distance to the goal [m] (synthetic map).
+        kinematics_agents: agents in the kinematics observation.
+        map_grid: intersections per side (default from ``agents``, see ``envs.urban_map.auto_grid``).
+        warmup: simulated seconds before the episode starts (>= the history span) [s].
+        reward_weights: weights of the reward terms; a partial dict overrides those terms only.
+        timing_in_info: put the predictor's wall time "predictor_latency_ms" into info (off by
+            default: wall time differs between two runs, which gymnasium's check_env determinism
+            test rejects; ``env.unwrapped.predictor_latency_ms`` always has it).
+        crowd_reaction: how the background agents react to the ego after the warm-up (also in
+            ``oracle_scene``'s rollout). "all": they see and avoid it (vehicles brake for it,
+            pedestrians step around it). "follow": vehicles behind it in its lane still follow
+            it as their IDM leader (no rear-ends), but nobody yields to it otherwise
+            (crossing / turning vehicles and pedestrians ignore it), so the ego's predictions
+            decide collisions. "none": the non-reactive mode of nuPlan / log replay, the crowd
+            ignores the ego entirely (followers too).
+
+        ``render_mode`` (None or "rgb_array") is gymnasium's constructor argument, not an option.
+        """
+        return {
+            "agents": 200,
+            "pedestrian_share": 0.4,
+            "cyclist_share": 0.05,
+            "jaywalker_share": 0.1,
+            "duration": 40.0,  # [s]
+            "simulation_frequency": 10,  # [Hz]
+            "policy_frequency": 5,  # [Hz]
+            "observation": "kinematics",
+            "predictor": None,
+            "predictor_kwargs": {},
+            "data_config": None,
+            "render_size": (600, 600),  # [px]
+            "scenario": None,
+            "goal_distance": 200.0,  # [m]
+            "kinematics_agents": 16,
+            "map_grid": None,
+            "warmup": 3.0,  # [s]
+            "reward_weights": dict(REWARD_WEIGHTS),
+            "timing_in_info": False,
+            "crowd_reaction": "all",
+        }
+
+    def __init__(self, config: dict | None = None, render_mode: str | None = None, **options) -> None:
         """
         Args:
-            agents: target number of background agents (0 .. 5000).
-            pedestrian_share, cyclist_share: shares of pedestrians and cyclists in [0, 1].
-            jaywalker_share: share of pedestrians who sometimes cross mid-block.
-            duration: episode length [s] (truncation).
-            simulation_frequency: simulation steps per second [Hz] (1 .. 100); history is recorded
-                every ``data_config.history_dt``, which must be a whole number of sim steps.
-            policy_frequency: actions per second [Hz]; must divide simulation_frequency.
-            observation: "kinematics" | "occupancy" | "predicted_occupancy" (see envs.observations).
-            predictor: a Predictor or a registered name (required for "predicted_occupancy").
-            predictor_kwargs: keyword arguments for ``make_predictor`` when ``predictor`` is a name.
-            data_config: DataConfig or preset name; default the predictor's, else "small" (a predictor
-                named by ``predictor`` is built for it).
-            render_size: (width, height) of rgb_array frames [px].
+            config: options (see ``default_config``); the rest keep their defaults.
             render_mode: None or "rgb_array".
-            scenario: a Waymo Scenario TFRecord or AV2 scenario folder to replay (non-reactive);
-                default a fresh synthetic crowd every episode.
-            goal_distance: route distance to the goal [m] (synthetic map).
-            kinematics_agents: agents in the kinematics observation.
-            map_grid: intersections per side (default from ``agents``, see ``auto_grid``).
-            warmup: simulated seconds before the episode starts (>= the history span).
-            reward_weights: overrides of {"progress": 1, "collision": 10, "comfort": 0.1, "off_route": 5}.
-            timing_in_info: put "predictor_latency_ms" into info (wall time, so two runs differ;
-                gymnasium's check_env determinism test needs False; ``env.unwrapped.predictor_latency_ms``
-                always has it).
-            crowd_reaction: how the background agents react to the ego after the warm-up (also in
-                ``oracle_scene``'s rollout). "all": they see and avoid it (vehicles brake for it,
-                pedestrians step around it). "follow": vehicles behind it in its lane still follow
-                it as their IDM leader (no rear-ends), but nobody yields to it otherwise
-                (crossing / turning vehicles and pedestrians ignore it), so the ego's predictions
-                decide collisions. "none": the non-reactive mode of nuPlan / log replay, the crowd
-                ignores the ego entirely (followers too).
+            **options: the same options as keywords (``gymnasium.make("StopNetCrowd-v0", agents=50)``).
         """
         super().__init__()
-        if observation not in OBSERVATIONS:
-            raise ConfigError(f"unknown observation {observation!r}; choose one of {list(OBSERVATIONS)}")
-        if not isinstance(simulation_frequency, (int, np.integer)) or not 1 <= simulation_frequency <= 100:
-            raise ConfigError(f"simulation_frequency must be an integer in [1, 100] Hz, got {simulation_frequency!r}")
-        if not isinstance(policy_frequency, (int, float)) or not 0 < policy_frequency <= simulation_frequency:
-            raise ConfigError(
-                f"policy_frequency must be in (0, simulation_frequency={simulation_frequency}] Hz, got {policy_frequency!r}"
-            )
-        ratio = simulation_frequency / policy_frequency
-        if abs(ratio - round(ratio)) > 1e-9:
-            raise ConfigError(
-                f"policy_frequency {policy_frequency} Hz must divide simulation_frequency {simulation_frequency} Hz"
-            )
-        if not (isinstance(duration, (int, float)) and 0 < duration <= 3600):
-            raise ConfigError(f"duration must be in (0, 3600] s, got {duration!r}")
         if render_mode not in (None, "rgb_array"):
             raise ConfigError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.render_mode = render_mode
+        if config is not None and not isinstance(config, dict):
+            raise ConfigError(f"config must be a dict of options, got {type(config).__name__}")
+        twice = sorted(set(config or {}) & set(options))
+        if twice:
+            raise ConfigError(f"options {twice} given both in config and as keyword arguments; give each once")
+        self.config = self.default_config()
+        self.configure({**(config or {}), **options})
+        self._apply_config()
+
+    def configure(self, config: dict | None) -> None:
+        """Update options (see ``default_config``); like highway-env's, they take effect at the next ``reset``.
+
+        ``self.config`` shows the new values at once. Unknown keys and bad values are a ConfigError
+        now (those that need building, a predictor name or a scenario file, at the next reset).
+        """
+        if not config:
+            return
+        if not isinstance(config, dict):
+            raise ConfigError(f"configure() takes a dict of options, got {type(config).__name__}")
+        known = self.default_config()
+        unknown = sorted(set(config) - set(known))
+        if unknown:
+            raise ConfigError(f"unknown config key(s) {unknown}; the options are {sorted(known)}")
+        merged = {**self.config, **config}
+        self._check_config(merged)
+        self.config = merged
+        self._config_pending = True
+
+    @staticmethod
+    def _check_config(c: dict) -> WorldConfig:
+        """The value checks that need nothing built (ConfigError naming the option); the crowd's WorldConfig."""
+        observation, sim_f, pol_f = c["observation"], c["simulation_frequency"], c["policy_frequency"]
+        if observation not in OBSERVATIONS:
+            raise ConfigError(f"unknown observation {observation!r}; choose one of {list(OBSERVATIONS)}")
+        if not isinstance(sim_f, (int, np.integer)) or not 1 <= sim_f <= 100:
+            raise ConfigError(f"simulation_frequency must be an integer in [1, 100] Hz, got {sim_f!r}")
+        if not isinstance(pol_f, (int, float)) or not 0 < pol_f <= sim_f:
+            raise ConfigError(f"policy_frequency must be in (0, simulation_frequency={sim_f}] Hz, got {pol_f!r}")
+        ratio = sim_f / pol_f
+        if abs(ratio - round(ratio)) > 1e-9:
+            raise ConfigError(f"policy_frequency {pol_f} Hz must divide simulation_frequency {sim_f} Hz")
+        duration, render_size, goal = c["duration"], c["render_size"], c["goal_distance"]
+        if not (isinstance(duration, (int, float)) and 0 < duration <= 3600):
+            raise ConfigError(f"duration must be in (0, 3600] s, got {duration!r}")
         if len(render_size) != 2 or not all(isinstance(v, (int, np.integer)) and 32 <= v <= 4096 for v in render_size):
             raise ConfigError(f"render_size must be (width, height) with 32 .. 4096 px each, got {render_size!r}")
-        if not (isinstance(goal_distance, (int, float)) and 0 < goal_distance <= 5000):
-            raise ConfigError(f"goal_distance must be in (0, 5000] m, got {goal_distance!r}")
-        if not 1 <= int(kinematics_agents) <= 512:
-            raise ConfigError(f"kinematics_agents must be in [1, 512], got {kinematics_agents!r}")
-        self.world_config = WorldConfig(
-            agents=agents,
-            pedestrian_share=pedestrian_share,
-            cyclist_share=cyclist_share,
-            jaywalker_share=jaywalker_share,
-        )
-        self.predictor = self._resolve_predictor(predictor, predictor_kwargs or {}, data_config)
-        if observation == "predicted_occupancy" and self.predictor is None:
+        if not (isinstance(goal, (int, float)) and 0 < goal <= 5000):
+            raise ConfigError(f"goal_distance must be in (0, 5000] m, got {goal!r}")
+        if not 1 <= int(c["kinematics_agents"]) <= 512:
+            raise ConfigError(f"kinematics_agents must be in [1, 512], got {c['kinematics_agents']!r}")
+        grid = c["map_grid"]
+        if grid is not None and (
+            len(grid) != 2
+            or not all(isinstance(v, (int, np.integer)) and 1 <= v <= MAX_MAP_GRID for v in grid)
+            or max(grid) < 2
+        ):
+            raise ConfigError(
+                f"map_grid must be None or (columns, rows) intersections, 1 .. {MAX_MAP_GRID} each and not (1, 1) "
+                f"(no road for the ego's route), got {grid!r}"
+            )
+        if c["crowd_reaction"] not in CROWD_REACTIONS:
+            raise ConfigError(f"crowd_reaction must be one of {list(CROWD_REACTIONS)}, got {c['crowd_reaction']!r}")
+        unknown = set(c["reward_weights"] or {}) - set(REWARD_WEIGHTS)
+        if unknown:
+            raise ConfigError(f"unknown reward_weights {sorted(unknown)}; choose from {sorted(REWARD_WEIGHTS)}")
+        if c["predictor"] is None and observation == "predicted_occupancy":
             raise ConfigError("observation='predicted_occupancy' needs a predictor (a Predictor or a registered name)")
-        if self.predictor is not None and observation != "predicted_occupancy":
+        if c["predictor"] is not None and observation != "predicted_occupancy":
             raise ConfigError(
                 f"a predictor is only used with observation='predicted_occupancy', got observation={observation!r}"
             )
-        self.data_config = self._resolve_data_config(data_config)
-        self.sim_dt = 1.0 / simulation_frequency
-        self.frames_per_action = int(round(ratio))
+        return WorldConfig(
+            agents=c["agents"],
+            pedestrian_share=c["pedestrian_share"],
+            cyclist_share=c["cyclist_share"],
+            jaywalker_share=c["jaywalker_share"],
+        )
+
+    def _apply_config(self) -> None:
+        """Build everything the options decide (predictor, data config, spaces, background source)."""
+        c = self.config
+        self.world_config = self._check_config(c)
+        self.predictor = self._resolve_predictor(c["predictor"], c["predictor_kwargs"] or {}, c["data_config"])
+        self.data_config = self._resolve_data_config(c["data_config"])
+        self.sim_dt = 1.0 / c["simulation_frequency"]
+        self.frames_per_action = int(round(c["simulation_frequency"] / c["policy_frequency"]))
         self.record_every = self._whole_steps(self.data_config.history_dt, "data_config.history_dt")
         self.future_steps_idx = [
             self._whole_steps(t, "data_config.future_times") for t in self.data_config.future_times
         ]
-        self.warmup_steps = max(self.data_config.history_steps * self.record_every, int(round(warmup / self.sim_dt)))
-        self.duration = float(duration)
-        self.timing_in_info = bool(timing_in_info)
-        if crowd_reaction not in CROWD_REACTIONS:
-            raise ConfigError(f"crowd_reaction must be one of {list(CROWD_REACTIONS)}, got {crowd_reaction!r}")
-        self.crowd_reaction = crowd_reaction
-        self.observation_mode = observation
-        self.kinematics_agents = int(kinematics_agents)
-        self.goal_distance = float(goal_distance)
-        self.render_mode = render_mode
-        self.render_size = tuple(int(v) for v in render_size)
-        unknown = set(reward_weights or {}) - set(REWARD_WEIGHTS)
-        if unknown:
-            raise ConfigError(f"unknown reward_weights {sorted(unknown)}; choose from {sorted(REWARD_WEIGHTS)}")
-        self.weights = {**REWARD_WEIGHTS, **(reward_weights or {})}
-        self._new_background = self._background_source(scenario, map_grid)
+        self.warmup_steps = max(
+            self.data_config.history_steps * self.record_every, int(round(c["warmup"] / self.sim_dt))
+        )
+        self.duration = float(c["duration"])
+        self.timing_in_info = bool(c["timing_in_info"])
+        self.crowd_reaction = c["crowd_reaction"]
+        self.observation_mode = c["observation"]
+        self.kinematics_agents = int(c["kinematics_agents"])
+        self.goal_distance = float(c["goal_distance"])
+        self.render_size = tuple(int(v) for v in c["render_size"])
+        self.weights = {**REWARD_WEIGHTS, **(c["reward_weights"] or {})}
+        self._new_background = self._background_source(c["scenario"], c["map_grid"])
         self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
-        self.observation_space = observation_space(observation, self.data_config, self.kinematics_agents)
+        self.observation_space = observation_space(self.observation_mode, self.data_config, self.kinematics_agents)
         self._renderer: CrowdRenderer | None = None
         self.background: Background | None = None
         self.static: StaticMap | None = None  # the background's, from reset on
@@ -199,6 +265,7 @@ class StopNetCrowdEnv(gym.Env):
         self.predictor_latency_ms = 0.0
         self._overlay: np.ndarray | None = None
         self._drivable: DrivableRaster | None = None
+        self._config_pending = False
 
     # ------------------------------------------------------------------ configuration helpers
     def _whole_steps(self, t: float, name: str) -> int:
@@ -255,8 +322,15 @@ class StopNetCrowdEnv(gym.Env):
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        """A new episode: a new background (``_background_source``), the ego at its start, the warm-up."""
+        """A new episode: a new background (``_background_source``), the ego at its start, the warm-up.
+
+        Options given to ``configure`` (or as ``options={"config": {...}}``) take effect here, first.
+        """
         super().reset(seed=seed)
+        if options and "config" in options:
+            self.configure(options["config"])
+        if self._config_pending:
+            self._apply_config()
         rng = self.np_random
         self._episode = f"s{seed}" if seed is not None else f"n{getattr(self, '_resets', 0)}"
         self._resets = getattr(self, "_resets", 0) + 1
@@ -277,7 +351,24 @@ class StopNetCrowdEnv(gym.Env):
         how = WarmUp(self.sim_dt, self.warmup_steps, self.record_every, self.data_config.history_steps)
         history = self.background.warm_up(self._ego_obstacle(), self.ego_id, self._ego_state(), how)
         self._history: deque[Snapshot] = deque(history, maxlen=self.data_config.history_steps)
-        return self._observe(), self._info(dict.fromkeys(self.weights, 0.0))
+        obs, info = self._observe(), self._info(dict.fromkeys(self.weights, 0.0))
+        self._warn_if_short(info["agents"])
+        return obs, info
+
+    def _warn_if_short(self, placed: int) -> None:
+        """Warn when the crowd holds clearly fewer agents than requested (the map is full)."""
+        requested = self.world_config.agents
+        if self.config["scenario"] is None and placed < SHORT_OF_AGENTS * requested:
+            grid = self.background.map.config.grid
+            hint = (
+                f"a larger map_grid (at most {MAX_MAP_GRID}) holds more"
+                if max(grid) < MAX_MAP_GRID
+                else "this is the largest map"
+            )
+            gym.logger.warn(
+                f"StopNetCrowd-v0: only {placed} of the agents={requested} requested fit on the "
+                f"{grid[0]} x {grid[1]} map (info['agents'] is the count, info['agents_requested'] the target); {hint}"
+            )
 
     def _place_ego(self, start: EgoStart, rng: np.random.Generator) -> None:
         """The ego vehicle at ``start``, on highway-env's road where the source has one; its route."""
@@ -483,6 +574,7 @@ class StopNetCrowdEnv(gym.Env):
             "red_light_violation": bool(self.ran_red_light),
             "time_s": float(self.t),
             "agents": int(len(self._history[-1].ids) - 1) if self._history else 0,
+            "agents_requested": None if self.config["scenario"] is not None else int(self.world_config.agents),
             "agent_collisions": int(len(self.background.collision_pairs())),
         }
         if self.predictor is not None and self.timing_in_info:

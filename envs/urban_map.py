@@ -29,6 +29,8 @@ from stopnet.types import RoadType
 # Arm directions of an intersection: east, north, west, south.
 ARMS = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
 ARM_NAMES = ("E", "N", "W", "S")
+MAX_MAP_GRID = 10  # intersections per side at most
+AGENTS_PER_INTERSECTION = 45.0  # auto_grid's urban density
 SEG_ROAD, SEG_STRAIGHT, SEG_RIGHT = 0, 1, 2
 EDGE_SIDEWALK, EDGE_CROSSWALK = 0, 1
 
@@ -60,8 +62,8 @@ class MapConfig:
     resample_m: float = 0.5  # [m]
 
     def __post_init__(self) -> None:
-        if min(self.grid) < 1 or max(self.grid) > 10:
-            raise ConfigError(f"MapConfig.grid must be 1..10 intersections per side, got {self.grid}")
+        if min(self.grid) < 1 or max(self.grid) > MAX_MAP_GRID:
+            raise ConfigError(f"MapConfig.grid must be 1..{MAX_MAP_GRID} intersections per side, got {self.grid}")
         if self.lanes < 1 or self.lanes > 4:
             raise ConfigError(f"MapConfig.lanes must be 1..4, got {self.lanes}")
         if self.box_m < self.road_half_m + 1.0:
@@ -92,8 +94,9 @@ class MapConfig:
 
 
 def auto_grid(agents: int) -> tuple[int, int]:
-    """Intersections per side so that the density stays urban: 3 x 3 up to 405 agents, 5 x 5 at 1,000, at most 7 x 7."""
-    side = int(np.clip(np.ceil(np.sqrt(max(agents, 1) / 45.0)), 3, 7))
+    """Intersections per side so that the density stays urban (about 45 agents per intersection): 3 x 3 up
+    to 405 agents, 5 x 5 at 1,000, 7 x 7 at 2,000, at most MAX_MAP_GRID x MAX_MAP_GRID (4,500 and up)."""
+    side = int(np.clip(np.ceil(np.sqrt(max(agents, 1) / AGENTS_PER_INTERSECTION)), 3, MAX_MAP_GRID))
     return (side, side)
 
 

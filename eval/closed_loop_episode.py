@@ -14,6 +14,8 @@ Metrics per episode (from the Scene before each step and the env's ``info`` afte
     min_ttc_s: smallest constant-velocity time to collision over the next 3 s (box overlap
         sampled every 0.1 s; 3 s = none), ttc_below_1_5s_frac: share of steps with TTC < 1.5 s.
     rms_jerk, max_abs_accel: longitudinal comfort from the ego speed series [m/s^3, m/s^2].
+    env_agents: background agents the env actually holds at reset (``agents`` is the target; a
+        full map or a replayed log holds a different number).
     predictor_latency_ms / planner_latency_ms: p50 / p99 / mean of the wall time per step, and the
         raw samples (``*_samples_ms``) so a configuration's percentiles pool every step.
 """
@@ -252,6 +254,7 @@ def _run(spec: EpisodeSpec) -> dict:
         rec = rerun_log.open_recording(spec.rerun)
     try:
         obs, info = env.reset(seed=spec.seed)
+        env_agents = int(info["agents"])
         pred_ms: list[float] = []
         plan_ms: list[float] = []
         speeds: list[float] = [float(info["ego_speed"])]
@@ -284,8 +287,8 @@ def _run(spec: EpisodeSpec) -> dict:
             if rec is not None and steps < spec.rerun_steps:
                 _log_step(rec, steps * dt, scene, prediction, plan, cfg)
             obs, _, terminated, truncated, info = env.step(action)
-            if policy is not None and "predictor_latency_ms" in info:
-                pred_ms.append(float(info["predictor_latency_ms"]))
+            if policy is not None and u.predictor is not None:  # the env timed its predictor (not in info)
+                pred_ms.append(float(u.predictor_latency_ms))
             speeds.append(float(info["ego_speed"]))
             red += int(info.get("red_light_violation", False))
             steps += 1
@@ -322,6 +325,7 @@ def _run(spec: EpisodeSpec) -> dict:
         "mean_speed": float(v.mean()),
         "red_light_violations": red,
         "scene_agents_mean": float(np.mean(scene_agents)) if scene_agents else 0.0,
+        "env_agents": env_agents,
         "predictor_latency_ms": _percentiles(pred_ms),
         "planner_latency_ms": _percentiles(plan_ms),
         "predictor_samples_ms": [round(x, 3) for x in pred_ms],

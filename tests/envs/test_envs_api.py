@@ -37,7 +37,8 @@ def test_registration_is_idempotent_and_module_prefix_works():
 
 @pytest.mark.parametrize("mode,predictor", MODES)
 def test_gymnasium_and_sb3_checkers_pass_without_warnings(mode, predictor):
-    env = make(agents=20, observation=mode, predictor=predictor, render_mode="rgb_array", timing_in_info=False)
+    # Default settings: the predictor's wall time is not in info unless timing_in_info=True.
+    env = make(agents=8, observation=mode, predictor=predictor, render_mode="rgb_array")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         check_env(env.unwrapped, skip_render_check=False)
@@ -113,6 +114,8 @@ def test_scene_validates_is_ego_centred_and_within_fov():
         dict(render_size=(10, 10)),
         dict(data_config="no_such_preset"),
         dict(simulation_frequency=15),  # 0.1 s history is not a whole number of 1/15 s steps
+        dict(map_grid=(1, 1)),  # no road between intersections for the ego's route (ValueError before)
+        dict(map_grid=(3, 11)),
     ],
 )
 def test_bad_kwargs_raise_config_error(kwargs):
