@@ -1,4 +1,4 @@
-"""StopNetCrowd-v0 the highway-env way: config dicts, configure(), default_config(); the agent count."""
+"""StopNetCrowd-v0 the highway-env way: config dicts, configure(), default_config(); the agent count; videos."""
 
 from __future__ import annotations
 
@@ -105,3 +105,18 @@ def test_auto_grid_grows_the_map_up_to_ten_intersections_per_side():
         (10, 10),
     ]
 
+
+def test_record_video_writes_a_file(tmp_path):
+    pytest.importorskip("moviepy")  # the `.[video]` extra
+    from gymnasium.wrappers import RecordVideo
+
+    env = gym.make("StopNetCrowd-v0", agents=5, render_mode="rgb_array", render_size=(96, 96), duration=0.4)
+    env = RecordVideo(env, str(tmp_path / "videos"), episode_trigger=lambda e: True, disable_logger=True)
+    env.reset(seed=0)
+    done = False
+    while not done:
+        _, _, terminated, truncated, _ = env.step(np.zeros(2, np.float32))
+        done = terminated or truncated
+    env.close()
+    videos = list((tmp_path / "videos").glob("*.mp4"))
+    assert len(videos) == 1 and videos[0].stat().st_size > 0
