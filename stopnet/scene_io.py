@@ -51,12 +51,16 @@ def atomic_write_text(path: str | Path, text: str) -> None:
 
 
 # ---------------------------------------------------------------------- output paths of the commands
-def _unwritable(folder: Path) -> str | None:
-    """Why files cannot be created in the existing folder ``folder`` (None when they can: a probe file is made)."""
+def _writable_folder(folder: Path) -> str | None:
+    """Create ``folder`` if missing; why files cannot be created in it (None when they can: a probe file is made)."""
+    if folder.exists() and not folder.is_dir():
+        return f"{folder} exists and is not a folder"
     try:
+        folder.mkdir(parents=True, exist_ok=True)
         fd, probe = tempfile.mkstemp(dir=folder, prefix=".write-check-")
     except OSError as e:
-        return f"cannot create files in {folder} ({e.strerror or e})"
+        what = "create files in" if folder.is_dir() else "create the folder"
+        return f"cannot {what} {folder} ({e.strerror or e})"
     os.close(fd)
     Path(probe).unlink(missing_ok=True)
     return None
@@ -70,13 +74,7 @@ def output_dir(path: str | Path, option: str) -> Path:
             (a parent is a file, no permission, /proc) or files cannot be written in it.
     """
     path = Path(path)
-    if path.exists() and not path.is_dir():
-        raise ConfigError(f"{option} {path}: exists and is not a folder; name a folder")
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise ConfigError(f"{option} {path}: cannot create the folder ({e.strerror or e})") from None
-    problem = _unwritable(path)
+    problem = _writable_folder(path)
     if problem:
         raise ConfigError(f"{option} {path}: {problem}")
     return path
@@ -96,14 +94,7 @@ def output_file(path: str | Path, option: str) -> Path:
         raise ConfigError(f"{option} {path}: is a folder; name a file to write")
     if path.exists() and not path.is_file():
         raise ConfigError(f"{option} {path}: exists and is not a regular file")
-    parent = path.parent
-    if parent.exists() and not parent.is_dir():
-        raise ConfigError(f"{option} {path}: {parent} is not a folder")
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise ConfigError(f"{option} {path}: cannot create its folder {parent} ({e.strerror or e})") from None
-    problem = _unwritable(parent)
+    problem = _writable_folder(path.parent)
     if problem:
         raise ConfigError(f"{option} {path}: {problem}")
     return path

@@ -13,7 +13,7 @@ def test_output_dir_creates_a_folder_and_rejects_what_cannot_hold_files(tmp_path
     mine = tmp_path / "mine.txt"
     mine.write_text("keep")
     for path, match in [
-        (mine, r"--out .*mine.txt: exists and is not a folder"),
+        (mine, r"--out .*mine.txt: .*mine.txt exists and is not a folder"),
         (mine / "sub", "cannot create the folder"),
         ("/proc", "cannot create files in /proc"),
     ]:
