@@ -20,7 +20,7 @@ $(VENV)/.installed: $(BIN)/python pyproject.toml
 install: $(VENV)/.installed
 
 demo: install
-	$(BIN)/python -m eval.closed_loop --agents 200
+	$(BIN)/python -m eval.closed_loop --agents 200 --overwrite
 
 test: install
 	$(BIN)/python -m pytest -m "not slow" tests

@@ -30,14 +30,15 @@ from highway_env.envs.common.action import ContinuousAction
 from highway_env.road.road import Road
 from highway_env.vehicle.kinematics import Vehicle
 
-from envs.background import CROWD_REACTIONS, EGO_LENGTH, EGO_WIDTH, Background, EgoObstacle, EgoStart, WarmUp
-from envs.observations import OBSERVATIONS, DrivableRaster, kinematics, observation_space, occupancy_image
+from envs.background import EGO_LENGTH, EGO_WIDTH, Background, EgoObstacle, EgoStart, WarmUp
+from envs.env_config import REWARD_WEIGHTS, check_config, default_config
+from envs.observations import DrivableRaster, kinematics, observation_space, occupancy_image
 from envs.rendering import CrowdRenderer
 from envs.replay import LogReplay
 from envs.route import arc_length
 from envs.scene_builder import Snapshot, StaticMap, assemble_scene
 from envs.urban_map import MAX_MAP_GRID, MapConfig, auto_grid, build_map
-from envs.world import CrowdWorld, WorldConfig
+from envs.world import CrowdWorld
 from stopnet.config import DataConfig, data_preset
 from stopnet.errors import ConfigError, StopNetError
 from stopnet.geometry import boxes_overlap
@@ -48,7 +49,6 @@ from stopnet.types import AGENT_TYPE_NAMES, LightState
 
 ACCEL_RANGE = ContinuousAction.ACCELERATION_RANGE  # (-5, 5) [m/s^2]
 STEER_RANGE = ContinuousAction.STEERING_RANGE  # (-pi/4, pi/4) [rad]
-REWARD_WEIGHTS = {"progress": 1.0, "collision": 10.0, "comfort": 0.1, "off_route": 5.0}
 PROGRESS_SPEED = 10.0  # [m/s] route progress at this speed earns the full progress reward
 OFF_ROUTE_M = 8.0  # [m] lateral distance from the route that ends the episode
 SHORT_OF_AGENTS = 0.9  # warn at reset when fewer than this share of the requested agents fit on the map
@@ -84,64 +84,8 @@ class StopNetCrowdEnv(gym.Env):
 
     @classmethod
     def default_config(cls) -> dict:
-        """Every option and its default (a fresh dict). The options:
-
-        agents: target number of background agents (0 .. 5000); ``info["agents"]`` is how many are
-            there, ``info["agents_requested"]`` this target (a full map holds fewer: warned at reset).
-        pedestrian_share, cyclist_share: shares of pedestrians and cyclists in [0, 1].
-        jaywalker_share: share of pedestrians who sometimes cross mid-block.
-        duration: episode length [s] (truncation).
-        simulation_frequency: simulation steps per second [Hz] (1 .. 100); history is recorded
-            every ``data_config.history_dt``, which must be a whole number of sim steps.
-        policy_frequency: actions per second [Hz]; must divide simulation_frequency.
-        observation: "kinematics" | "occupancy" | "predicted_occupancy" (see envs.observations).
-        predictor: a Predictor or a registered name (required for "predicted_occupancy").
-        predictor_kwargs: keyword arguments for ``make_predictor`` when ``predictor`` is a name.
-        data_config: DataConfig or preset name; default the predictor's, else "small" (a predictor
-            named by ``predictor`` is built for it).
-        render_size: (width, height) of rgb_array frames [px].
-        scenario: a Waymo Scenario TFRecord or AV2 scenario folder to replay (non-reactive);
-            default a fresh synthetic crowd every episode.
-        goal_distance: route distance to the goal [m] (synthetic map).
-        kinematics_agents: agents in the kinematics observation.
-        map_grid: intersections per side (default from ``agents``, see ``envs.urban_map.auto_grid``).
-        warmup: simulated seconds before the episode starts (>= the history span) [s].
-        reward_weights: weights of the reward terms; a partial dict overrides those terms only.
-        timing_in_info: put the predictor's wall time "predictor_latency_ms" into info (off by
-            default: wall time differs between two runs, which gymnasium's check_env determinism
-            test rejects; ``env.unwrapped.predictor_latency_ms`` always has it).
-        crowd_reaction: how the background agents react to the ego after the warm-up (also in
-            ``oracle_scene``'s rollout). "all": they see and avoid it (vehicles brake for it,
-            pedestrians step around it). "follow": vehicles behind it in its lane still follow
-            it as their IDM leader (no rear-ends), but nobody yields to it otherwise
-            (crossing / turning vehicles and pedestrians ignore it), so the ego's predictions
-            decide collisions. "none": the non-reactive mode of nuPlan / log replay, the crowd
-            ignores the ego entirely (followers too).
-
-        ``render_mode`` (None or "rgb_array") is gymnasium's constructor argument, not an option.
-        """
-        return {
-            "agents": 200,
-            "pedestrian_share": 0.4,
-            "cyclist_share": 0.05,
-            "jaywalker_share": 0.1,
-            "duration": 40.0,  # [s]
-            "simulation_frequency": 10,  # [Hz]
-            "policy_frequency": 5,  # [Hz]
-            "observation": "kinematics",
-            "predictor": None,
-            "predictor_kwargs": {},
-            "data_config": None,
-            "render_size": (600, 600),  # [px]
-            "scenario": None,
-            "goal_distance": 200.0,  # [m]
-            "kinematics_agents": 16,
-            "map_grid": None,
-            "warmup": 3.0,  # [s]
-            "reward_weights": dict(REWARD_WEIGHTS),
-            "timing_in_info": False,
-            "crowd_reaction": "all",
-        }
+        """Every option and its default, a fresh dict (the options: ``envs.env_config.default_config``)."""
+        return default_config()
 
     def __init__(self, config: dict | None = None, render_mode: str | None = None, **options) -> None:
         """
@@ -178,64 +122,14 @@ class StopNetCrowdEnv(gym.Env):
         if unknown:
             raise ConfigError(f"unknown config key(s) {unknown}; the options are {sorted(known)}")
         merged = {**self.config, **config}
-        self._check_config(merged)
+        check_config(merged)
         self.config = merged
         self._config_pending = True
-
-    @staticmethod
-    def _check_config(c: dict) -> WorldConfig:
-        """The value checks that need nothing built (ConfigError naming the option); the crowd's WorldConfig."""
-        observation, sim_f, pol_f = c["observation"], c["simulation_frequency"], c["policy_frequency"]
-        if observation not in OBSERVATIONS:
-            raise ConfigError(f"unknown observation {observation!r}; choose one of {list(OBSERVATIONS)}")
-        if not isinstance(sim_f, (int, np.integer)) or not 1 <= sim_f <= 100:
-            raise ConfigError(f"simulation_frequency must be an integer in [1, 100] Hz, got {sim_f!r}")
-        if not isinstance(pol_f, (int, float)) or not 0 < pol_f <= sim_f:
-            raise ConfigError(f"policy_frequency must be in (0, simulation_frequency={sim_f}] Hz, got {pol_f!r}")
-        ratio = sim_f / pol_f
-        if abs(ratio - round(ratio)) > 1e-9:
-            raise ConfigError(f"policy_frequency {pol_f} Hz must divide simulation_frequency {sim_f} Hz")
-        duration, render_size, goal = c["duration"], c["render_size"], c["goal_distance"]
-        if not (isinstance(duration, (int, float)) and 0 < duration <= 3600):
-            raise ConfigError(f"duration must be in (0, 3600] s, got {duration!r}")
-        if len(render_size) != 2 or not all(isinstance(v, (int, np.integer)) and 32 <= v <= 4096 for v in render_size):
-            raise ConfigError(f"render_size must be (width, height) with 32 .. 4096 px each, got {render_size!r}")
-        if not (isinstance(goal, (int, float)) and 0 < goal <= 5000):
-            raise ConfigError(f"goal_distance must be in (0, 5000] m, got {goal!r}")
-        if not 1 <= int(c["kinematics_agents"]) <= 512:
-            raise ConfigError(f"kinematics_agents must be in [1, 512], got {c['kinematics_agents']!r}")
-        grid = c["map_grid"]
-        if grid is not None and (
-            len(grid) != 2
-            or not all(isinstance(v, (int, np.integer)) and 1 <= v <= MAX_MAP_GRID for v in grid)
-            or max(grid) < 2
-        ):
-            raise ConfigError(
-                f"map_grid must be None or (columns, rows) intersections, 1 .. {MAX_MAP_GRID} each and not (1, 1) "
-                f"(no road for the ego's route), got {grid!r}"
-            )
-        if c["crowd_reaction"] not in CROWD_REACTIONS:
-            raise ConfigError(f"crowd_reaction must be one of {list(CROWD_REACTIONS)}, got {c['crowd_reaction']!r}")
-        unknown = set(c["reward_weights"] or {}) - set(REWARD_WEIGHTS)
-        if unknown:
-            raise ConfigError(f"unknown reward_weights {sorted(unknown)}; choose from {sorted(REWARD_WEIGHTS)}")
-        if c["predictor"] is None and observation == "predicted_occupancy":
-            raise ConfigError("observation='predicted_occupancy' needs a predictor (a Predictor or a registered name)")
-        if c["predictor"] is not None and observation != "predicted_occupancy":
-            raise ConfigError(
-                f"a predictor is only used with observation='predicted_occupancy', got observation={observation!r}"
-            )
-        return WorldConfig(
-            agents=c["agents"],
-            pedestrian_share=c["pedestrian_share"],
-            cyclist_share=c["cyclist_share"],
-            jaywalker_share=c["jaywalker_share"],
-        )
 
     def _apply_config(self) -> None:
         """Build everything the options decide (predictor, data config, spaces, background source)."""
         c = self.config
-        self.world_config = self._check_config(c)
+        self.world_config = check_config(c)
         self.predictor = self._resolve_predictor(c["predictor"], c["predictor_kwargs"] or {}, c["data_config"])
         self.data_config = self._resolve_data_config(c["data_config"])
         self.sim_dt = 1.0 / c["simulation_frequency"]
@@ -677,6 +571,7 @@ class StopNetCrowdEnv(gym.Env):
         cfg = self.data_config
         name = getattr(self.predictor, "name", type(self.predictor).__name__)
         inp = self.scene_for(self.predictor, scene)
+        getattr(self.predictor, "warm_up", lambda scene: None)(inp)  # once: one-off costs stay out of the timing
         t0 = time.perf_counter()
         pred = self.predictor.predict(inp)
         self.predictor_latency_ms = (time.perf_counter() - t0) * 1e3
