@@ -1,9 +1,10 @@
 """What this CPU does well, measured once per process: the fast path's dtype is chosen from it.
 
 bf16 is native on some CPUs (AVX512-BF16, AMX: bf16 GEMMs several times faster than fp32) and emulated
-on others (AVX2 only: hundreds of times slower). ``fast_path_dtype()`` picks bf16 only where a short
-GEMM probe measures it at least ``BF16_MIN_SPEEDUP`` times faster than fp32; ``hardware_record()`` is
-what every benchmark JSON stores under ``hardware``.
+on others (AVX2 only: hundreds of times slower). ``fast_path_dtype()`` picks bf16 only where the CPU
+reports bf16 instructions (``/proc/cpuinfo``; where it cannot be read, the probe alone decides) and a
+short GEMM probe measures bf16 at least ``BF16_MIN_SPEEDUP`` times faster than fp32;
+``hardware_record()`` is what every benchmark JSON stores under ``hardware``.
 """
 
 from __future__ import annotations
@@ -31,14 +32,14 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
-def bf16_cpu_flags() -> list[str]:
-    """The bf16 instruction-set flags this CPU reports (``/proc/cpuinfo``; empty where unknown)."""
+def bf16_cpu_flags() -> list[str] | None:
+    """The bf16 instruction-set flags this CPU reports (``/proc/cpuinfo``), or None where it does not say."""
     try:
         text = Path("/proc/cpuinfo").read_text()
     except OSError:
-        return []
-    flags = next((line.split(":", 1)[1].split() for line in text.splitlines() if line.startswith("flags")), [])
-    return [f for f in _BF16_FLAGS if f in flags]
+        return None
+    flags = next((line.split(":", 1)[1].split() for line in text.splitlines() if line.startswith("flags")), None)
+    return None if flags is None else [f for f in _BF16_FLAGS if f in flags]
 
 
 def gemm_peak(dtype: torch.dtype, budget_s: float = PROBE_BUDGET_S, max_n: int = 2048, repeats: int = 3) -> float:
@@ -71,7 +72,14 @@ def gemm_peaks() -> dict[str, float]:
 
 
 def bf16_is_fast() -> bool:
-    """Whether bf16 GEMMs run at least ``BF16_MIN_SPEEDUP`` times faster than fp32 here (measured)."""
+    """Whether bf16 is native here (CPU flags) and its GEMMs measure >= ``BF16_MIN_SPEEDUP`` x fp32's.
+
+    The flags come first: on a loaded machine a probe can be stalled (in the closed loop's worker
+    processes an fp32 probe once measured below an emulated bf16 one), and no CPU without the
+    instructions runs bf16 fast.
+    """
+    if bf16_cpu_flags() == []:
+        return False
     peaks = gemm_peaks()
     return peaks["bf16_gflops_per_s"] >= BF16_MIN_SPEEDUP * peaks["fp32_gflops_per_s"]
 

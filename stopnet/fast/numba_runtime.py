@@ -73,12 +73,18 @@ def _argument_key(a) -> object:
     return type(a)
 
 
+class RuntimeInt(int):
+    """An int argument that ``call_kernel`` passes as a runtime int64, not a literal: for a value that
+    changes from call to call (an agent count), which as a literal would compile a kernel per value."""
+
+
 def call_kernel(kernel, *args) -> None:
     """``kernel(*args)`` through the compiled code for these argument types and literal ints.
 
     Numba's dispatcher re-resolves ``numba.literally`` arguments on every call (milliseconds), so the
-    entry point is looked up once per (kernel, argument types, literal values) and reused."""
-    args = tuple(int(a) if isinstance(a, np.integer) else a for a in args)
+    entry point is looked up once per (kernel, argument types, literal values) and reused. Ints are
+    literals (the kernels' ``numba.literally`` sizes) unless wrapped in ``RuntimeInt``."""
+    args = tuple(np.int64(a) if isinstance(a, RuntimeInt) else int(a) if isinstance(a, np.integer) else a for a in args)
     key = (kernel, tuple(_argument_key(a) for a in args))
     entry = _ENTRY_POINTS.get(key)
     if entry is None:

@@ -16,7 +16,7 @@ from torch.nn.utils.fusion import fuse_linear_bn_eval
 
 from stopnet.batch import SceneBatch
 from stopnet.fast.cells import cell_key
-from stopnet.fast.numba_runtime import NJIT, bits_of, call_kernel, kernel_threads, kernels_run_on, store
+from stopnet.fast.numba_runtime import NJIT, RuntimeInt, bits_of, call_kernel, kernel_threads, kernels_run_on, store
 from stopnet.model.config import ModelConfig
 from stopnet.model.pillars import NUM_AUGMENT, PillarEncoder
 from stopnet.model.points import (
@@ -159,7 +159,7 @@ class FastPillarEncoder(nn.Module):
             part_max.shape[2],
             g.size,
             H,
-            A * H,
+            RuntimeInt(A * H),
         )
 
 
@@ -209,7 +209,6 @@ def _scatter_box_steps(
     numba.literally(size)
     numba.literally(channels)
     numba.literally(steps)
-    numba.literally(scene_steps)
     inv_cell = np.float32(1.0) / cell
     area = np.float32(n * n)
     keys = np.empty((n, n), np.int64)
@@ -297,14 +296,13 @@ def agent_pillar_max(
         half, cell: float32 half width and cell size of the pillar grid [m].
         zmax: float32 [J, B * size^2, C] running maxima per chunk (output: any contents on entry).
         sums: float32 [J, 3, B * size^2] point counts, x sums and y sums per chunk (output).
-        n, channels, size, steps, scene_steps: points per side, C, pillars per side, H and A * H
-            (compile-time constants).
+        n, channels, size, steps: points per side, C, pillars per side, H (compile-time constants).
+        scene_steps: A * H, a runtime int (the agent count changes every call of a closed loop).
     """
     numba.literally(n)
     numba.literally(channels)
     numba.literally(size)
     numba.literally(steps)
-    numba.literally(scene_steps)
     J, V = zmax.shape[0], state.shape[0]
     for j in numba.prange(J):
         zmax[j].fill(-np.inf)  # each thread clears its own chunk's buffers

@@ -16,7 +16,8 @@ from stopnet.fast.model import InferenceStopNet
 
 @pytest.fixture
 def peaks(monkeypatch):
-    """Set the measured GEMM peaks [GFLOP/s] that the dtype rule reads."""
+    """Set the measured GEMM peaks [GFLOP/s] that the dtype rule reads, on a CPU reporting AMX."""
+    monkeypatch.setattr(hardware, "bf16_cpu_flags", lambda: ["amx_bf16"])
 
     def set_peaks(fp32: float, bf16: float) -> None:
         monkeypatch.setattr(hardware, "gemm_peaks", lambda: {"fp32_gflops_per_s": fp32, "bf16_gflops_per_s": bf16})
@@ -31,6 +32,14 @@ def test_bf16_only_where_measured_at_least_1_5x_faster(peaks):
     assert hardware.fast_path_dtype() is torch.bfloat16
     peaks(106.0, 0.28)  # AVX2: bf16 emulated
     assert hardware.fast_path_dtype() is None and hardware_record()["fast_path_dtype"] == "fp32"
+
+
+def test_no_bf16_instructions_means_fp32_whatever_a_probe_says(peaks, monkeypatch):
+    peaks(1.0, 400.0)  # a stalled fp32 probe
+    monkeypatch.setattr(hardware, "bf16_cpu_flags", lambda: [])  # AVX2 only
+    assert hardware.fast_path_dtype() is None
+    monkeypatch.setattr(hardware, "bf16_cpu_flags", lambda: None)  # flags unknown: the probe decides
+    assert hardware.fast_path_dtype() is torch.bfloat16
 
 
 def test_auto_dtype_follows_the_measurement(peaks, model_maker):

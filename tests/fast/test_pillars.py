@@ -84,3 +84,22 @@ def test_state_feature_folding_follows_agent_state_source(monkeypatch):
     monkeypatch.setattr(pillars, "agent_state_source", lambda s: agent_state_source(s) ** 2)
     with pytest.raises(ValueError, match="not affine"):
         pillars._fold_state_features(w)
+
+
+def test_the_agent_count_compiles_no_new_kernel(scene_maker, model_maker):
+    """A closed loop sees a new agent count every step: the pillar kernel takes it as a runtime int
+    (RuntimeInt), so one compiled entry point serves every count (a literal compiled one per count,
+    seconds each mid-episode)."""
+    from stopnet.fast import numba_runtime
+    from stopnet.fast.pillars import agent_pillar_max
+
+    def entries() -> int:
+        return sum(k[0] is agent_pillar_max for k in numba_runtime._ENTRY_POINTS)
+
+    model = model_maker("stopnet", "tiny", 21)
+    fast = optimize_for_inference(model, dtype=None, check_speed=False)
+    fast(collate_scenes([scene_maker(4, model.cfg.data, seed=4)]))
+    before = entries()
+    for agents in (5, 9, 14):
+        fast(collate_scenes([scene_maker(agents, model.cfg.data, seed=agents)]))
+    assert entries() == before
