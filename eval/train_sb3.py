@@ -22,7 +22,7 @@ from pathlib import Path
 
 from planners.features import OccupancyExtractor
 from planners.sb3_policy import algorithms
-from stopnet.cli import run_main
+from stopnet.cli import int_in, int_list, positive_float, positive_int, run_main, seed_int
 from stopnet.config import DataConfig, data_preset
 from stopnet.prediction import make_predictor
 from stopnet.scene_io import atomic_write_text
@@ -35,8 +35,10 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m eval.train_sb3", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--algo", choices=sorted(algorithms()), default="ppo", help="SB3 algorithm (default ppo)")
-    p.add_argument("--agents", type=int, default=100, help="background agents of the env (default 100)")
-    p.add_argument("--timesteps", type=int, default=20_000, help="environment steps to train for (default 20000)")
+    p.add_argument("--agents", type=positive_int, default=100, help="background agents of the env (default 100)")
+    p.add_argument(
+        "--timesteps", type=positive_int, default=20_000, help="environment steps to train for (default 20000)"
+    )
     p.add_argument("--out", type=Path, required=True, help="output folder: model.zip, config.json, tb/")
     p.add_argument(
         "--predictor",
@@ -44,22 +46,23 @@ def build_parser() -> argparse.ArgumentParser:
         help="predictor behind the observation: constant_velocity (default), stopnet, oracle",
     )
     p.add_argument("--model", default="crowd", help="StopNet model with --predictor stopnet (default crowd)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the policy and the env (default 0)")
-    p.add_argument("--n-steps", type=int, default=256, help="rollout length per update for ppo/a2c (default 256)")
-    p.add_argument("--batch-size", type=int, default=64, help="minibatch size for ppo (default 64)")
-    p.add_argument("--n-epochs", type=int, default=10, help="ppo epochs per update (default 10)")
+    p.add_argument("--seed", type=seed_int, default=0, help="seed of the policy and the env (default 0)")
+    p.add_argument("--n-steps", type=int_in(2), default=256, help="rollout length per update for ppo/a2c (default 256)")
+    p.add_argument("--batch-size", type=int_in(2), default=64, help="minibatch size for ppo (default 64)")
+    p.add_argument("--n-epochs", type=positive_int, default=10, help="ppo epochs per update (default 10)")
     p.add_argument(
         "--cnn-channels",
-        default="32,64,64,64",
+        type=int_list(),
+        default=(32, 64, 64, 64),
         help="channels of the extractor's strided conv stages (default 32,64,64,64)",
     )
-    p.add_argument("--features-dim", type=int, default=256, help="extractor output size (default 256)")
-    p.add_argument("--learning-rate", type=float, default=3e-4, help="learning rate (default 3e-4)")
-    p.add_argument("--policy-frequency", type=int, default=5, help="actions per second [Hz] (default 5)")
-    p.add_argument("--duration", type=float, default=30.0, help="episode length [s] (default 30)")
-    p.add_argument("--goal-m", type=float, default=100.0, help="route distance to the goal [m] (default 100)")
+    p.add_argument("--features-dim", type=positive_int, default=256, help="extractor output size (default 256)")
+    p.add_argument("--learning-rate", type=positive_float, default=3e-4, help="learning rate (default 3e-4)")
+    p.add_argument("--policy-frequency", type=positive_int, default=5, help="actions per second [Hz] (default 5)")
+    p.add_argument("--duration", type=positive_float, default=30.0, help="episode length [s] (default 30)")
+    p.add_argument("--goal-m", type=positive_float, default=100.0, help="route distance to the goal [m] (default 100)")
     p.add_argument(
-        "--map-grid", type=int, default=3, help="intersections per side of the map (default 3, as the harness)"
+        "--map-grid", type=positive_int, default=3, help="intersections per side of the map (default 3, as the harness)"
     )
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -104,7 +107,7 @@ def train(args: argparse.Namespace) -> Path:
     data_config = data_preset("small")
     env = make_env(args, data_config)
     data_config = env.unwrapped.data_config
-    channels = tuple(int(c) for c in args.cnn_channels.split(","))
+    channels = tuple(args.cnn_channels)
     policy_kwargs = dict(
         features_extractor_class=OccupancyExtractor,
         features_extractor_kwargs=dict(features_dim=args.features_dim, channels=channels),

@@ -51,3 +51,37 @@ def test_train_64_steps_then_drive_it_in_the_harness(tmp_path):
     assert r["predictor_latency_ms"]["p50"] > 0 and r["planner_latency_ms"]["p50"] > 0
     with pytest.raises(CheckpointError, match="model.zip"):
         SB3Policy.load(tmp_path)
+
+
+# A run that finishes in seconds if a bad value slips through.
+SMALL = ["--agents", "5", "--timesteps", "8", "--n-steps", "4", "--batch-size", "4", "--n-epochs", "1"]
+SMALL += ["--cnn-channels", "8,8,8,8", "--features-dim", "8", "--no-progress"]
+
+
+@pytest.mark.parametrize(
+    "flag, value",
+    [
+        ("--timesteps", "-5"),
+        ("--timesteps", "0"),
+        ("--agents", "0"),
+        ("--learning-rate", "nan"),
+        ("--learning-rate", "-1e-3"),
+        ("--n-steps", "1"),
+        ("--batch-size", "0"),
+        ("--n-epochs", "0"),
+        ("--features-dim", "-8"),
+        ("--policy-frequency", "0"),
+        ("--duration", "inf"),
+        ("--goal-m", "-100"),
+        ("--map-grid", "0"),
+        ("--seed", "-1"),
+        ("--cnn-channels", "8,0,8,8"),
+        ("--cnn-channels", "8,x"),
+    ],
+)
+def test_bad_arguments_are_refused_naming_the_option(tmp_path, capsys, flag, value):
+    with pytest.raises(SystemExit) as e:
+        train_sb3.main([*SMALL, "--out", str(tmp_path / "sb3"), f"{flag}={value}"])
+    assert e.value.code == 2
+    assert f"argument {flag}: " in capsys.readouterr().err
+    assert not (tmp_path / "sb3").exists()
