@@ -6,10 +6,16 @@
 Adam (lr 4e-4), global batch 8, gradient-norm clip 0.1 (the paper's settings). Every
 ``--ckpt-every`` steps ``RUN_DIR/last.safetensors`` (+ .json) is written atomically with the model,
 the optimizer state, the step and the RNG state; ``--resume`` continues from it exactly (batches are
-a pure function of seed and step). At the end the model is evaluated on the held-out split
+a pure function of seed and step). A run directory that already holds a run is refused
+without ``--resume`` (continue it) or ``--overwrite`` (replace it); a resume must repeat the options
+that define the run (``--help`` of ``--resume`` lists them; a larger ``--steps`` continues a run) and
+the checkpoint's meta records what was used: the first command line, each resume, the optimizer's
+learning rate. At the end the model is evaluated on the held-out split
 (minADE/minFDE@6 next to constant velocity, occupancy CE) and ``RUN_DIR/model.safetensors`` (+ .json,
 without optimizer state) records the metrics and how it was trained. ``--export NAME`` copies that
-into ``stopnet/models/NAME.*`` so ``make_predictor("stopnet", model=NAME)`` loads it.
+into ``stopnet/models/NAME.*`` so ``make_predictor("stopnet", model=NAME)`` loads it (NAME is a plain
+name; an existing model is replaced only with ``--overwrite``). Every numeric option is checked when
+parsed (an error naming the option, e.g. ``--clip`` must be > 0).
 
 Model selection: with ``--eval-every N`` the held-out split is scored every N steps (TensorBoard
 ``heldout/*``) and the best model so far, by held-out minADE@``--eval-k`` (occupancy CE for M_O), is
@@ -41,7 +47,7 @@ from torch import nn
 from tqdm import tqdm
 
 from stopnet.checkpoint import Checkpoint, copy_checkpoint, load_checkpoint, read_header, save_checkpoint
-from stopnet.cli import run_main
+from stopnet.cli import float_in, non_negative_int, plain_name, positive_float, positive_int, run_main, seed_int
 from stopnet.errors import ConfigError
 from stopnet.metrics import summarize_trajectory_errors, trajectory_errors
 from stopnet.model.anchors import agent_frame_futures, fit_anchors
@@ -145,27 +151,143 @@ def _restore(path: Path, cfg: ModelConfig, model_type: str) -> Checkpoint:
     return ckpt
 
 
+RUN_FILES = ("last", "best", "model")  # the checkpoint pairs a run writes into RUN_DIR
+
+
+def _load_config(args: argparse.Namespace) -> ModelConfig:
+    if not args.config:
+        return model_preset(args.preset)
+    path = Path(args.config)
+    try:
+        return ModelConfig.from_dict(json.loads(path.read_text(encoding="utf-8")))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ConfigError(f"--config {path}: cannot read a ModelConfig JSON ({e})") from None
+    except (KeyError, TypeError, AttributeError) as e:
+        raise ConfigError(f"--config {path}: not a ModelConfig.to_dict() JSON ({e!r})") from None
+
+
+def _check_out_dir(out_dir: Path, resuming: bool, args: argparse.Namespace, rank: int) -> None:
+    """Refuse to replace a run in ``out_dir`` unless ``--overwrite`` (then its checkpoints are removed first)."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ConfigError(f"--out {out_dir} is a file, not a run directory")
+    if resuming:
+        return
+    existing = [p for n in RUN_FILES for p in (out_dir / f"{n}.safetensors", out_dir / f"{n}.json") if p.exists()]
+    if not existing:
+        return
+    names = ", ".join(p.name for p in existing)
+    if not args.overwrite:
+        why = "but no last.safetensors to resume from" if args.resume else "(use --resume to continue it)"
+        raise ConfigError(
+            f"--out {out_dir} already holds a training run ({names}) {why}; pass --overwrite to replace it, "
+            "or choose another --out"
+        )
+    if rank == 0:
+        log.warning("--overwrite: removing the run in %s (%s)", out_dir, names)
+        for p in existing:
+            p.unlink()
+
+
+def export_target(name: str, models_dir: Path | None = None, overwrite: bool = False) -> Path:
+    """``models_dir/NAME.safetensors`` for a plain model ``name``; ConfigError for a path-like name, or
+    when that model exists and ``overwrite`` is False."""
+    try:
+        plain_name(name)
+    except argparse.ArgumentTypeError as e:
+        raise ConfigError(f"--export: the model name {e}") from None
+    dst = Path(MODELS_DIR if models_dir is None else models_dir) / f"{name}.safetensors"
+    if not overwrite and (dst.exists() or dst.with_suffix(".json").exists()):
+        raise ConfigError(f"--export {name}: the model {dst} already exists; pass --overwrite to replace it")
+    return dst
+
+
+def _defining_options(meta: dict) -> dict[str, object]:
+    """The options that define a run, by flag, as a run's ``meta`` records them (only those it records).
+
+    A resume must repeat them; the others (--steps, --ckpt-every, --eval-every, --threads, --export,
+    --no-eval, --quiet) may change. The model config (--preset/--config, --variant, --regression-loss)
+    and --model-type are checked against the checkpoint's own config.
+    """
+    flags = {
+        "seed": "--seed",
+        "lr": "--lr",
+        "batch_size": "--batch-size",
+        "clip": "--clip",
+        "eval_fraction": "--eval-fraction",
+        "eval_k": "--eval-k",
+    }
+    out: dict[str, object] = {flag: meta[key] for key, flag in flags.items() if key in meta}
+    if "world_size" in meta and "grad_accum" in meta:  # BatchNorm pieces per step: P processes x G
+        out["processes x --grad-accum"] = int(meta["world_size"]) * int(meta["grad_accum"])
+    if isinstance(meta.get("augment"), dict):
+        out["--augment-rotation"] = meta["augment"].get("rotate")
+        out["--augment-scale"] = meta["augment"].get("max_scale")
+    if isinstance(meta.get("data"), dict):  # the dataset's identity; the spec's path may move
+        out["--data (its scenes)"] = {k: v for k, v in meta["data"].items() if k != "spec"}
+    return out
+
+
+def _check_resume_options(path: Path, stored: dict, given: dict) -> None:
+    """ConfigError listing every run-defining option whose value differs from the checkpoint's."""
+    recorded = _defining_options(stored)
+    now = _defining_options(json.loads(json.dumps(given)))
+    diffs = [
+        f"{flag} {recorded[flag]!r} (checkpoint) vs {now[flag]!r} (given)"
+        for flag in recorded
+        if flag in now and now[flag] != recorded[flag]
+    ]
+    if diffs:
+        raise ConfigError(
+            f"--resume {path}: the run was trained with other options: {'; '.join(diffs)}. Repeat the "
+            "checkpoint's values to continue it, or start a new run in another --out"
+        )
+
+
 def train(args: argparse.Namespace) -> dict:
     """Run training as configured by the CLI arguments; returns the final metrics (rank 0)."""
     rank, world = _dist_info()
     if args.threads:
         torch.set_num_threads(args.threads)
-    if args.config:
-        base = ModelConfig.from_dict(json.loads(Path(args.config).read_text()))
-    else:
-        base = model_preset(args.preset)
-    cfg = base.replace(variant=args.variant, regression_loss=args.regression_loss)
+    cfg = _load_config(args).replace(variant=args.variant, regression_loss=args.regression_loss)
     out_dir = Path(args.out)
     last = out_dir / "last.safetensors"
-    data = load_dataset(args.data, cfg.data, eval_fraction=args.eval_fraction)
+    if args.export:
+        export_target(args.export, overwrite=args.overwrite)  # refuse before training, not after
+    resuming = bool(args.resume) and last.exists()
+    _check_out_dir(out_dir, resuming, args, rank)
     pieces = world * args.grad_accum
     if args.batch_size % pieces:
         raise ConfigError(f"--batch-size {args.batch_size} must be divisible by processes x --grad-accum = {pieces}")
+    meta = {
+        "command": args.command,
+        "preset": args.config or args.preset,
+        "variant": args.variant,
+        "seed": args.seed,
+        "lr": args.lr,
+        "batch_size": args.batch_size,
+        "clip": args.clip,
+        "world_size": world,
+        "grad_accum": args.grad_accum,
+        "eval_fraction": args.eval_fraction,
+        "eval_k": args.eval_k,
+        "augment": {"rotate": args.augment_rotation, "max_scale": args.augment_scale},
+    }
+    stored = (read_header(last).get("meta") or {}) if resuming else None
+    if stored is not None:
+        _check_resume_options(last, stored, meta)  # before the data loads: a typo fails fast
+    data = load_dataset(args.data, cfg.data, eval_fraction=args.eval_fraction)
+    meta["data"] = data.identity
+    if stored is not None:
+        _check_resume_options(last, stored, meta)
+        # The run keeps its first command line; each resume is recorded after it.
+        meta["command"] = stored.get("command", meta["command"])
+        meta["resumes"] = [*stored.get("resumes", []), {"command": args.command}]
 
     step, ckpt = 0, None
-    if args.resume and last.exists():
+    if resuming:
         ckpt = _restore(last, cfg, args.model_type)
         anchors, step = ckpt.anchors, int(ckpt.train_state["step"])
+        meta["resumes"][-1]["step"] = step
     else:
         anchors = fit_dataset_anchors(data, cfg, args.seed)
     torch.manual_seed(args.seed)
@@ -176,6 +298,7 @@ def train(args: argparse.Namespace) -> dict:
         optimizer.load_state_dict(ckpt.optimizer_state)
         if ckpt.rng_state is not None:
             torch.set_rng_state(ckpt.rng_state)
+        meta["lr"] = optimizer.param_groups[0]["lr"]  # what the restored optimizer uses
         log.info("resumed %s at step %d", last, step)
     net: nn.Module = nn.parallel.DistributedDataParallel(model) if world > 1 else model
     anchors = model.anchors
@@ -185,19 +308,6 @@ def train(args: argparse.Namespace) -> dict:
         from torch.utils.tensorboard import SummaryWriter
 
         writer = SummaryWriter(str(out_dir / "tb"))
-    meta = {
-        "command": args.command,
-        "data": data.identity,
-        "preset": args.config or args.preset,
-        "variant": args.variant,
-        "seed": args.seed,
-        "lr": args.lr,
-        "batch_size": args.batch_size,
-        "clip": args.clip,
-        "world_size": world,
-        "grad_accum": args.grad_accum,
-        "augment": {"rotate": args.augment_rotation, "max_scale": args.augment_scale},
-    }
 
     def checkpoint(path: Path, with_optimizer: bool, extra: dict | None = None) -> None:
         state = {"step": step, "seed": args.seed} if with_optimizer else None
@@ -280,16 +390,20 @@ def train(args: argparse.Namespace) -> dict:
         checkpoint(out_dir / "model.safetensors", with_optimizer=False, extra={"metrics": result.get("eval")})
         writer.close()
         if args.export:
-            export(out_dir / "model.safetensors", args.export)
+            export(out_dir / "model.safetensors", args.export, overwrite=args.overwrite)
     if world > 1:
         dist.barrier()
     return result
 
 
-def export(checkpoint_path: str | Path, name: str, models_dir: Path = MODELS_DIR) -> Path:
-    """Copy a finished run's checkpoint pair to ``models_dir/NAME.safetensors`` + ``NAME.json``; returns the path."""
+def export(checkpoint_path: str | Path, name: str, models_dir: Path | None = None, overwrite: bool = False) -> Path:
+    """Copy a finished run's checkpoint pair to ``models_dir/NAME.safetensors`` + ``NAME.json``; returns the path.
+
+    ``name`` must be a plain name (letters, digits, ``_``, ``-``); an existing model of that name is
+    replaced only with ``overwrite`` (ConfigError otherwise).
+    """
     src = Path(checkpoint_path)
-    dst = models_dir / f"{name}.safetensors"
+    dst = export_target(name, models_dir, overwrite)
     copy_checkpoint(src, dst)
     log.info("exported %s -> %s", src, dst)
     return dst
@@ -313,26 +427,50 @@ def build_parser() -> argparse.ArgumentParser:
         default="stopnet",
         help="registered model: stopnet, raster, pointnet, vectornet (default: stopnet)",
     )
-    p.add_argument("--steps", type=int, default=2000, help="optimizer steps (default: 2000)")
-    p.add_argument("--batch-size", type=int, default=8, help="global batch size (default: 8, the paper's)")
-    p.add_argument("--lr", type=float, default=4e-4, help="Adam learning rate (default: 4e-4)")
-    p.add_argument("--clip", type=float, default=0.1, help="gradient-norm clip (default: 0.1)")
+    p.add_argument(
+        "--steps",
+        type=positive_int,
+        default=2000,
+        help="optimizer steps in all; on --resume, a larger value continues the run (default: 2000)",
+    )
+    p.add_argument("--batch-size", type=positive_int, default=8, help="global batch size (default: 8, the paper's)")
+    p.add_argument("--lr", type=positive_float, default=4e-4, help="Adam learning rate, > 0 (default: 4e-4)")
+    p.add_argument("--clip", type=positive_float, default=0.1, help="gradient-norm clip, > 0 (default: 0.1)")
     p.add_argument(
         "--regression-loss", default="l2", choices=["l2", "nll"], help="in-anchor regression loss (default: l2)"
     )
-    p.add_argument("--grad-accum", type=int, default=1, help="micro-batches per step and process (default: 1)")
+    p.add_argument("--grad-accum", type=positive_int, default=1, help="micro-batches per step and process (default: 1)")
     p.add_argument(
-        "--seed", type=int, default=0, help="seed of init, anchors, batch order and augmentation (default: 0)"
+        "--seed", type=seed_int, default=0, help="seed of init, anchors, batch order and augmentation (default: 0)"
     )
-    p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.safetensors if it exists")
-    p.add_argument("--ckpt-every", type=int, default=100, help="steps between training checkpoints (default: 100)")
     p.add_argument(
-        "--eval-fraction", type=float, default=0.1, help="held-out share of sim/womd/av2 scenes (default: 0.1)"
+        "--resume",
+        action="store_true",
+        help="continue from RUN_DIR/last.safetensors if it exists; the options that define the run (--seed, --lr, "
+        "--batch-size, --clip, processes x --grad-accum, --augment-*, --eval-fraction, --eval-k, --data and the "
+        "model config) must be the checkpoint's, the others (e.g. a larger --steps) may change",
     )
-    p.add_argument("--eval-k", type=int, default=6, help="modes scored by the held-out minADE/minFDE (default: 6)")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace what exists: a run in --out (its checkpoints are removed first, unless --resume continues "
+        "it) and the --export model; without it both are refused",
+    )
+    p.add_argument(
+        "--ckpt-every", type=positive_int, default=100, help="steps between training checkpoints (default: 100)"
+    )
+    p.add_argument(
+        "--eval-fraction",
+        type=float_in(0.0, 1.0, hi_open=True),
+        default=0.1,
+        help="held-out share of sim/womd/av2 scenes (default: 0.1)",
+    )
+    p.add_argument(
+        "--eval-k", type=positive_int, default=6, help="modes scored by the held-out minADE/minFDE (default: 6)"
+    )
     p.add_argument(
         "--eval-every",
-        type=int,
+        type=non_negative_int,
         default=0,
         metavar="N",
         help="score the held-out split every N steps and keep the best model in RUN_DIR/best.safetensors",
@@ -340,15 +478,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--augment-rotation", action="store_true", help="rotate each scene randomly about its origin")
     p.add_argument(
         "--augment-scale",
-        type=float,
+        type=float_in(1.0),
         default=1.0,
         metavar="S",
         help="scale each scene about its origin by a factor log-uniform in [1/S, S] (default: 1, off)",
     )
     p.add_argument("--no-eval", action="store_true", help="skip the held-out evaluation at the end")
-    p.add_argument("--export", metavar="NAME", help="copy the final checkpoint to stopnet/models/NAME.*")
-    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (default: torch's choice)")
-    p.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)  # tests: stop as if killed
+    p.add_argument(
+        "--export",
+        metavar="NAME",
+        type=plain_name,
+        help="copy the final checkpoint to stopnet/models/NAME.* (a plain name: letters, digits, _ and -)",
+    )
+    p.add_argument("--threads", type=non_negative_int, default=0, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--stop-after", type=positive_int, default=None, help=argparse.SUPPRESS)  # tests: stop as if killed
     p.add_argument("--command", default=None, help=argparse.SUPPRESS)  # recorded command line override
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p

@@ -17,6 +17,7 @@ from tiny_stopnet import tiny_config, write_sim_dir
 
 from stopnet import train
 from stopnet.checkpoint import load_checkpoint
+from stopnet.errors import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -120,6 +121,118 @@ def test_resume_refuses_other_config(setup, tmp_path):
 
     with pytest.raises(CheckpointError, match="different config"):
         train.main(_args(data, cfg, out, "--steps", "3", "--resume", "--variant", "T"))
+
+
+def _no_export(src, dst):
+    raise AssertionError(f"exported {src} to {dst}")
+
+
+@pytest.mark.parametrize(
+    "flag, value",
+    [
+        ("--clip", "-0.1"),  # flipped the gradient: a 4,806 m minADE model, exit 0
+        ("--clip", "0"),
+        ("--lr", "nan"),
+        ("--lr", "inf"),
+        ("--lr", "-4e-4"),
+        ("--lr", "0"),
+        ("--steps", "0"),
+        ("--steps", "-3"),
+        ("--batch-size", "0"),
+        ("--ckpt-every", "0"),  # ZeroDivisionError
+        ("--grad-accum", "0"),  # ZeroDivisionError
+        ("--eval-fraction", "1"),
+        ("--eval-k", "0"),
+        ("--eval-every", "-1"),
+        ("--augment-scale", "0.5"),
+        ("--seed", "-1"),
+        ("--threads", "-2"),
+        ("--export", "../crowd"),  # a path: could write anywhere
+        ("--export", "/tmp/evil"),
+        ("--export", ""),
+    ],
+)
+def test_bad_training_arguments_are_refused_naming_the_option(setup, tmp_path, capsys, monkeypatch, flag, value):
+    data, cfg = setup
+    monkeypatch.setattr(train, "copy_checkpoint", _no_export)
+    with pytest.raises(SystemExit) as e:
+        train.main(_args(data, cfg, tmp_path / "run", "--steps", "1", "--no-eval", f"{flag}={value}"))
+    assert e.value.code == 2
+    assert f"argument {flag}: " in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
+def _step(path: Path) -> int:
+    return load_checkpoint(path).train_state["step"]
+
+
+def test_out_with_a_run_is_refused_without_resume_or_overwrite(setup, tmp_path):
+    data, cfg = setup
+    out = tmp_path / "run"
+    assert train.main(_args(data, cfg, out, "--steps", "3", "--ckpt-every", "1", "--no-eval")) == 0
+    before = (out / "model.safetensors").read_bytes()
+    with pytest.raises(ConfigError, match=rf"--out {out} already holds a training run .*--resume.*--overwrite"):
+        train.main(_args(data, cfg, out, "--steps", "2", "--no-eval"))
+    assert _step(out / "last.safetensors") == 3 and (out / "model.safetensors").read_bytes() == before
+    (out / "last.safetensors").unlink()  # --resume without last.safetensors would start over: refused too
+    with pytest.raises(ConfigError, match="no last.safetensors to resume from"):
+        train.main(_args(data, cfg, out, "--steps", "2", "--resume", "--no-eval"))
+    assert (out / "model.safetensors").read_bytes() == before
+    assert train.main(_args(data, cfg, out, "--steps", "2", "--ckpt-every", "1", "--no-eval", "--overwrite")) == 0
+    assert _step(out / "last.safetensors") == 2 and load_checkpoint(out / "model.safetensors").meta["steps"] == 2
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(ConfigError, match="is a file"):
+        train.main(_args(data, cfg, tmp_path / "file", "--steps", "1"))
+
+
+def test_resume_refuses_other_run_options_and_records_what_was_used(setup, tmp_path):
+    data, cfg = setup
+    out = tmp_path / "run"
+    first = _args(data, cfg, out, "--steps", "2", "--ckpt-every", "1", "--no-eval")
+    assert train.main([*first, "--command", "first"]) == 0
+    more = _args(data, cfg, out, "--steps", "3", "--ckpt-every", "1", "--no-eval", "--resume")
+    with pytest.raises(
+        ConfigError, match=r"--seed 0 \(checkpoint\) vs 3 \(given\); --lr 0\.0004 \(checkpoint\) vs 0\.001 \(given\)"
+    ):
+        train.main([*more, "--lr", "1e-3", "--seed", "3"])
+    with pytest.raises(ConfigError, match=r"--batch-size 2 \(checkpoint\) vs 4"):
+        train.main([*more, "--batch-size", "4"])
+    with pytest.raises(ConfigError, match=r"--augment-rotation False \(checkpoint\) vs True"):
+        train.main([*more, "--augment-rotation"])
+    assert _step(out / "last.safetensors") == 2
+    # --steps (continue longer), --ckpt-every, --threads and the like may change.
+    assert train.main([*more, "--ckpt-every", "2", "--command", "second"]) == 0
+    meta = load_checkpoint(out / "last.safetensors").meta
+    assert _step(out / "last.safetensors") == 3 and meta["steps"] == 3
+    assert meta["lr"] == 4e-4 and meta["seed"] == 0 and meta["command"] == "first"
+    assert meta["resumes"] == [{"command": "second", "step": 2}]
+
+
+def test_export_needs_a_plain_name_and_overwrite_for_an_existing_model(setup, tmp_path, monkeypatch):
+    data, cfg = setup
+    out = tmp_path / "run"
+    models = tmp_path / "models"
+    models.mkdir()
+    (models / "crowd.safetensors").write_bytes(b"a bundled model")
+    monkeypatch.setattr(train, "MODELS_DIR", models)
+    with monkeypatch.context() as m:
+        m.setattr(train, "copy_checkpoint", _no_export)
+        # An existing model is refused before any training, nothing written.
+        with pytest.raises(
+            ConfigError, match=r"--export crowd: the model .*crowd\.safetensors already exists.*--overwrite"
+        ):
+            train.main(_args(data, cfg, out, "--steps", "1", "--no-eval", "--export", "crowd"))
+    assert not out.exists() and (models / "crowd.safetensors").read_bytes() == b"a bundled model"
+    assert train.main(_args(data, cfg, out, "--steps", "1", "--no-eval")) == 0
+    src = out / "model.safetensors"
+    for name in ("../escape", "/abs/path", "a/b", "x.y"):
+        with pytest.raises(ConfigError, match="plain name"):
+            train.export(src, name, models_dir=models)
+    dst = train.export(src, "mine", models_dir=models)
+    assert dst == models / "mine.safetensors" and not (tmp_path / "escape.safetensors").exists()
+    with pytest.raises(ConfigError, match="already exists"):
+        train.export(src, "mine", models_dir=models)
+    assert train.export(src, "mine", models_dir=models, overwrite=True) == dst
 
 
 @pytest.mark.slow
