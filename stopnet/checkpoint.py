@@ -13,13 +13,20 @@ The weights file is the single commit point: its safetensors metadata carries th
 (key ``"stopnet"``), so one atomic rename publishes a checkpoint and a kill at any moment leaves
 either the old or the new one, never a torn pair. The ``.json`` sibling is a readable copy written
 atomically after the weights (with their SHA-256); when it is missing or stale (a kill between the
-two writes), loading warns and uses the embedded header. Checkpoints written before the header was
-embedded are read from the JSON, whose SHA-256 must match the weights. A truncated, foreign or
-mismatched file is a ``CheckpointError``, never a silent half-load.
+two writes), loading warns and uses the embedded header. A copy that names the current weights but
+says something else (an edited config: ``occupancy_size``, the anchors, ...) is a
+``CheckpointError`` naming the file and the fields: edits to a checkpoint's JSON are never silently
+ignored, nor silently used. Checkpoints written before the header was embedded are read from the
+JSON, whose SHA-256 must match the weights; nothing checks their config, so loading one warns, and
+``python -m stopnet.checkpoint migrate PATH`` (``migrate_checkpoint``) rewrites it in the current
+form, its tensors byte for byte unchanged. A truncated, foreign or mismatched file is a
+``CheckpointError``, never a silent half-load; so is a header beyond ``MAX_HEADER_BYTES`` or nested
+deeper than ``MAX_JSON_DEPTH``, and a config outside the ranges ``ModelConfig`` allows.
 """
 
 from __future__ import annotations
 
+import argparse
 import hashlib
 import json
 import logging
@@ -33,13 +40,16 @@ from safetensors.torch import load as st_load
 from safetensors.torch import save as st_save
 from torch import nn
 
-from stopnet.errors import CheckpointError, StopNetError
+from stopnet.errors import CheckpointError
 from stopnet.model.config import ModelConfig
 from stopnet.scene_io import atomic_write_bytes, atomic_write_text
 
 log = logging.getLogger(__name__)
 FORMAT = "stopnet-checkpoint-v1"
 HEADER_KEY = "stopnet"  # safetensors metadata key holding the JSON header
+MAX_HEADER_BYTES = 100_000_000  # a header (embedded or the JSON copy) at most this long: safetensors' own limit
+MAX_JSON_DEPTH = 64  # nesting of a header's JSON (a real one: under 10)
+MIGRATE = "python -m stopnet.checkpoint migrate"
 
 
 @dataclass
@@ -139,6 +149,32 @@ def copy_checkpoint(src: str | Path, dst: str | Path) -> None:
     _write(Path(dst), blob, _header(src, blob))
 
 
+def _depth(obj: object) -> int:
+    """Nesting depth of a parsed JSON value (iterative; stops counting past MAX_JSON_DEPTH)."""
+    deepest, stack = 0, [(obj, 1)]
+    while stack:
+        value, depth = stack.pop()
+        children = value.values() if isinstance(value, dict) else value
+        deepest = max(deepest, depth)
+        if depth > MAX_JSON_DEPTH:
+            break
+        stack.extend((c, depth + 1) for c in children if isinstance(c, dict | list))
+    return deepest if isinstance(obj, dict | list) else 0
+
+
+def _loads(text: str | bytes, where: str) -> object:
+    """``json.loads`` with bounded size and nesting (CheckpointError naming ``where``); decode errors propagate."""
+    if len(text) > MAX_HEADER_BYTES:
+        raise CheckpointError(f"{where}: a {len(text)}-byte checkpoint header, more than {MAX_HEADER_BYTES}")
+    try:
+        obj = json.loads(text)
+    except RecursionError:
+        raise CheckpointError(f"{where}: checkpoint header JSON nested too deeply") from None
+    if _depth(obj) > MAX_JSON_DEPTH:
+        raise CheckpointError(f"{where}: checkpoint header JSON nested deeper than {MAX_JSON_DEPTH} levels")
+    return obj
+
+
 def _embedded_header(path: Path, blob: bytes) -> dict | None:
     """The header in the weights' safetensors metadata, or None for checkpoints saved without one.
 
@@ -148,27 +184,58 @@ def _embedded_header(path: Path, blob: bytes) -> dict | None:
     if len(blob) < 8:
         raise CheckpointError(f"{path}: truncated weights file ({len(blob)} bytes)")
     (n,) = struct.unpack("<Q", blob[:8])
+    if n > min(len(blob) - 8, MAX_HEADER_BYTES):
+        raise CheckpointError(f"{path}: not a safetensors file, or truncated (header of {n} bytes)")
     try:
-        st_header = json.loads(blob[8 : 8 + n].decode("utf-8"))
+        st_header = _loads(blob[8 : 8 + n].decode("utf-8"), str(path))
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise CheckpointError(f"{path}: not a safetensors file, or truncated (unreadable header: {e})") from e
     text = (st_header.get("__metadata__") or {}).get(HEADER_KEY) if isinstance(st_header, dict) else None
     if text is None:
         return None
     try:
-        return json.loads(text)
-    except json.JSONDecodeError as e:
+        return _loads(text, str(path))
+    except (TypeError, json.JSONDecodeError) as e:
         raise CheckpointError(f"{path}: embedded checkpoint header is not JSON ({e})") from e
 
 
 def _json_header(jpath: Path) -> dict:
-    """The header in the ``.json`` sibling (CheckpointError if missing or not JSON)."""
+    """The header in the ``.json`` sibling (CheckpointError if missing, too large or not JSON)."""
     if not jpath.is_file():
         raise CheckpointError(f"checkpoint file {jpath} does not exist")
+    if jpath.stat().st_size > MAX_HEADER_BYTES:
+        raise CheckpointError(
+            f"{jpath}: {jpath.stat().st_size} bytes, more than a header may hold ({MAX_HEADER_BYTES})"
+        )
     try:
-        return json.loads(jpath.read_text(encoding="utf-8"))
+        return _loads(jpath.read_text(encoding="utf-8"), str(jpath))
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise CheckpointError(f"{jpath}: not a StopNet checkpoint header (invalid JSON: {e})") from e
+
+
+def _canonical(obj: object) -> str:
+    return json.dumps(obj, sort_keys=True)  # NaN-safe equality of JSON values
+
+
+def _differences(a: object, b: object, where: str = "", out: list[str] | None = None) -> list[str]:
+    """Paths (``config.data.occupancy_size``) at which two JSON values differ, the first few."""
+    out = [] if out is None else out
+    if len(out) >= 5 or _canonical(a) == _canonical(b):
+        return out
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b), key=str):
+            _differences(a.get(k), b.get(k), f"{where}.{k}" if where else str(k), out)
+    elif isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        for i, (x, y) in enumerate(zip(a, b)):
+            _differences(x, y, f"{where}[{i}]", out)
+    else:
+        out.append(f"{where or '(the whole header)'}: {_short(a)} (weights) vs {_short(b)} (json)")
+    return out
+
+
+def _short(value: object) -> str:
+    text = _canonical(value)
+    return text if len(text) <= 60 else text[:57] + "..."
 
 
 def _header(path: Path, blob: bytes) -> dict:
@@ -185,13 +252,30 @@ def _header(path: Path, blob: bytes) -> dict:
             raise CheckpointError(
                 f"{path}: weights do not match {jpath.name} (truncated, modified or from another save)"
             )
-    else:
-        try:
-            stale = json.loads(jpath.read_text(encoding="utf-8")).get("weights_sha256") != sha
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
-            stale = True
-        if stale:
-            log.warning("%s is missing or stale (interrupted save?); using the header embedded in %s", jpath, path)
+        log.warning(
+            "%s was saved before checkpoints embedded their header: nothing checks the config in %s; "
+            "rewrite it with `%s %s`",
+            path,
+            jpath.name,
+            MIGRATE,
+            path,
+        )
+        return header
+    try:
+        copy = _json_header(jpath)
+    except CheckpointError:
+        copy = None
+    if not isinstance(copy, dict) or copy.get("weights_sha256") != sha:
+        log.warning("%s is missing or stale (interrupted save?); using the header embedded in %s", jpath, path)
+        return header
+    readable = {k: v for k, v in copy.items() if k != "weights_sha256"}
+    if _canonical(readable) != _canonical(header):
+        raise CheckpointError(
+            f"{jpath}: differs from the header embedded in {path.name} (edited?): "
+            f"{'; '.join(_differences(header, readable))}. The config a model was trained with is part of "
+            f"its checkpoint: to change it, retrain; to drop the edit, delete {jpath.name} (loading then uses "
+            "the embedded header, with a warning)"
+        )
     return header
 
 
@@ -223,17 +307,29 @@ def load_checkpoint(path: str | Path, expected_config: ModelConfig | None = None
     header = _header(path, blob)
     try:
         cfg = ModelConfig.from_dict(header["config"])
-    except (KeyError, TypeError, StopNetError) as e:
+    except (KeyError, TypeError, ValueError, AttributeError) as e:  # StopNetError is a ValueError
         raise CheckpointError(f"{path}: invalid model config ({e})") from e
     if expected_config is not None and cfg != expected_config:
         diff = {
             k: (v, expected_config.to_dict()[k]) for k, v in cfg.to_dict().items() if expected_config.to_dict()[k] != v
         }
         raise CheckpointError(f"{path}: trained with a different config; (stored, requested) differ in {diff}")
+    try:
+        return _checkpoint(header, tensors, cfg, path)
+    except (KeyError, TypeError, ValueError, AttributeError, RuntimeError) as e:
+        if isinstance(e, CheckpointError):
+            raise
+        raise CheckpointError(f"{path}: malformed checkpoint header ({e!r})"[:500]) from None
+
+
+def _checkpoint(header: dict, tensors: dict[str, torch.Tensor], cfg: ModelConfig, path: Path) -> Checkpoint:
+    """The Checkpoint a (format-checked) header and its tensors describe."""
     anchors = torch.tensor(header["anchors"], dtype=torch.float32)
     expected = (cfg.num_anchors, cfg.data.future_steps, 2)
     if tuple(anchors.shape) != expected:
         raise CheckpointError(f"{path}: anchors have shape {tuple(anchors.shape)}, the config needs {expected}")
+    if not torch.isfinite(anchors).all():
+        raise CheckpointError(f"{path}: anchors hold NaN or inf")
     state = {k[len("model/") :]: v for k, v in tensors.items() if k.startswith("model/")}
     opt_state = None
     if header.get("optimizer") is not None:
@@ -245,14 +341,17 @@ def load_checkpoint(path: str | Path, expected_config: ModelConfig | None = None
         for pid, sc in header["optimizer"]["scalars"].items():
             per_param.setdefault(int(pid), {}).update(sc)
         opt_state = {"state": per_param, "param_groups": header["optimizer"]["param_groups"]}
+    meta, train_state = header.get("meta") or {}, header.get("train_state")
+    if not isinstance(meta, dict) or not (train_state is None or isinstance(train_state, dict)):
+        raise CheckpointError(f"{path}: the header's meta and train_state must be JSON objects")
     return Checkpoint(
         model_type=str(header.get("model_type", "stopnet")),
         config=cfg,
         anchors=anchors,
         state_dict=state,
-        meta=header.get("meta") or {},
+        meta=meta,
         optimizer_state=opt_state,
-        train_state=header.get("train_state"),
+        train_state=train_state,
         rng_state=tensors.get("rng/torch"),
     )
 
@@ -274,3 +373,48 @@ def load_model(
             f"{path}: weights do not fit a {ckpt.model_type!r} model of its config (missing {missing[:5]}, unexpected {unexpected[:5]})"
         )
     return model.to(device).eval(), ckpt
+
+
+def migrate_checkpoint(path: str | Path) -> bool:
+    """Rewrite a checkpoint saved before headers were embedded in the current form; False if it already is.
+
+    The header (config, anchors, meta, ...) of the ``.json`` copy, which must match the weights'
+    SHA-256, moves into the weights' safetensors metadata, where it is covered by the file's own
+    hash; the tensors, and the bytes that hold them, stay exactly as they were (checked before the
+    atomic write). The ``.json`` copy is rewritten with the new SHA-256.
+    """
+    path, blob = _read_weights(path)
+    if _embedded_header(path, blob) is not None:
+        return False
+    load_checkpoint(path)  # a valid legacy checkpoint: its JSON matches the weights and parses
+    header = {k: v for k, v in _json_header(json_path(path)).items() if k != "weights_sha256"}
+    new = st_save(st_load(blob), metadata={HEADER_KEY: json.dumps(header)})
+    if _tensor_bytes(new) != _tensor_bytes(blob) or _embedded_header(path, new) != header:
+        raise CheckpointError(f"{path}: migration would change its tensors; left as it is")
+    _write(path, new, header)
+    return True
+
+
+def _tensor_bytes(blob: bytes) -> bytes:
+    """The data section of a safetensors file (everything after its JSON header)."""
+    (n,) = struct.unpack("<Q", blob[:8])
+    return blob[8 + n :]
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m stopnet.checkpoint migrate PATH...``: rewrite legacy checkpoints (``migrate_checkpoint``)."""
+    parser = argparse.ArgumentParser(prog="python -m stopnet.checkpoint", description=main.__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    m = sub.add_parser("migrate", help="embed the JSON header of checkpoints saved before headers were embedded")
+    m.add_argument("paths", nargs="+", type=Path, help="NAME.safetensors (or NAME.json) files")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    for p in args.paths:
+        print(f"{p}: {'migrated' if migrate_checkpoint(p) else 'already current, left as it is'}")
+    return 0
+
+
+if __name__ == "__main__":
+    from stopnet.cli import run_main
+
+    run_main(main)

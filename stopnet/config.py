@@ -7,11 +7,41 @@ config (``stopnet.model.config``) embeds one. Named presets live in ``DATA_PRESE
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 from dataclasses import dataclass, field
 
 from stopnet.errors import ConfigError
 from stopnet.grid import Grid
 from stopnet.types import AgentType
+
+# What a config may say: sizes and counts far beyond any real use are a ConfigError when the config
+# is built (a checkpoint JSON saying occupancy_size 1e9 fails at load, not later inside torch).
+MAX_FOV_M = 2000.0  # [m]
+MAX_GRID_CELLS = 4096  # pillars or occupancy cells per side (the paper: 80 and 400)
+MAX_STEPS = 1000  # history steps, future steps
+MAX_TIME_S = 600.0  # [s] history_dt and every future time
+MAX_OCCUPANCY_CLASSES = 16
+MAX_OCCUPANCY_VALUES = 2**28  # C x T x H x W of one scene's output grids (1 GiB of float32)
+
+
+def check_int(owner: str, name: str, value: object, lo: int, hi: int) -> None:
+    """ConfigError unless ``value`` is an integer (not a bool) in [lo, hi]."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not lo <= value <= hi:
+        raise ConfigError(f"{owner}.{name} must be an integer in [{lo}, {hi}], got {value!r}")
+
+
+def check_float(owner: str, name: str, value: object, lo: float, hi: float, *, lo_open: bool = True) -> None:
+    """ConfigError unless ``value`` is a finite number in (lo, hi] (``lo_open=False``: [lo, hi])."""
+    ok = isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+    if not ok or not (lo < value if lo_open else lo <= value) or value > hi:
+        interval = f"{'(' if lo_open else '['}{lo:g}, {hi:g}]"
+        raise ConfigError(f"{owner}.{name} must be a finite number in {interval}, got {value!r}")
+
+
+def check_bool(owner: str, name: str, value: object) -> None:
+    if not isinstance(value, bool):
+        raise ConfigError(f"{owner}.{name} must be true or false, got {value!r}")
 
 
 def _linspace_times(dt: float, steps: int) -> tuple[float, ...]:
@@ -50,18 +80,39 @@ class DataConfig:
     ego_in_occupancy: bool = False
 
     def __post_init__(self) -> None:
-        if not self.fov_m > 0:
-            raise ConfigError(f"DataConfig.fov_m must be > 0 m, got {self.fov_m}")
-        for name in ("num_pillars", "occupancy_size", "history_steps"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"DataConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if not self.history_dt > 0:
-            raise ConfigError(f"DataConfig.history_dt must be > 0 s, got {self.history_dt}")
+        own = "DataConfig"
+        check_float(own, "fov_m", self.fov_m, 0.0, MAX_FOV_M)
+        check_int(own, "num_pillars", self.num_pillars, 1, MAX_GRID_CELLS)
+        check_int(own, "occupancy_size", self.occupancy_size, 1, MAX_GRID_CELLS)
+        check_int(own, "history_steps", self.history_steps, 1, MAX_STEPS)
+        check_float(own, "history_dt", self.history_dt, 0.0, MAX_TIME_S)
         times = self.future_times
-        if len(times) == 0 or times[0] <= 0 or any(b <= a for a, b in zip(times, times[1:])):
-            raise ConfigError(f"DataConfig.future_times must be increasing and > 0, got {times}")
-        if len(self.occupancy_classes) != len(self.occupancy_class_names):
-            raise ConfigError("DataConfig.occupancy_classes and occupancy_class_names differ in length")
+        if not isinstance(times, tuple) or not 1 <= len(times) <= MAX_STEPS:
+            raise ConfigError(f"{own}.future_times must be a tuple of 1 to {MAX_STEPS} times, got {times!r}"[:300])
+        for t in times:
+            check_float(own, "future_times", t, 0.0, MAX_TIME_S)
+        if any(b <= a for a, b in zip(times, times[1:])):
+            raise ConfigError(f"{own}.future_times must be increasing and > 0, got {times}")
+        classes, names = self.occupancy_classes, self.occupancy_class_names
+        if not isinstance(classes, tuple) or not 1 <= len(classes) <= MAX_OCCUPANCY_CLASSES:
+            raise ConfigError(
+                f"{own}.occupancy_classes must hold 1 to {MAX_OCCUPANCY_CLASSES} classes, got {classes!r}"[:300]
+            )
+        type_ids = {int(t) for t in AgentType}
+        for c in classes:
+            if not isinstance(c, tuple) or any(isinstance(t, bool) or t not in type_ids for t in c):
+                raise ConfigError(f"{own}.occupancy_classes: {c!r} is not a tuple of AgentType ids {sorted(type_ids)}")
+        if not isinstance(names, tuple) or any(not isinstance(n, str) or len(n) > 100 for n in names):
+            raise ConfigError(f"{own}.occupancy_class_names must be a tuple of short strings, got {names!r}"[:300])
+        if len(classes) != len(names):
+            raise ConfigError(f"{own}.occupancy_classes and occupancy_class_names differ in length")
+        check_bool(own, "ego_in_occupancy", self.ego_in_occupancy)
+        values = len(classes) * len(times) * self.occupancy_size**2
+        if values > MAX_OCCUPANCY_VALUES:
+            raise ConfigError(
+                f"{own}: the output occupancy C x T x H x W = {len(classes)} x {len(times)} x {self.occupancy_size}^2 "
+                f"= {values} values per scene exceeds {MAX_OCCUPANCY_VALUES}"
+            )
 
     @property
     def future_steps(self) -> int:
@@ -98,10 +149,18 @@ class DataConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> DataConfig:
+        if not isinstance(d, dict):
+            raise ConfigError(f"DataConfig.from_dict needs a dict, got {type(d).__name__}")
+        unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ConfigError(f"DataConfig.from_dict: unknown fields {sorted(unknown)[:10]}")
         d = dict(d)
-        d["future_times"] = tuple(d["future_times"])
-        d["occupancy_classes"] = tuple(tuple(c) for c in d["occupancy_classes"])
-        d["occupancy_class_names"] = tuple(d["occupancy_class_names"])
+        try:
+            d["future_times"] = tuple(d["future_times"])
+            d["occupancy_classes"] = tuple(tuple(c) for c in d["occupancy_classes"])
+            d["occupancy_class_names"] = tuple(d["occupancy_class_names"])
+        except (KeyError, TypeError) as e:
+            raise ConfigError(f"DataConfig.from_dict: a missing or malformed field ({e!r})"[:300]) from None
         return cls(**d)
 
 

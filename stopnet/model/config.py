@@ -10,11 +10,20 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
-from stopnet.config import DataConfig, data_preset
+from stopnet.config import MAX_FOV_M, DataConfig, check_bool, check_float, check_int, data_preset
 from stopnet.errors import ConfigError
 
 VARIANTS = ("T", "O", "TO")
 REGRESSION_LOSSES = ("l2", "nll")
+# What a config may say (see stopnet.config): far beyond the paper's sizes, short of absurd.
+MAX_CHANNELS = 8192
+MAX_STAGES = 8
+MAX_BLOCKS = 64  # BasicBlocks per stage
+MAX_STRIDE = 8
+MAX_POINTS_PER_SIDE = 64  # the paper: 8
+MAX_PATCH_SIZE = 101  # the paper: 11
+MAX_ANCHORS = 1024  # the paper: 16
+MAX_LOSS_WEIGHT = 1e6
 
 
 @dataclass(frozen=True)
@@ -69,33 +78,40 @@ class ModelConfig:
     consistency_softness_m: float = 0.2  # [m]
 
     def __post_init__(self) -> None:
+        own = "ModelConfig"
+        if not isinstance(self.data, DataConfig):
+            raise ConfigError(f"{own}.data must be a DataConfig, got {type(self.data).__name__}")
         if self.variant not in VARIANTS:
-            raise ConfigError(f"ModelConfig.variant must be one of {VARIANTS}, got {self.variant!r}")
+            raise ConfigError(f"{own}.variant must be one of {VARIANTS}, got {self.variant!r}")
         if self.regression_loss not in REGRESSION_LOSSES:
+            raise ConfigError(f"{own}.regression_loss must be one of {REGRESSION_LOSSES}, got {self.regression_loss!r}")
+        stages = (self.backbone_channels, self.backbone_blocks, self.backbone_strides)
+        n = len(self.backbone_channels) if isinstance(self.backbone_channels, tuple) else -1
+        if not 1 <= n <= MAX_STAGES or any(not isinstance(t, tuple) or len(t) != n for t in stages):
             raise ConfigError(
-                f"ModelConfig.regression_loss must be one of {REGRESSION_LOSSES}, got {self.regression_loss!r}"
+                f"{own}.backbone_channels, backbone_blocks and backbone_strides must be tuples of equal length "
+                f"1 to {MAX_STAGES}, got {self.backbone_channels}, {self.backbone_blocks}, {self.backbone_strides}"[
+                    :400
+                ]
             )
-        n = len(self.backbone_channels)
-        if n == 0 or len(self.backbone_blocks) != n or len(self.backbone_strides) != n:
-            raise ConfigError(
-                "ModelConfig.backbone_channels, backbone_blocks and backbone_strides must be non-empty and of equal "
-                f"length, got {self.backbone_channels}, {self.backbone_blocks}, {self.backbone_strides}"
-            )
-        for name in (
-            "points_per_side",
-            "pillar_channels",
-            "decoder_channels",
-            "occupancy_hidden",
-            "patch_size",
-            "traj_hidden",
-            "num_anchors",
-        ):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"ModelConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if not self.patch_spacing_m > 0 or not self.consistency_softness_m > 0:
-            raise ConfigError("ModelConfig.patch_spacing_m and consistency_softness_m must be > 0")
-        if self.road_point_spacing_m is not None and not self.road_point_spacing_m > 0:
-            raise ConfigError(f"ModelConfig.road_point_spacing_m must be > 0 or None, got {self.road_point_spacing_m}")
+        for c in self.backbone_channels:
+            check_int(own, "backbone_channels", c, 1, MAX_CHANNELS)
+        for b in self.backbone_blocks:
+            check_int(own, "backbone_blocks", b, 1, MAX_BLOCKS)
+        for st in self.backbone_strides:
+            check_int(own, "backbone_strides", st, 1, MAX_STRIDE)
+        for name in ("pillar_channels", "decoder_channels", "occupancy_hidden", "traj_hidden"):
+            check_int(own, name, getattr(self, name), 1, MAX_CHANNELS)
+        check_int(own, "points_per_side", self.points_per_side, 1, MAX_POINTS_PER_SIDE)
+        check_int(own, "patch_size", self.patch_size, 1, MAX_PATCH_SIZE)
+        check_int(own, "num_anchors", self.num_anchors, 1, MAX_ANCHORS)
+        check_float(own, "patch_spacing_m", self.patch_spacing_m, 0.0, MAX_FOV_M)
+        check_float(own, "consistency_softness_m", self.consistency_softness_m, 0.0, MAX_FOV_M)
+        if self.road_point_spacing_m is not None:
+            check_float(own, "road_point_spacing_m", self.road_point_spacing_m, 0.0, MAX_FOV_M)
+        for name in ("lambda_o", "lambda_s", "lambda_r", "lambda_c"):
+            check_float(own, name, getattr(self, name), 0.0, MAX_LOSS_WEIGHT, lo_open=False)
+        check_bool(own, "agent_state_in_head", self.agent_state_in_head)
 
     @property
     def predicts_trajectories(self) -> bool:
@@ -115,6 +131,8 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> ModelConfig:
+        if not isinstance(d, dict) or not isinstance(d.get("data"), dict):
+            raise ConfigError(f"ModelConfig.from_dict needs a dict with a 'data' dict, got {type(d).__name__}")
         d = dict(d)
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - known
@@ -123,7 +141,10 @@ class ModelConfig:
         d["data"] = DataConfig.from_dict(d["data"])
         for name in ("backbone_channels", "backbone_blocks", "backbone_strides"):
             if name in d:
-                d[name] = tuple(d[name])
+                try:
+                    d[name] = tuple(d[name])
+                except TypeError:
+                    raise ConfigError(f"ModelConfig.{name} must be a list of integers, got {d[name]!r}"[:300]) from None
         return cls(**d)
 
 
