@@ -78,11 +78,14 @@ def load_av2(path: str | Path) -> Log:
         raise DataFormatError(f"{parquet}: not an AV2 motion-forecasting scenario, missing columns {missing}")
     if table.num_rows == 0:
         raise DataFormatError(f"{parquet}: the scenario table has no rows")
+    _check_column_types(table, parquet)
     try:
         cols = {c: table.column(c).to_numpy(zero_copy_only=False) for c in _COLUMNS}
         observed = table.column("observed").to_numpy(zero_copy_only=False) if "observed" in table.column_names else None
     except (pa.ArrowException, ValueError) as e:
         raise DataFormatError(f"{parquet}: cannot read the scenario columns ({e})") from None
+    if not (np.isfinite(cols["timestep"]).all() and (cols["timestep"] == np.round(cols["timestep"])).all()):
+        raise DataFormatError(f"{parquet}: column 'timestep' holds values that are not whole numbers")
 
     track_ids, first, track = np.unique(cols["track_id"].astype(str), return_index=True, return_inverse=True)
     order = np.argsort(first)  # tracks in order of first appearance
@@ -140,6 +143,43 @@ def load_av2(path: str | Path) -> Log:
         dt=dt,
         extra=extra,
     ).validate()
+
+
+def _value_type(t: pa.DataType) -> pa.DataType:
+    """The type of a column's values (a dictionary-encoded column's value type)."""
+    return t.value_type if pa.types.is_dictionary(t) else t
+
+
+_NUMERIC = ("timestep", "position_x", "position_y", "heading", "velocity_x", "velocity_y")
+_OPTIONAL_NUMERIC = ("start_timestamp", "end_timestamp")
+
+
+def _check_column_types(table: pa.Table, parquet: Path) -> None:
+    """DataFormatError naming the file and the column for a column of the wrong type or with nulls.
+
+    Numbers where numbers belong (a string, or a list, in ``heading`` is a corrupt file, not a
+    ValueError deep inside numpy), strings or integers as track ids, strings as object types.
+    """
+
+    def is_number(t: pa.DataType) -> bool:
+        return pa.types.is_integer(t) or pa.types.is_floating(t)
+
+    def is_text(t: pa.DataType) -> bool:
+        return pa.types.is_string(t) or pa.types.is_large_string(t)
+
+    expected = {c: ("a number", is_number) for c in _NUMERIC}
+    expected |= {c: ("a number", is_number) for c in _OPTIONAL_NUMERIC if c in table.column_names}
+    expected["track_id"] = ("a string or an integer", lambda t: is_text(t) or pa.types.is_integer(t))
+    expected["object_type"] = ("a string", is_text)
+    if "observed" in table.column_names:
+        expected["observed"] = ("a boolean", lambda t: pa.types.is_boolean(t) or pa.types.is_integer(t))
+    for name, (what, ok) in expected.items():
+        t = _value_type(table.schema.field(name).type)
+        if not ok(t):
+            raise DataFormatError(f"{parquet}: column {name!r} must hold {what} per row, got type {t}")
+        nulls = table.column(name).null_count
+        if nulls:
+            raise DataFormatError(f"{parquet}: column {name!r} has {nulls} missing (null) values")
 
 
 def _dt(table: pa.Table, S: int, where: Path) -> float:

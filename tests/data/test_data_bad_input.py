@@ -199,3 +199,40 @@ def test_wrong_formats(tmp_path, shared_data):
         DataFormatError, match=r"x.parquet: not an AV2 motion-forecasting scenario, missing columns \['track_id'"
     ):
         load_logs(other)
+
+
+def _av2_with(av2_raw, folder: Path, column: str, values) -> Path:
+    """An AV2 scenario folder whose parquet has ``column`` replaced by ``values`` (a pyarrow array)."""
+    import pyarrow.parquet as pq
+
+    parquet, js = av2_raw
+    folder.mkdir(parents=True)
+    src = folder / "src.parquet"
+    src.write_bytes(parquet)
+    table = pq.read_table(src)
+    src.unlink()
+    table = table.set_column(table.schema.get_field_index(column), column, values(table.column(column).to_pylist()))
+    pq.write_table(table, folder / f"scenario_{AV2_ID}.parquet")
+    (folder / f"log_map_archive_{AV2_ID}.json").write_bytes(js)
+    return folder
+
+
+@pytest.mark.parametrize(
+    "column, values, message",
+    [
+        ("position_x", lambda v: [str(x) for x in v[:-1]] + ["abc"], "column 'position_x' must hold a number"),
+        ("heading", lambda v: [[x] for x in v], r"column 'heading' must hold a number per row, got type list"),
+        ("timestep", lambda v: [str(x) for x in v], "column 'timestep' must hold a number"),
+        ("timestep", lambda v: [x + 0.5 for x in v], "column 'timestep' holds values that are not whole numbers"),
+        ("velocity_y", lambda v: [None] + v[1:], r"column 'velocity_y' has 1 missing \(null\) values"),
+        ("end_timestamp", lambda v: ["soon"] * len(v), "column 'end_timestamp' must hold a number"),
+        ("object_type", lambda v: [1] * len(v), "column 'object_type' must hold a string"),
+    ],
+)
+def test_av2_columns_of_the_wrong_type_name_file_and_column(av2_raw, tmp_path, column, values, message):
+    """A string in a numeric column, or a list-typed heading, was a ValueError traceback."""
+    import pyarrow as pa
+
+    folder = _av2_with(av2_raw, tmp_path / AV2_ID, column, lambda v: pa.array(values(v)))
+    with pytest.raises(DataFormatError, match=rf"scenario_{AV2_ID}\.parquet: {message}"):
+        load_logs(folder)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 
@@ -71,3 +72,28 @@ def test_bad_path_and_module_entry(tmp_path, capsys):
     assert "no such file or folder" in capsys.readouterr().err
     r = subprocess.run([sys.executable, "-m", "stopnet.data", "summarize", "--help"], capture_output=True, text=True)
     assert r.returncode == 0 and "--json" in r.stdout
+
+
+def test_a_bad_av2_file_is_reported_and_the_rest_summarised(shared_data, tmp_path, capsys):
+    """One AV2 parquet with a string in a numeric column aborted the whole folder's summary."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    scenario = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
+    src = shared_data / "av2_sample" / "motion_forecasting" / scenario
+    folder = tmp_path / "av2"
+    shutil.copytree(src, folder / "good" / scenario)
+    bad = folder / "bad" / scenario
+    shutil.copytree(src, bad)
+    parquet = bad / f"scenario_{scenario}.parquet"
+    table = pq.read_table(parquet)
+    i = table.schema.get_field_index("heading")
+    table = table.set_column(i, "heading", pa.array(["north"] * table.num_rows))
+    pq.write_table(table, parquet)
+    out = tmp_path / "s.json"
+    assert main(["summarize", str(folder), "--json", str(out)]) == 1  # some file was bad
+    result = json.loads(out.read_text())
+    assert [r["agents"] for r in result["scenes"]] == [58]
+    (err,) = result["errors"]
+    assert err["file"] == str(bad) and "column 'heading' must hold a number" in err["error"]
+    assert "ERROR" in capsys.readouterr().out
