@@ -3,7 +3,8 @@
 Dataset specs (``load_dataset``):
 
 * ``sim:DIR`` — the env's shards (``DIR/manifest.json`` + ``shard-*.npz``, ``python -m envs.generate``);
-  the last ``eval_fraction`` of the scenes is held out.
+  the last ``eval_fraction`` of the scenes is held out. A shard that does not match its manifest
+  checksum is a DataFormatError.
 * ``eth_ucy:DATA_DIR:FOLD`` — ETH/UCY Social-GAN windows of one leave-one-out fold (``stopnet.data.eth_ucy``):
   trains on the fold's train split, holds out its val split.
 * ``womd:PATH`` / ``av2:PATH`` — any file/folder ``stopnet.data.load_scenes`` reads (smoke tests);
@@ -73,7 +74,14 @@ def _load_sim(directory: str, cfg: DataConfig) -> tuple[list[Scene], dict]:
         )
     scenes: list[Scene] = []
     for shard in manifest.get("shards", []):
-        scenes.extend(load_scenes(d / shard["file"]))
+        path = d / shard["file"]
+        sha = shard.get("sha256")
+        if sha is not None and path.is_file() and hashlib.sha256(path.read_bytes()).hexdigest() != sha:
+            raise DataFormatError(
+                f"{path}: does not match the checksum in {mpath.name} (truncated or modified); re-run the "
+                "`python -m envs.generate` command that made it to regenerate it"
+            )
+        scenes.extend(load_scenes(path))
     if not scenes:
         raise DataFormatError(f"{mpath}: lists no scenes")
     digest = hashlib.sha256(mpath.read_bytes()).hexdigest()[:16]

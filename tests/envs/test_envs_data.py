@@ -70,6 +70,61 @@ def test_generate_cli_writes_manifest_and_resumes(tmp_path, monkeypatch):
         gen_mod.main(["--agents", "20:40", "--scenes", "6", "--seed", "7", "--out", str(out), "--quiet"])
 
 
+def test_generate_rerun_regenerates_corrupt_shards(tmp_path, monkeypatch, caplog):
+    """A truncated shard used to count as done on a re-run (it exists); now its checksum is checked."""
+    out = tmp_path / "sim"
+    args = ["--agents", "10", "--scenes", "3", "--scenes-per-shard", "1", "--seed", "3", "--out", str(out), "--quiet"]
+    assert gen_mod.main(args) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert all(len(s["sha256"]) == 64 for s in manifest["shards"])
+    first = load_scenes(out / "shard-00001.npz")
+    calls = []
+    real = gen_mod.generate_scenes
+    monkeypatch.setattr(gen_mod, "generate_scenes", lambda *a, **k: calls.append(a[0]) or real(*a, **k))
+    raw = (out / "shard-00001.npz").read_bytes()
+    (out / "shard-00001.npz").write_bytes(raw[: len(raw) // 2])  # truncated
+    with caplog.at_level("WARNING"):
+        assert gen_mod.main(args) == 0
+    assert calls == [manifest["shards"][1]["seed"]]
+    assert (
+        "shard-00001.npz does not match its manifest checksum (truncated or modified); regenerating it" in caplog.text
+    )
+    np.testing.assert_array_equal(load_scenes(out / "shard-00001.npz")[0].agent_future, first[0].agent_future)
+    # A manifest without checksums (an older run): each shard must read back; the bad one is regenerated.
+    manifest = json.loads((out / "manifest.json").read_text())
+    for shard in manifest["shards"]:
+        del shard["sha256"]
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    (out / "shard-00002.npz").write_bytes(b"PK\x03\x04 not a zip")
+    calls.clear()
+    assert gen_mod.main(args) == 0
+    assert calls == [manifest["shards"][2]["seed"]] and len(load_scenes(out / "shard-00002.npz")) == 1
+    assert all(len(s["sha256"]) == 64 for s in json.loads((out / "manifest.json").read_text())["shards"])
+
+
+def test_training_data_refuses_a_shard_that_does_not_match_its_checksum(tmp_path):
+    from stopnet.errors import DataFormatError
+    from stopnet.train_data import load_dataset
+
+    out = tmp_path / "sim"
+    gen_mod.main(["--agents", "10", "--scenes", "2", "--scenes-per-shard", "1", "--out", str(out), "--quiet"])
+    assert len(load_dataset(f"sim:{out}", data_preset("small"), eval_fraction=0.5).train) == 1
+    scenes = load_scenes(out / "shard-00000.npz")
+    from stopnet.scene_io import save_scenes
+
+    save_scenes(out / "shard-00000.npz", [scenes[0].replace(agent_future=scenes[0].agent_future + 1.0)])
+    with pytest.raises(DataFormatError, match=r"shard-00000\.npz: does not match the checksum in manifest\.json"):
+        load_dataset(f"sim:{out}", data_preset("small"))
+
+
+@pytest.mark.parametrize("flag, value", [("--pedestrian-share", "1.5"), ("--seed", "-1"), ("--stride", "nan")])
+def test_generate_refuses_bad_numbers_naming_the_option(tmp_path, capsys, flag, value):
+    with pytest.raises(SystemExit) as e:
+        gen_mod.main(["--agents", "5", "--scenes", "1", "--out", str(tmp_path / "sim"), "--quiet", f"{flag}={value}"])
+    assert e.value.code == 2 and f"argument {flag}: " in capsys.readouterr().err
+    assert not (tmp_path / "sim").exists()
+
+
 def test_womd_replay_runs_through_the_real_scene(shared_data):
     path = shared_data / WOMD
     if not path.exists():
