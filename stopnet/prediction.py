@@ -13,7 +13,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from stopnet.errors import PredictionError, StopNetError
+from stopnet.errors import PredictionError, SceneError, StopNetError
 from stopnet.scene import Scene
 
 # The keys of ``Prediction.timing`` and of a network's ``forward(batch, timing)`` [s], one set for every
@@ -129,6 +129,27 @@ class Predictor(Protocol):
     name: str
 
     def predict(self, scene: Scene) -> Prediction: ...
+
+
+def check_input_scene(scene: Scene, who: str) -> None:
+    """The predictor boundary: ``scene`` must be a Scene in the scene frame that passes ``Scene.validate``.
+
+    Every built-in predictor's ``predict`` starts with it; a SceneError names ``who``, the scene and
+    the field (``constant_velocity: scene 'x' (sim): field agent_history has non-positive
+    length/width at agent 3, step 10``). Cheap enough to run on every closed-loop step (~0.07 ms
+    at 200 agents).
+    """
+    if not isinstance(scene, Scene):
+        raise SceneError(f"{who}: predict takes a stopnet.scene.Scene, got {type(scene).__name__}")
+    if scene.meta.frame != "scene":
+        raise SceneError(
+            f"{who}: scene {scene.meta.scene_id!r} is in the {scene.meta.frame!r} frame; "
+            "map it with stopnet.scene.to_scene_frame first"
+        )
+    try:
+        scene.validate()
+    except SceneError as e:
+        raise SceneError(f"{who}: {e}") from None
 
 
 def needs_future(predictor: object) -> bool:

@@ -38,6 +38,7 @@ from stopnet.types import NUM_LIGHT_STATES, NUM_ROAD_TYPES, AgentType
 # Columns of agent_history.
 X, Y, HEADING, LENGTH, WIDTH, VX, VY, AX, AY = range(9)
 NUM_STATE = 9
+_MAX_AGENT_TYPE = max(int(t) for t in AgentType)
 
 
 @dataclass(frozen=True)
@@ -200,27 +201,31 @@ class Scene:
             ("agent_history", self.agent_history[..., HEADING], self.agent_history_valid),
             ("agent_future", self.agent_future[..., 2], self.agent_future_valid),
         ):
+            if arr.size and arr.min() > -np.pi - 1e-5 and arr.max() <= np.pi + 1e-5:
+                continue  # every entry in range (the common case): no masked pass
             bad = mask & ((arr <= -np.pi - 1e-5) | (arr > np.pi + 1e-5))
             if bad.any():
                 a, t = np.argwhere(bad)[0]
                 raise SceneError(
                     f"{sid}: field {name} heading {arr[a, t]:.4f} rad at agent {a}, step {t} is outside (-pi, pi]"
                 )
-        ext = self.agent_history[..., [LENGTH, WIDTH]]
-        bad = self.agent_history_valid & ~(ext > 0).all(-1)
+        hist = self.agent_history
+        bad = self.agent_history_valid & ~((hist[..., LENGTH] > 0) & (hist[..., WIDTH] > 0))
         if bad.any():
             a, t = np.argwhere(bad)[0]
             raise SceneError(f"{sid}: field agent_history has non-positive length/width at agent {a}, step {t}")
         if not self.agent_history_valid[:, -1].any():
             raise SceneError(f"{sid}: no agent is observed at t = 0 (agent_history_valid[:, -1] is all False)")
-        types = self.agent_type
-        if ((types < 0) | (types > max(AgentType))).any():
-            raise SceneError(f"{sid}: field agent_type has ids outside {[int(t) for t in AgentType]}")
-        if ((self.road_type < 0) | (self.road_type >= NUM_ROAD_TYPES)).any():
-            raise SceneError(f"{sid}: field road_type has ids outside [0, {NUM_ROAD_TYPES})")
-        if ((self.light_state < 0) | (self.light_state >= NUM_LIGHT_STATES)).any():
-            raise SceneError(f"{sid}: field light_state has ids outside [0, {NUM_LIGHT_STATES})")
-        if np.unique(self.agent_id).size != A:
+        for name, ids, hi in (
+            ("agent_type", self.agent_type, _MAX_AGENT_TYPE + 1),
+            ("road_type", self.road_type, NUM_ROAD_TYPES),
+            ("light_state", self.light_state, NUM_LIGHT_STATES),
+        ):
+            if ids.size and (ids.min() < 0 or ids.max() >= hi):
+                allowed = [int(t) for t in AgentType] if name == "agent_type" else f"[0, {hi})"
+                raise SceneError(f"{sid}: field {name} has ids outside {allowed}")
+        ids = np.sort(self.agent_id)
+        if (ids[1:] == ids[:-1]).any():
             ids, counts = np.unique(self.agent_id, return_counts=True)
             raise SceneError(f"{sid}: field agent_id has duplicate ids {ids[counts > 1][:5].tolist()}")
         n_ego = int(self.agent_is_ego.sum())
@@ -236,6 +241,8 @@ class Scene:
 
     @staticmethod
     def _check_finite(sid: str, name: str, arr: np.ndarray, mask: np.ndarray | None) -> None:
+        if np.isfinite(arr).all():
+            return  # the common case: one flat pass, no per-entry mask
         finite = np.isfinite(arr).all(axis=-1)
         bad = ~finite if mask is None else (mask & ~finite)
         if bad.any():

@@ -13,6 +13,7 @@ from stopnet.metrics import trajectory_metrics
 from stopnet.occupancy import future_occupancy
 from stopnet.prediction import Prediction, make_predictor
 from stopnet.predictors.constant_velocity import constant_velocity_positions
+from stopnet.scene import LENGTH
 
 CFG = DataConfig(fov_m=40.0, num_pillars=10, occupancy_size=40, future_times=(1.0, 2.0))
 
@@ -100,3 +101,37 @@ def test_only_the_oracle_needs_the_future_and_none_means_the_small_preset():
     oracle, cv = make_predictor("oracle", data_config=None), make_predictor("constant_velocity", data_config=None)
     assert needs_future(oracle) and not needs_future(cv)
     assert oracle.data_config == cv.data_config == data_preset("small")
+
+
+def _zero_size_box(s):
+    hist = s.agent_history.copy()
+    hist[1, -1, LENGTH] = 0.0
+    return s.replace(agent_history=hist)
+
+
+def _duplicate_ids(s):
+    return s.replace(agent_id=np.zeros_like(s.agent_id))
+
+
+@pytest.mark.parametrize("name", ["constant_velocity", "oracle", "stopnet"])
+@pytest.mark.parametrize(
+    "mutate, message",
+    [
+        (_zero_size_box, "field agent_history has non-positive length/width at agent 1"),
+        (_duplicate_ids, "field agent_id has duplicate ids"),
+    ],
+)
+def test_predictors_refuse_a_scene_that_validate_rejects(crossing_scene, name, mutate, message):
+    """Zero-size boxes went straight into the predictors (and on into the planners)."""
+    if name == "stopnet":
+        from eval.scenes import synthetic_scenes
+
+        predictor = make_predictor("stopnet")
+        scene = synthetic_scenes(0, 1, 5, predictor.data_config)[0]
+    else:
+        predictor = make_predictor(name, data_config=CFG)
+        scene = crossing_scene(CFG.future_times)
+    predictor.predict(scene)  # the scene itself is fine
+    bad = mutate(scene)
+    with pytest.raises(SceneError, match=rf"^{name}: scene {scene.meta.scene_id!r} .*{message}"):
+        predictor.predict(bad)

@@ -2,6 +2,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from tiny_stopnet import make_scene as tiny_scene
 
 from stopnet.errors import SceneError
 from stopnet.scene import HEADING, VX, VY, X, Y, finite_differences, to_scene_frame, transform_scene, wrap_angle
@@ -130,3 +131,23 @@ def test_select_agents_keeps_order_and_map(scene_factory):
     sub = s.select_agents(np.array([2, 0]))
     assert sub.agent_id.tolist() == [102, 100] and sub.agent_is_ego.tolist() == [False, True]
     assert np.array_equal(sub.agent_history[0], s.agent_history[2]) and sub.road_points is s.road_points
+
+
+def test_validate_checks_only_valid_entries_and_every_id_field(scene_factory):
+    """validate's quick whole-array passes (it runs on every predict) keep its per-entry rules."""
+    s = scene_factory([[0, 0], [10, 5]])
+    hist, valid = s.agent_history.copy(), s.agent_history_valid.copy()
+    hist[1, 0, HEADING], hist[1, 0, 3] = 9.0, 0.0  # out of range, but not observed
+    valid[1, 0] = False
+    s.replace(agent_history=hist, agent_history_valid=valid).validate()
+    mapped = tiny_scene(0)  # with road points and traffic lights
+    assert mapped.road_type.size and mapped.light_state.size
+    for field, value in (("road_type", 99), ("light_state", -1), ("agent_type", 7)):
+        arr = getattr(mapped, field).copy()
+        arr.flat[-1] = value
+        with pytest.raises(SceneError, match=f"field {field} has ids outside"):
+            mapped.replace(**{field: arr}).validate()
+    fut = s.agent_future.copy()
+    fut[1, 0, 2] = -4.0
+    with pytest.raises(SceneError, match="agent_future heading -4.0000 rad at agent 1, step 0"):
+        s.replace(agent_future=fut).validate()

@@ -18,9 +18,8 @@ from typing import ClassVar
 import numpy as np
 
 from stopnet.config import DataConfig, data_preset
-from stopnet.errors import SceneError
 from stopnet.occupancy import trajectories_to_occupancy
-from stopnet.prediction import Prediction, register_predictor
+from stopnet.prediction import Prediction, check_input_scene, register_predictor
 from stopnet.scene import VX, VY, Scene, X, Y
 
 DEFAULT_PRESET = "small"  # the data config of the rule-based predictors when none is given
@@ -31,15 +30,6 @@ def resolve_data_config(config: DataConfig | str | None) -> DataConfig:
     if config is None:
         return data_preset(DEFAULT_PRESET)
     return data_preset(config) if isinstance(config, str) else config
-
-
-def require_scene_frame(scene: Scene, who: str) -> None:
-    """Raise SceneError unless ``scene`` is in the ego-centred scene frame (grids are centred there)."""
-    if scene.meta.frame != "scene":
-        raise SceneError(
-            f"{who}: scene {scene.meta.scene_id!r} is in the {scene.meta.frame!r} frame; "
-            "map it with stopnet.scene.to_scene_frame first"
-        )
 
 
 def constant_velocity_positions(scene: Scene) -> np.ndarray:
@@ -79,7 +69,7 @@ class ConstantVelocityPredictor:
 
     def predict(self, scene: Scene) -> Prediction:
         """Scene (scene frame) -> Prediction with occupancy [C, T, H, W] and trajectories [A, 1, T, 2]."""
-        require_scene_frame(scene, self.name)
+        check_input_scene(scene, self.name)
         t0 = time.perf_counter()
         traj = constant_velocity_positions(scene)[:, None]  # [A, 1, T, 2]
         A, _, T, _ = traj.shape

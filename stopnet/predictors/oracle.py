@@ -17,13 +17,8 @@ import numpy as np
 
 from stopnet.config import DataConfig
 from stopnet.occupancy import future_occupancy
-from stopnet.prediction import Prediction, register_predictor
-from stopnet.predictors.constant_velocity import (
-    DEFAULT_PRESET,
-    constant_velocity_positions,
-    require_scene_frame,
-    resolve_data_config,
-)
+from stopnet.prediction import Prediction, check_input_scene, register_predictor
+from stopnet.predictors.constant_velocity import DEFAULT_PRESET, constant_velocity_positions, resolve_data_config
 from stopnet.scene import Scene
 
 
@@ -46,7 +41,7 @@ class OraclePredictor:
 
     def predict(self, scene: Scene) -> Prediction:
         """Scene (scene frame, future filled) -> Prediction [A, 1, T, 2] + occupancy [C, T, H, W]."""
-        require_scene_frame(scene, self.name)
+        check_input_scene(scene, self.name)
         t0 = time.perf_counter()
         fallback = constant_velocity_positions(scene)
         traj = np.where(scene.agent_future_valid[..., None], scene.agent_future[..., :2], fallback)[:, None]

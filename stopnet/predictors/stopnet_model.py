@@ -30,7 +30,15 @@ from stopnet.checkpoint import Checkpoint, load_model
 from stopnet.config import DataConfig
 from stopnet.errors import CheckpointError, SceneError
 from stopnet.occupancy import output_occupancy_class, trajectories_to_occupancy
-from stopnet.prediction import POSTPROCESS, RENDER, TOTAL, Prediction, StageClock, register_predictor
+from stopnet.prediction import (
+    POSTPROCESS,
+    RENDER,
+    TOTAL,
+    Prediction,
+    StageClock,
+    check_input_scene,
+    register_predictor,
+)
 from stopnet.scene import Scene
 from stopnet.types import AGENT_TYPE_NAMES
 
@@ -110,10 +118,7 @@ class StopNetPredictor:
 
     def _check(self, scene: Scene) -> None:
         d = self.cfg.data
-        if scene.meta.frame != "scene":
-            raise SceneError(
-                f"scene {scene.meta.scene_id!r} is in the {scene.meta.frame!r} frame; call to_scene_frame first"
-            )
+        check_input_scene(scene, self.name)
         if scene.history_steps != d.history_steps or scene.future_steps != d.future_steps:
             raise SceneError(
                 f"scene {scene.meta.scene_id!r} has H={scene.history_steps}, T={scene.future_steps}; "
