@@ -43,7 +43,7 @@ from stopnet.config import DataConfig, data_preset
 from stopnet.errors import ConfigError, StopNetError
 from stopnet.geometry import boxes_overlap
 from stopnet.occupancy import trajectories_to_occupancy
-from stopnet.prediction import Predictor, make_predictor, needs_future
+from stopnet.prediction import Predictor, make_predictor, needs_future, warm_up
 from stopnet.scene import Scene
 from stopnet.types import AGENT_TYPE_NAMES, LightState
 
@@ -571,7 +571,7 @@ class StopNetCrowdEnv(gym.Env):
         cfg = self.data_config
         name = getattr(self.predictor, "name", type(self.predictor).__name__)
         inp = self.scene_for(self.predictor, scene)
-        getattr(self.predictor, "warm_up", lambda scene: None)(inp)  # once: one-off costs stay out of the timing
+        warm_up(self.predictor, inp)  # one-off costs stay out of the timing
         t0 = time.perf_counter()
         pred = self.predictor.predict(inp)
         self.predictor_latency_ms = (time.perf_counter() - t0) * 1e3

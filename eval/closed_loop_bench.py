@@ -29,7 +29,7 @@ from planners.no_prediction import NoPredictionPlanner
 from planners.occupancy_planner import OccupancyPlanner
 from planners.trajectory_planner import TrajectoryPlanner
 from stopnet.config import DataConfig
-from stopnet.prediction import Predictor
+from stopnet.prediction import Predictor, warm_up
 from stopnet.scene import Scene
 
 log = logging.getLogger("eval.closed_loop")
@@ -127,7 +127,7 @@ def latency_benchmark(
             "latency benchmark: %d agents, %.0f in the scene", agents, np.mean([s.num_agents for s in scenes[agents]])
         )
     for pred in predictors.values():  # one-off costs and the fast path's speed check, untimed
-        getattr(pred, "warm_up", lambda scene: None)(scenes[agent_counts[0]][0])
+        warm_up(pred, scenes[agent_counts[0]][0])
     ms: dict[tuple[str, str, int], list[float]] = {}
     for i in tqdm(range(steps + 1), desc="latency benchmark", unit="round", file=sys.stderr):
         for agents in agent_counts:

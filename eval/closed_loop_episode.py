@@ -36,7 +36,7 @@ from planners.trajectory_planner import TrajectoryPlanner
 from stopnet.cli import rss_mb
 from stopnet.config import DataConfig
 from stopnet.geometry import box_distance, boxes_overlap
-from stopnet.prediction import Prediction, Predictor, make_predictor
+from stopnet.prediction import Prediction, Predictor, make_predictor, warm_up
 from stopnet.scene import HEADING, LENGTH, VX, VY, WIDTH, Scene, X, Y
 
 TTC_HORIZON_S = 3.0  # [s]
@@ -255,8 +255,7 @@ def _run(spec: EpisodeSpec) -> dict:
     try:
         obs, info = env.reset(seed=spec.seed)
         env_agents = int(info["agents"])
-        if hasattr(predictor, "warm_up"):  # one-off costs (and the fast path's speed check) outside the timing
-            predictor.warm_up(u.current_scene())
+        warm_up(predictor, u.current_scene())  # one-off costs (and the fast path's speed check) untimed
         pred_ms: list[float] = []
         plan_ms: list[float] = []
         speeds: list[float] = [float(info["ego_speed"])]

@@ -121,9 +121,10 @@ class Prediction:
 class Predictor(Protocol):
     """Anything that turns a Scene (scene frame) into a Prediction.
 
-    ``data_config`` says which grid, history and future the predictor works on. A predictor that
-    reads the ground-truth future (the oracle) says so with a class attribute ``needs_future = True``;
-    its callers hand it scenes whose ``agent_future`` holds the truth (``needs_future``).
+        ``data_config`` says which grid, history and future the predictor works on. A predictor that
+        reads the ground-truth future (the oracle) says so with a class attribute ``needs_future = True``;
+        its callers hand it scenes whose ``agent_future`` holds the truth (``needs_future``). One with
+    one-off costs offers ``warm_up(scene)``, which timing callers run first (``warm_up``).
     """
 
     name: str
@@ -155,6 +156,15 @@ def check_input_scene(scene: Scene, who: str) -> None:
 def needs_future(predictor: object) -> bool:
     """Whether ``predictor`` reads the scene's ground-truth future (``needs_future = True`` on its class)."""
     return bool(getattr(predictor, "needs_future", False))
+
+
+def warm_up(predictor: object, scene: Scene) -> None:
+    """Let ``predictor`` pay its one-off costs on ``scene`` before anything times it, where it has a
+    ``warm_up(scene)`` method (the StopNet predictor: kernel compilation and the fast path's speed
+    check; it returns at once when already warm)."""
+    method = getattr(predictor, "warm_up", None)
+    if method is not None:
+        method(scene)
 
 
 PREDICTORS: dict[str, Callable[..., Predictor]] = {}

@@ -21,25 +21,25 @@ PROBE_BUDGET_S = 0.05  # [s] one probe GEMM grows until it takes about this long
 _BF16_FLAGS = ("amx_bf16", "avx512_bf16")
 
 
+@functools.cache
+def _cpuinfo(field: str) -> str | None:
+    """The first CPU's ``field`` in ``/proc/cpuinfo`` (read once per process), or None where there is none."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return None
+    return next((line.split(":", 1)[1].strip() for line in lines if line.split(":", 1)[0].strip() == field), None)
+
+
 def cpu_model() -> str:
     """The CPU's model name (``/proc/cpuinfo``), else ``platform.processor()``."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
+    return _cpuinfo("model name") or platform.processor() or platform.machine()
 
 
 def bf16_cpu_flags() -> list[str] | None:
     """The bf16 instruction-set flags this CPU reports (``/proc/cpuinfo``), or None where it does not say."""
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return None
-    flags = next((line.split(":", 1)[1].split() for line in text.splitlines() if line.startswith("flags")), None)
-    return None if flags is None else [f for f in _BF16_FLAGS if f in flags]
+    flags = _cpuinfo("flags")
+    return None if flags is None else [f for f in _BF16_FLAGS if f in flags.split()]
 
 
 def gemm_peak(dtype: torch.dtype, budget_s: float = PROBE_BUDGET_S, max_n: int = 2048, repeats: int = 3) -> float:
