@@ -199,6 +199,8 @@ class InferenceStopNet(nn.Module):
                 cpu_model(),
                 torch.backends.cpu.get_cpu_capability(),
             )
+        else:
+            self._reference[0] = None  # never called again: its copy of the weights can go
 
     def _forward(self, batch: SceneBatch, timing: dict[str, float] | None) -> ModelOutput:
         """The fast path's forward (see ``forward``)."""
