@@ -38,8 +38,8 @@ class EgoObstacle:
         reaction: "all": every lane agent with the ego in its corridor brakes for it and
             pedestrians step around it; "follow": only lane agents heading the ego's way (within
             ``IDMConfig.follow_max_heading_diff``, i.e. followers behind it in its lane) keep it as
-            an IDM obstacle, while crossing / turning / oncoming vehicles and pedestrians ignore it.
-            (The env passes no EgoObstacle at all for "none".)
+            an IDM obstacle, while crossing / turning / oncoming vehicles and pedestrians ignore it;
+            "none": nobody reacts to it (a scenario's triggers still read where it is).
     """
 
     box: np.ndarray
@@ -47,8 +47,8 @@ class EgoObstacle:
     reaction: str = "all"
 
     def __post_init__(self) -> None:
-        if self.reaction not in CROWD_REACTIONS[:2]:
-            raise ConfigError(f"EgoObstacle.reaction must be 'all' or 'follow', got {self.reaction!r}")
+        if self.reaction not in CROWD_REACTIONS:
+            raise ConfigError(f"EgoObstacle.reaction must be one of {list(CROWD_REACTIONS)}, got {self.reaction!r}")
 
 
 @dataclass(frozen=True)

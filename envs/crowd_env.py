@@ -149,7 +149,7 @@ class StopNetCrowdEnv(gym.Env):
         self.goal_distance = float(c["goal_distance"])
         self.render_size = tuple(int(v) for v in c["render_size"])
         self.weights = {**REWARD_WEIGHTS, **(c["reward_weights"] or {})}
-        self._new_background = self._background_source(c["scenario"], c["map_grid"])
+        self._new_background = self._background_source(c["scenario"], c["map_grid"], c["scenario_family"])
         self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
         self.observation_space = observation_space(self.observation_mode, self.data_config, self.kinematics_agents)
         self._renderer: CrowdRenderer | None = None
@@ -197,9 +197,10 @@ class StopNetCrowdEnv(gym.Env):
         return cfg
 
     def _background_source(
-        self, scenario: str | Path | None, map_grid: tuple[int, int] | None
+        self, scenario: str | Path | None, map_grid: tuple[int, int] | None, family: str | None = None
     ) -> Callable[[np.random.Generator], Background]:
-        """How ``reset`` makes each episode's background: a replay of ``scenario``'s log, else a new crowd.
+        """How ``reset`` makes each episode's background: a replay of ``scenario``'s log, else a new crowd
+        (with an encounter of scenario ``family`` when given).
 
         The one place that picks the source: a new kind of scenario is a ``Background`` and a line here.
         """
@@ -212,6 +213,13 @@ class StopNetCrowdEnv(gym.Env):
             LogReplay(logs[0], self.sim_dt)  # a ConfigError now, not at reset, if it cannot be replayed
             return lambda rng: LogReplay(logs[0], self.sim_dt)
         umap = build_map(MapConfig(grid=tuple(map_grid) if map_grid else auto_grid(self.world_config.agents)))
+        if family is not None:
+            from envs.scenarios import make_scenario
+
+            difficulty = float(self.config["difficulty"])
+            return lambda rng: CrowdWorld(
+                umap, self.world_config, int(rng.integers(2**31)), scenario=make_scenario(family, difficulty)
+            )
         return lambda rng: CrowdWorld(umap, self.world_config, int(rng.integers(2**31)))
 
     # ------------------------------------------------------------------ gymnasium API
@@ -538,10 +546,8 @@ class StopNetCrowdEnv(gym.Env):
     def _ego_obstacle(self) -> EgoObstacle:
         return EgoObstacle(self._ego_box(), self.ego.velocity.copy())
 
-    def _ego_seen(self, ego: EgoObstacle | None = None) -> EgoObstacle | None:
-        """The ego (now, or the given obstacle) as the crowd sees it under ``crowd_reaction`` (None for "none")."""
-        if self.crowd_reaction == "none":
-            return None
+    def _ego_seen(self, ego: EgoObstacle | None = None) -> EgoObstacle:
+        """The ego (now, or the given obstacle) as the crowd sees it under ``crowd_reaction``."""
         ego = ego or self._ego_obstacle()
         return EgoObstacle(ego.box, ego.velocity, self.crowd_reaction)
 

@@ -36,6 +36,10 @@ def default_config() -> dict:
     render_size: (width, height) of rgb_array frames [px].
     scenario: a Waymo Scenario TFRecord or AV2 scenario folder to replay (non-reactive);
         default a fresh synthetic crowd every episode.
+    scenario_family: a scenario family of ``envs.scenarios`` (e.g. "jaywalker"): every episode
+        is one encounter of that family inside the crowd, its route and goal set by the family
+        (``goal_distance`` is not used); None: the plain crowd.
+    difficulty: the family's difficulty in [0, 1] (later, closer threats when higher).
     goal_distance: route distance to the goal [m] (synthetic map).
     kinematics_agents: agents in the kinematics observation.
     map_grid: intersections per side (default from ``agents``, see ``envs.urban_map.auto_grid``).
@@ -68,6 +72,8 @@ def default_config() -> dict:
         "data_config": None,
         "render_size": (600, 600),  # [px]
         "scenario": None,
+        "scenario_family": None,
+        "difficulty": 0.5,
         "goal_distance": 200.0,  # [m]
         "kinematics_agents": 16,
         "map_grid": None,
@@ -109,6 +115,17 @@ def check_config(c: dict) -> WorldConfig:
             f"map_grid must be None or (columns, rows) intersections, 1 .. {MAX_MAP_GRID} each and not (1, 1) "
             f"(no road for the ego's route), got {grid!r}"
         )
+    if c["scenario_family"] is not None:
+        from envs.scenarios import check_family
+
+        check_family(c["scenario_family"])
+        if c["scenario"] is not None:
+            raise ConfigError(
+                "scenario_family runs on the synthetic crowd; it cannot be combined with scenario (a log)"
+            )
+    d = c["difficulty"]
+    if isinstance(d, bool) or not (isinstance(d, (int, float)) and 0.0 <= d <= 1.0):
+        raise ConfigError(f"difficulty must be a number in [0, 1], got {d!r}")
     if c["crowd_reaction"] not in CROWD_REACTIONS:
         raise ConfigError(f"crowd_reaction must be one of {list(CROWD_REACTIONS)}, got {c['crowd_reaction']!r}")
     unknown = set(c["reward_weights"] or {}) - set(REWARD_WEIGHTS)

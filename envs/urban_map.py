@@ -9,7 +9,12 @@ with highway-env line types so its ``LaneGraphics`` draws the markings.
 For the vectorised agents the map is also kept as arrays:
 
 * segments (every lane, Nseg of them): uniformly resampled polylines ``seg_xy [Nseg, P, 2]``,
-  ``seg_heading [Nseg, P]``, lengths, a successor table, stop-line positions and light ids;
+  ``seg_heading [Nseg, P]``, lengths, a successor table, stop-line positions and light ids, and
+  ``seg_of`` to find one by what it is (``("road" | "entry" | "straight" | "right" | "left",
+  intersection, arm, lane)``). Left-turn connectors (inner lane to inner lane) exist for routes and
+  scripted agents (``envs.scenarios``) only: the crowd never turns left (its successor table has
+  straight and right), and the lights give no protected phase for it, so they are not in the road
+  points either;
 * the pedestrian graph (sidewalk corners, crosswalk ends, map-edge nodes) with adjacency and
   edge kinds (sidewalk / crosswalk), plus the opposite sidewalk of every block edge (jaywalking);
 * drawing polygons (asphalt, sidewalks, crosswalks) and road points for the Scene.
@@ -31,7 +36,7 @@ ARMS = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
 ARM_NAMES = ("E", "N", "W", "S")
 MAX_MAP_GRID = 10  # intersections per side at most
 AGENTS_PER_INTERSECTION = 45.0  # auto_grid's urban density
-SEG_ROAD, SEG_STRAIGHT, SEG_RIGHT = 0, 1, 2
+SEG_ROAD, SEG_STRAIGHT, SEG_RIGHT, SEG_LEFT = 0, 1, 2, 3
 EDGE_SIDEWALK, EDGE_CROSSWALK = 0, 1
 
 
@@ -130,6 +135,7 @@ class UrbanMap:
     seg_light: np.ndarray  # [Nseg] light group (intersection * 2 + axis) at the stop line, -1 if none
     seg_vmax: np.ndarray  # [Nseg] curve speed limit [m/s] (inf on straights)
     seg_is_entry: np.ndarray  # [Nseg] starts at the map edge
+    seg_of: dict  # (kind, intersection, arm, lane) -> segment id; kind "road", "entry", "straight", "right", "left"
     # Lights: one stop point per approach lane.
     light_xy: np.ndarray  # [L, 2]
     light_group: np.ndarray  # [L] intersection * 2 + axis
@@ -319,6 +325,31 @@ def build_map(config: MapConfig | None = None) -> UrbanMap:
             )
             add(f"X{x}:{ARM_NAMES[a]}:in", f"X{x}:{ARM_NAMES[a_out]}:out", k, lane, SEG_RIGHT, ("right", x, a, k))
 
+    # Left turns from the inner lane (routes and scripted agents only, see the module docstring),
+    # added after every other lane so the crowd's segment ids do not depend on them.
+    for (_i, _j), x in inter_id.items():
+        c = centers[x]
+        for a in range(4):
+            u = -ARMS[a]
+            r = _right(u)
+            a_out = int(np.argmax(ARMS @ _left(u)))
+            p0 = c + ARMS[a] * b + r * offs[0]
+            p1 = c + ARMS[a_out] * b + _right(ARMS[a_out]) * offs[0]
+            corner = c + ARMS[a] * b + ARMS[a_out] * b
+            ph0 = np.arctan2(*(p0 - corner)[::-1])
+            ph1 = np.arctan2(*(p1 - corner)[::-1])
+            dph = float(np.mod(ph1 - ph0 + np.pi, 2 * np.pi) - np.pi)
+            lane = CircularLane(
+                corner,
+                b + offs[0],
+                ph0,
+                ph0 + dph,
+                clockwise=dph > 0,
+                width=lw,
+                line_types=(LineType.NONE, LineType.NONE),
+            )
+            add(f"X{x}:{ARM_NAMES[a]}:in", f"X{x}:{ARM_NAMES[a_out]}:out", 0, lane, SEG_LEFT, ("left", x, a, 0))
+
     nseg = len(lanes)
     # Successors: road/entry lane ending at X arm a -> connectors; connector -> outgoing road.
     succ = -np.ones((nseg, 2), np.int64)
@@ -338,7 +369,8 @@ def build_map(config: MapConfig | None = None) -> UrbanMap:
             succ[sid, : len(nxt)] = nxt
         else:
             u = -ARMS[a]
-            a_out = (a + 2) % 4 if knd == "straight" else int(np.argmax(ARMS @ _right(u)))
+            turn = {"straight": u, "right": _right(u), "left": _left(u)}[knd]
+            a_out = int(np.argmax(ARMS @ turn))
             succ[sid, 0] = by_key[("road", x, a_out, k)]
 
     # Resample every lane uniformly.
@@ -389,6 +421,7 @@ def build_map(config: MapConfig | None = None) -> UrbanMap:
         seg_light=np.array(light, np.int64),
         seg_vmax=vmax,
         seg_is_entry=np.array(entry, bool),
+        seg_of=dict(by_key),
         light_xy=np.array(light_xy),
         light_group=np.array(light_group, np.int64),
         **_pedestrian_graph(cfg, centers, inter_id),
@@ -526,7 +559,7 @@ def _add_geometry(m: UrbanMap, inter_id: dict) -> None:
             t = np.linspace(0, np.pi / 2, 5)[:, None]
             arc = corner - d * (b - w) * np.sin(t) - nxt * (b - w) * np.cos(t)
             polylines.append((arc, RoadType.ROAD_EDGE))
-    for sid in range(len(m.seg_lanes)):
+    for sid in np.flatnonzero(m.seg_kind != SEG_LEFT):
         n = m.seg_npts[sid]
         step = max(1, int(round(2.0 / m.seg_ds[sid])))
         idx = np.unique(np.r_[np.arange(0, n, step), n - 1])

@@ -38,7 +38,7 @@ class IDMConfig:
 
 def sees_ego(heading: np.ndarray, ego: EgoObstacle | None, idm: IDMConfig) -> np.ndarray:
     """bool [n]: lane agents with these headings [n] keep the ego as an obstacle (see ``EgoObstacle.reaction``)."""
-    if ego is None:
+    if ego is None or ego.reaction == "none":
         return np.zeros(heading.shape, bool)
     if ego.reaction == "all":
         return np.ones(heading.shape, bool)

@@ -5,7 +5,10 @@ arrays (slot ``k`` is alive or free); each has a type (vehicle, pedestrian, cycl
 velocity. Lane agents (vehicles, cyclists) follow map segments with the Intelligent Driver Model
 (``envs.vehicles``); pedestrians walk the sidewalk graph with a social force (``envs.pedestrians``);
 lights run fixed cycles (``envs.lights``). This module holds the state, the queries, and the
-spawning, which keeps the count near the target without overlapping anyone.
+spawning, which keeps the count near the target without overlapping anyone. With a scenario
+(``envs.scenarios``) some slots are *scripted*: the scenario moves them, the crowd's models skip
+them but see them (vehicles brake for them, pedestrians step around them), and a scripted agent
+that a vehicle hides from the ego is left out of the snapshots (the observations) while hidden.
 
 Notation: N capacity, n agents of the kind being stepped, k neighbours.
 """
@@ -14,6 +17,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -25,12 +29,16 @@ from envs.route import arc_length, plan_route, route_geometry
 from envs.scene_builder import Snapshot, StaticMap
 from envs.urban_map import UrbanMap
 from envs.vehicles import IDMConfig, step_lane_agents
+
+if TYPE_CHECKING:
+    from envs.scenarios.scenario import Scenario
 from stopnet.errors import ConfigError
 from stopnet.geometry import boxes_overlap
 from stopnet.types import AgentType
 
 VEH, PED, CYC = int(AgentType.VEHICLE), int(AgentType.PEDESTRIAN), int(AgentType.CYCLIST)
 EGO_ID = 0  # agent ids of the crowd start at 1
+MAX_SCRIPTED = 32  # slots a scenario may script
 
 
 @dataclass(frozen=True)
@@ -96,11 +104,13 @@ class CrowdWorld:
     source = "sim"
     done = False  # a crowd never runs out
 
-    def __init__(self, umap: UrbanMap, config: WorldConfig, seed: int) -> None:
+    def __init__(self, umap: UrbanMap, config: WorldConfig, seed: int, scenario: Scenario | None = None) -> None:
         self.map = umap
         self.config = config
         self.rng = np.random.default_rng(seed)
-        N = config.agents + 8
+        self.scenario = scenario
+        self.occlusion = True  # snapshots leave out scripted agents hidden from the ego (clones: False)
+        N = config.agents + 8 + (MAX_SCRIPTED if scenario is not None else 0)
         self.alive = np.zeros(N, bool)
         self.kind = np.zeros(N, np.int8)
         self.aid = np.zeros(N, np.int64)
@@ -111,6 +121,7 @@ class CrowdWorld:
         self.length = np.ones(N)
         self.width = np.ones(N)
         self.v0 = np.ones(N)
+        self.scripted = np.zeros(N, bool)
         # Lane agents.
         self.seg = np.zeros(N, np.int64)
         self.s = np.zeros(N)
@@ -166,8 +177,12 @@ class CrowdWorld:
         return np.concatenate([self.pos, self.heading[:, None], self.length[:, None], self.width[:, None]], axis=1)
 
     def snapshot(self) -> Snapshot:
-        """The alive agents and the lights now (world frame)."""
-        a = np.flatnonzero(self.alive)
+        """The alive agents the ego can see and the lights now (world frame)."""
+        seen = self.alive
+        if self.scenario is not None and self.occlusion:
+            seen = self.alive.copy()
+            seen[self.scenario.hidden(self)] = False
+        a = np.flatnonzero(seen)
         states = np.concatenate(
             [self.pos[a], self.heading[a, None], self.length[a, None], self.width[a, None], self.vel[a], self.acc[a]],
             axis=1,
@@ -197,7 +212,8 @@ class CrowdWorld:
         return self.aid[a][pairs[hit]]
 
     def counts(self) -> dict[int, int]:
-        return {t: int((self.alive & (self.kind == t)).sum()) for t in (VEH, PED, CYC)}
+        """Crowd agents per type (scripted ones not counted: the crowd keeps its own target)."""
+        return {t: int((self.alive & ~self.scripted & (self.kind == t)).sum()) for t in (VEH, PED, CYC)}
 
     def clone(self) -> CrowdWorld:
         """A deep copy sharing the (read-only) map."""
@@ -207,11 +223,17 @@ class CrowdWorld:
         finally:
             self.map = m
         twin.map = m
+        twin.occlusion = False  # the oracle's future is the truth, hidden or not
         return twin
 
     # ------------------------------------------------------------------ episode start
     def ego_start(self, rng: np.random.Generator, goal_distance: float) -> EgoStart:
-        """A standing ego (id 0) mid-block on a random lane route of ``goal_distance`` [m] (less where it ends)."""
+        """A standing ego (id 0) mid-block on a random lane route of ``goal_distance`` [m] (less where it ends).
+
+        With a scenario: its route through the encounter, and its actors placed.
+        """
+        if self.scenario is not None:
+            return self.scenario.ego_start(self, rng, goal_distance)
         segs, s0 = plan_route(self.map, rng, goal_distance)
         route, stops = route_geometry(self.map, segs, s0)
         xy, h = self.map.segment_pose(np.array([segs[0]]), np.array([s0]))
@@ -224,6 +246,8 @@ class CrowdWorld:
         Returns the last ``how.history_steps`` snapshots recorded every ``how.record_every`` steps, the
         last at the end of the warm-up, each with the ego row (see ``Background.warm_up``).
         """
+        if self.scenario is not None:
+            self.scenario.before_warm_up(self, how)
         self.populate(keep_clear=ego)
         history: list[Snapshot] = []
         steps = how.steps
@@ -233,6 +257,8 @@ class CrowdWorld:
                 # A vehicle turning into the standing ego's lane can end the warm-up inside it: a
                 # collision nobody caused at t = 0. It leaves before the last history record.
                 self.clear_box(ego.box)
+                if self.scenario is not None:
+                    self.scenario.after_warm_up(self)
             if (steps - 1 - k) % how.record_every == 0:
                 history.append(self.snapshot().with_ego(ego_id, ego_state))
         return history[-how.history_steps :]
@@ -246,8 +272,8 @@ class CrowdWorld:
         self._place_pedestrians(tg[PED], keep_clear)
 
     def clear_box(self, box: np.ndarray) -> int:
-        """Despawn the agents whose boxes overlap ``box`` [5] (the ego's at the start of an episode); how many."""
-        a = np.flatnonzero(self.alive)
+        """Despawn the crowd agents whose boxes overlap ``box`` [5] (the ego's at the start of an episode); how many."""
+        a = np.flatnonzero(self.alive & ~self.scripted)
         hit = a[boxes_overlap(np.broadcast_to(box, (a.size, 5)), self.boxes()[a])] if a.size else a
         self.despawn(hit)
         return int(hit.size)
@@ -258,7 +284,21 @@ class CrowdWorld:
         self.next_id += free.size
         self.alive[free] = True
         self.acc[free] = 0.0
+        self.scripted[free] = False
         return free
+
+    def new_scripted_slot(self, kind: int, length: float, width: float) -> int:
+        """A slot for a scenario's scripted agent of ``kind`` and box size [m]; the scenario sets its pose."""
+        slots = self._new_slots(1)
+        if slots.size == 0:
+            raise ConfigError(f"no free slot for a scripted agent (at most {MAX_SCRIPTED} per scenario)")
+        k = int(slots[0])
+        self.scripted[k] = True
+        self.kind[k] = kind
+        self.length[k], self.width[k] = length, width
+        self.v0[k] = 0.0
+        self.vel[k] = 0.0
+        return k
 
     def _sizes(self, kind: int, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         (l0, l1), (w0, w1) = _SIZE[kind]
@@ -388,20 +428,26 @@ class CrowdWorld:
         Spawning keeps clear of the ego whenever it is given.
         """
         old_vel = self.vel.copy()
-        lane = np.flatnonzero(self.alive & (self.kind != PED))
-        peds = np.flatnonzero(self.alive & (self.kind == PED))
+        crowd = self.alive & ~self.scripted
+        lane_all = np.flatnonzero(self.alive & (self.kind != PED))  # scripted ones too: obstacles
+        lane = np.flatnonzero(crowd & (self.kind != PED))
+        peds = np.flatnonzero(crowd & (self.kind == PED))
+        peds_all = np.flatnonzero(self.alive & (self.kind == PED))
         # k-d trees of the positions at the start of the step, shared by both models.
-        lane_tree = cKDTree(self.pos[lane]) if lane.size else None
+        lane_tree = cKDTree(self.pos[lane_all]) if lane_all.size else None
         ped_tree = cKDTree(self.pos[peds]) if peds.size else None
+        ped_obstacles = (ped_tree, peds) if peds_all.size == peds.size else (cKDTree(self.pos[peds_all]), peds_all)
         if lane.size:
-            step_lane_agents(self, lane, dt, ego, (lane_tree, lane), (ped_tree, peds))
+            step_lane_agents(self, lane, dt, ego, (lane_tree, lane_all), ped_obstacles)
         if peds.size:
-            step_pedestrians(self, peds, dt, ego, ped_tree, (lane_tree, lane))
+            step_pedestrians(self, peds, dt, ego, ped_tree, (lane_tree, lane_all))
+        if self.scenario is not None:
+            self.scenario.step(self, dt, ego)
         self.time += dt
         self.acc = np.where(self.alive[:, None], (self.vel - old_vel) / dt, 0.0)
         self._steps += 1
         if spawn and self._steps % 5 == 0:
-            self._respawn(ego)
+            self._respawn(ego if ego is not None and ego.reaction != "none" else None)
 
     # ------------------------------------------------------------------ helpers of the agent models
     def obstacles(

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures as cf
+import itertools
 import json
 import logging
 import multiprocessing as mp
@@ -33,8 +34,9 @@ from pathlib import Path
 from tqdm import tqdm
 
 from envs.background import CROWD_REACTIONS
+from envs.scenarios import FAMILIES, SUITES, check_family, suite_families
 from eval.closed_loop_bench import benchmark_summary, latency_benchmark
-from eval.closed_loop_episode import PLANNER_FACTORIES, EpisodeSpec, build_predictor, run_episode
+from eval.closed_loop_episode import PLANNER_FACTORIES, EpisodeSpec, build_predictor, episode_key, run_episode
 from eval.closed_loop_report import benchmark_table, plot_latency, plot_outcomes, summarise, table, write_csv
 from stopnet.cli import run_main
 from stopnet.config import DataConfig, data_preset
@@ -73,6 +75,23 @@ def build_parser() -> argparse.ArgumentParser:
         "--episodes", type=int, default=3, help="episodes (seeds) per configuration and agent count (default 3)"
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode; episode i uses seed + i (default 0)")
+    p.add_argument(
+        "--suite",
+        default="hard",
+        help=f"scenario suite: a named mix of families, each run for --episodes seeds ({', '.join(sorted(SUITES))}; "
+        "default hard, every family), or 'none' for the plain crowd with a random route (docs/scenarios.md)",
+    )
+    p.add_argument(
+        "--family",
+        default=None,
+        help=f"comma list of scenario families instead of a suite's ({', '.join(FAMILIES)})",
+    )
+    p.add_argument(
+        "--difficulty",
+        type=float,
+        default=0.5,
+        help="difficulty of the scenario families in [0, 1]: later, closer threats when higher (default 0.5)",
+    )
     p.add_argument(
         "--configs",
         default=None,
@@ -280,8 +299,23 @@ def resolve_data_config(configs: list[tuple[str, str]], model: str, device: str)
     return data_preset("small")
 
 
+def resolve_families(args: argparse.Namespace) -> tuple[str | None, list[str | None]]:
+    """(suite name or None, the families to run: [None] for the plain crowd); ConfigError on unknown names."""
+    if args.family:
+        fams = [check_family(f.strip()) for f in args.family.split(",") if f.strip()]
+        if not fams:
+            raise ConfigError("--family: no family given")
+        return None, list(dict.fromkeys(fams))
+    if args.scenario or args.suite in (None, "none"):
+        return None, [None]
+    return args.suite, list(suite_families(args.suite))
+
+
 def _settings(args: argparse.Namespace, cfg: DataConfig) -> dict:
     return {
+        "suite": args.suite_name,
+        "families": args.families,
+        "difficulty": args.difficulty,
         "max_steps": args.max_steps,
         "policy_frequency": args.policy_frequency,
         "goal_m": args.goal_m,
@@ -408,6 +442,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.episodes < 1 or args.max_steps < 1 or args.workers < 1:
         raise ConfigError("--episodes, --max-steps and --workers must be >= 1")
     configs = parse_configs(args)
+    if not 0.0 <= args.difficulty <= 1.0:
+        raise ConfigError(f"--difficulty must be in [0, 1], got {args.difficulty}")
+    if args.scenario and args.family:
+        raise ConfigError("--family runs on the synthetic crowd; it cannot be combined with --scenario (a log)")
+    args.suite_name, args.families = resolve_families(args)
     if args.scenario:
         if args.agents is not None:
             raise ConfigError("--agents does not apply with --scenario: the log's own agents are replayed")
@@ -420,34 +459,37 @@ def main(argv: list[str] | None = None) -> int:
     out: Path = args.out
     settings = _settings(args, cfg)
     episodes = load_previous(out / "results.json", settings) if args.resume else []
-    done = {(e["planner"], e["predictor"], e["agents"], e["seed"]) for e in episodes}
+    done = {episode_key(e) for e in episodes}
     env_kwargs = {"jaywalker_share": args.jaywalker_share, "pedestrian_share": args.pedestrian_share}
     if args.scenario:
         env_kwargs["scenario"] = args.scenario
     specs = []
-    for agents in args.agents:
-        for planner, predictor in configs:
-            for i in range(args.episodes):
-                spec = EpisodeSpec(
-                    planner=planner,
-                    predictor=predictor,
-                    agents=agents,
-                    seed=args.seed + i,
-                    max_steps=args.max_steps,
-                    data_config=cfg.to_dict(),
-                    model=args.model,
-                    trajectory_classes=args.trajectory_classes,
-                    device=args.device,
-                    policy_frequency=args.policy_frequency,
-                    goal_m=args.goal_m,
-                    map_grid=args.map_grid,
-                    rerun=str(args.rerun) if args.rerun and not specs and not episodes else "",
-                    rerun_steps=args.rerun_steps,
-                    env_kwargs=env_kwargs,
-                    crowd_reaction=args.crowd_reaction,
-                )
-                if spec.key not in done:
-                    specs.append(spec)
+    for agents, family, (planner, predictor), i in itertools.product(
+        args.agents, args.families, configs, range(args.episodes)
+    ):
+        spec = EpisodeSpec(
+            planner=planner,
+            predictor=predictor,
+            agents=agents,
+            seed=args.seed + i,
+            max_steps=args.max_steps,
+            data_config=cfg.to_dict(),
+            model=args.model,
+            trajectory_classes=args.trajectory_classes,
+            device=args.device,
+            policy_frequency=args.policy_frequency,
+            goal_m=args.goal_m,
+            map_grid=args.map_grid,
+            rerun=str(args.rerun) if args.rerun and not specs and not episodes else "",
+            rerun_steps=args.rerun_steps,
+            env_kwargs=env_kwargs,
+            crowd_reaction=args.crowd_reaction,
+            suite=args.suite_name,
+            family=family,
+            difficulty=args.difficulty,
+        )
+        if spec.key not in done:
+            specs.append(spec)
     if len(done):
         log.warning("resuming: %d finished episodes kept, %d to run", len(done), len(specs))
     command = list(sys.argv[1:]) if argv is None else list(argv)

@@ -72,6 +72,10 @@ class EpisodeSpec:
         crowd_reaction: how the background agents react to the ego after the warm-up, the env's
             ``crowd_reaction``: "all" (they yield to it), "follow" (only followers in its lane see
             it), "none" (nobody does).
+        suite: the suite this episode belongs to (``envs.scenarios.SUITES``), or None.
+        family: the scenario family of the episode (``envs.scenarios.FAMILIES``), None for the
+            plain crowd; its route and goal are the family's (``goal_m`` is not used).
+        difficulty: the family's difficulty in [0, 1].
         rerun: write a rerun recording of this episode to this path ("" = none).
         rerun_steps: log at most this many steps to the recording.
         env_kwargs: extra StopNetCrowd-v0 keyword arguments.
@@ -90,13 +94,21 @@ class EpisodeSpec:
     goal_m: float = 120.0
     map_grid: int = 3
     crowd_reaction: str = "all"
+    suite: str | None = None
+    family: str | None = None
+    difficulty: float = 0.5
     rerun: str = ""
     rerun_steps: int = 100
     env_kwargs: dict = field(default_factory=dict)
 
     @property
     def key(self) -> tuple:
-        return (self.planner, self.predictor, self.agents, self.seed)
+        return episode_key(self.__dict__)
+
+
+def episode_key(row: dict) -> tuple:
+    """What identifies an episode of a sweep, from a spec's fields or a result row: (planner, predictor, agents, family, seed)."""
+    return (row["planner"], row["predictor"], row["agents"], row.get("family"), row["seed"])
 
 
 # ---------------------------------------------------------------------- construction (cached per process)
@@ -148,6 +160,8 @@ def make_env(
         observation=observation,
         predictor=predictor,
         crowd_reaction=spec.crowd_reaction,
+        scenario_family=spec.family,
+        difficulty=spec.difficulty,
     )
     kwargs.update(spec.env_kwargs)
     return gym.make("StopNetCrowd-v0", **kwargs)
@@ -214,6 +228,9 @@ def run_episode(spec: EpisodeSpec) -> dict:
         "predictor": spec.predictor,
         "agents": spec.agents,
         "seed": spec.seed,
+        "suite": spec.suite,
+        "family": spec.family,
+        "difficulty": spec.difficulty,
         "pid": os.getpid(),
         "rss_mb_start": rss_mb(),
     }

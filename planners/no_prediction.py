@@ -1,7 +1,8 @@
 """No-prediction baseline: IDM-like following of what is visible now.
 
 The planner keeps to the route centre line and follows the nearest agent ahead inside the
-ego's corridor (|lateral offset| below half the two widths plus a margin, within the look-ahead),
+ego's corridor (|lateral offset| below half the ego's width plus the other box's extent across
+the route plus a margin, within the look-ahead),
 using the Intelligent Driver Model with that agent's current speed along the route.
 Pedestrians in the corridor (with a wider margin) are stopped obstacles, and so is a red stop
 line on the route (``info["leader"] == -2``). It ignores any
@@ -21,7 +22,7 @@ from planners.candidates import CandidateConfig, RoutePath, local_route, traject
 from planners.control import ControllerConfig, TrackingController
 from planners.rules import stop_line_gap
 from stopnet.prediction import Prediction
-from stopnet.scene import LENGTH, VX, VY, WIDTH, Scene, X, Y
+from stopnet.scene import HEADING, LENGTH, VX, VY, WIDTH, Scene, X, Y
 from stopnet.types import AgentType
 
 
@@ -105,15 +106,20 @@ class NoPredictionPlanner:
             return np.inf, 0.0, -1
         idx = np.flatnonzero(others)
         s, d = path.project(cur[idx][:, [X, Y]])
+        _, heading = path.pose_at(s)
         ped = scene.agent_type[idx] == AgentType.PEDESTRIAN
         margin = np.where(ped, self.config.pedestrian_margin, self.config.corridor_margin)
-        half = 0.5 * np.maximum(cur[idx, LENGTH], cur[idx, WIDTH])  # conservative extent of the other
-        in_corridor = np.abs(d) < ego_w / 2 + half + margin
-        gap = s - s_ego - ego_len / 2 - half
+        # The other's box extent across and along the route (its heading against the route's), so an
+        # oncoming car in the next lane is not in the ego's corridor.
+        dh = cur[idx, HEADING] - heading
+        c, sn = np.abs(np.cos(dh)), np.abs(np.sin(dh))
+        half_lat = 0.5 * (sn * cur[idx, LENGTH] + c * cur[idx, WIDTH])
+        half_lon = 0.5 * (c * cur[idx, LENGTH] + sn * cur[idx, WIDTH])
+        in_corridor = np.abs(d) < ego_w / 2 + half_lat + margin
+        gap = s - s_ego - ego_len / 2 - half_lon
         ahead = in_corridor & (s > s_ego) & (gap < self.config.lookahead)
         if not ahead.any():
             return np.inf, 0.0, -1
-        _, heading = path.pose_at(s)
         v_along = cur[idx, VX] * np.cos(heading) + cur[idx, VY] * np.sin(heading)
         v_along = np.where(ped, 0.0, v_along)
         k = np.flatnonzero(ahead)[np.argmin(gap[ahead])]

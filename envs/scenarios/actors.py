@@ -1,0 +1,176 @@
+"""Scripted agents of a scenario family: a path, a speed program, and a trigger tied to the ego.
+
+An ``Actor`` occupies one slot of the crowd (``CrowdWorld.scripted``) and is moved here instead of
+by the crowd's models: along its path polyline at a speed that follows its program. Before its
+trigger it holds still, cruises at a set speed, or *syncs* (adjusts its speed, within limits, so
+that it reaches its meeting point when the ego reaches the scenario's conflict point). Its trigger
+fires when the ego's arrival time at the conflict drops to ``Program.trigger_eta`` (the ego's own
+speed decides when); then it starts a fixed schedule of target speeds and optionally a lateral
+shift of its path (a lane change), and from then on it ignores the ego and everyone else: the
+threat is real. The crowd still sees it
+(vehicles brake for it, pedestrians step around it).
+
+World frame, metres, seconds. P path points.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from envs.route import arc_length
+
+EGO_NOMINAL_ACCEL = 2.0  # [m/s^2] the ego's nominal start, for arrival times (the planners' max_accel)
+EGO_NOMINAL_SPEED = 10.0  # [m/s] the planners' cruise speed
+
+
+def ego_arrival_s(distance_m: float, speed: float) -> float:
+    """Time [s] the ego needs for ``distance_m`` from ``speed`` [m/s] on its nominal profile (2 m/s^2 up to 10 m/s).
+
+    A slower or standing ego arrives later; an ego above 10 m/s keeps its speed.
+    """
+    d, v = max(float(distance_m), 0.0), max(float(speed), 0.0)
+    a, vmax = EGO_NOMINAL_ACCEL, max(EGO_NOMINAL_SPEED, v)
+    t_up = (vmax - v) / a
+    d_up = v * t_up + 0.5 * a * t_up**2
+    if d <= d_up:
+        return float((-v + np.sqrt(v * v + 2 * a * d)) / a)
+    return float(t_up + (d - d_up) / vmax)
+
+
+def resample(points: np.ndarray, step: float = 0.5) -> np.ndarray:
+    """float64 [P', 2]: the polyline ``points`` [P, 2] with points at most ``step`` [m] apart (duplicates dropped)."""
+    pts = np.asarray(points, np.float64)
+    keep = np.r_[True, np.hypot(*np.diff(pts, axis=0).T) > 1e-9]
+    pts = pts[keep]
+    out = [pts[:1]]
+    for p, q in zip(pts[:-1], pts[1:]):
+        n = max(1, int(np.ceil(np.hypot(*(q - p)) / step)))
+        out.append(p + (np.arange(1, n + 1)[:, None] / n) * (q - p))
+    return np.concatenate(out)
+
+
+def shifted(path: np.ndarray, cum: np.ndarray, s0: float, offset_m: float, over_m: float) -> np.ndarray:
+    """float64 [P', 2]: ``path`` from arc length ``s0`` on, moved sideways by ``offset_m`` (+ left) over ``over_m``.
+
+    The offset grows along a smoothstep, so the heading changes smoothly (a lane change).
+    """
+    start = int(np.searchsorted(cum, s0))
+    here, _ = pose_on(path, cum, s0)
+    pts = np.vstack([here[None], path[start:]])
+    s = np.r_[s0, cum[start:]] - s0
+    tangent = np.gradient(pts, axis=0)
+    tangent /= np.maximum(np.linalg.norm(tangent, axis=1, keepdims=True), 1e-9)
+    normal = np.stack([-tangent[:, 1], tangent[:, 0]], -1)
+    u = np.clip(s / max(over_m, 1e-3), 0.0, 1.0)
+    return pts + normal * (offset_m * u * u * (3 - 2 * u))[:, None]
+
+
+def pose_on(path: np.ndarray, cum: np.ndarray, s: float) -> tuple[np.ndarray, float]:
+    """(xy [2], heading [rad]) at arc length ``s`` of ``path`` [P, 2] with cumulative lengths ``cum`` [P]."""
+    s = float(np.clip(s, 0.0, cum[-1]))
+    i = int(np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(cum) - 2))
+    seg = path[i + 1] - path[i]
+    f = (s - cum[i]) / max(cum[i + 1] - cum[i], 1e-9)
+    return path[i] + f * seg, float(np.arctan2(seg[1], seg[0]))
+
+
+@dataclass
+class Program:
+    """What an actor does, before and after the trigger.
+
+    Attributes:
+        before: "hold" (stand), "cruise" (keep ``speed``), or "sync" (tune the speed, within
+            ``sync_speeds`` and ``accel``, to reach ``meet_s`` along the path ``sync_offset_s`` after
+            the ego reaches the scenario's conflict; it stops syncing at the trigger).
+        after: [(t [s] after the trigger, target speed [m/s])], each target held until the next,
+            reached under ``accel`` / ``brake``.
+        trigger_eta: the trigger fires when the ego's arrival time at the conflict is at most
+            this [s] (``ego_arrival_s``; -inf: never, the actor only does ``before``).
+        shift_m, shift_over_m: at the start of ``after``, move the path sideways by ``shift_m``
+            (+ left) over ``shift_over_m`` metres (a lane change or a swerve); 0 = none.
+        accel, brake: speed change limits [m/s^2] (positive).
+        meet_s: arc length along the path where a "sync" actor meets the ego [m].
+        sync_offset_s: arrival at ``meet_s`` this long after the ego's at the conflict [s].
+        sync_speeds: (lowest, highest) speed a "sync" actor may use [m/s].
+        occludable: hidden from the ego's observations while a vehicle box stands in the line of
+            sight (``envs.scenarios.scenario.Scenario.hidden``).
+    """
+
+    before: str = "hold"
+    after: list[tuple[float, float]] = field(default_factory=list)
+    trigger_eta: float = -np.inf
+    shift_m: float = 0.0
+    shift_over_m: float = 10.0
+    accel: float = 2.0
+    brake: float = 4.0
+    meet_s: float = 0.0
+    sync_offset_s: float = 0.0
+    sync_speeds: tuple[float, float] = (4.0, 14.0)
+    occludable: bool = False
+
+
+@dataclass
+class Actor:
+    """One scripted agent (see the module docstring).
+
+    Attributes:
+        slot: its slot in the crowd's arrays.
+        path: float64 [P, 2] the path it follows [m]; cum: float64 [P] arc lengths.
+        s: arc length now [m]; speed [m/s]; program: what it does.
+        started_at: sim time [s] at which its trigger fired and ``after`` began (None: not yet).
+    """
+
+    slot: int
+    path: np.ndarray
+    program: Program
+    s: float = 0.0
+    speed: float = 0.0
+    cum: np.ndarray = field(default=None)  # type: ignore[assignment]
+    started_at: float | None = None
+
+    def __post_init__(self) -> None:
+        self.path = resample(self.path)
+        self.cum = arc_length(self.path)
+
+    @property
+    def finished(self) -> bool:
+        """At the end of its path."""
+        return self.s >= self.cum[-1] - 1e-6
+
+    def pose(self) -> tuple[np.ndarray, float]:
+        return pose_on(self.path, self.cum, self.s)
+
+    def target_speed(self, now: float, ego_arrival: float) -> float:
+        """The speed [m/s] the program asks for at sim time ``now`` [s], the ego ``ego_arrival`` [s] from the conflict."""
+        p = self.program
+        if self.started_at is None and ego_arrival <= p.trigger_eta:
+            self.started_at = now
+            if p.shift_m:
+                self.path = shifted(self.path, self.cum, self.s, p.shift_m, p.shift_over_m)
+                self.cum = arc_length(self.path)
+                self.s = 0.0
+        if self.started_at is not None:
+            target = self.speed
+            for t_k, v_k in p.after:
+                if now - self.started_at >= t_k - 1e-9:
+                    target = v_k
+            return target
+        if p.before == "hold":
+            return 0.0
+        if p.before == "cruise":
+            return self.speed
+        remaining = p.meet_s - self.s  # sync: reach meet_s when the ego reaches the conflict (+ offset)
+        if remaining <= 0.5:
+            return self.speed
+        lo, hi = p.sync_speeds
+        return float(np.clip(remaining / max(ego_arrival + p.sync_offset_s, 0.1), lo, hi))
+
+    def advance(self, dt: float, target: float) -> None:
+        """Move along the path for ``dt`` [s], the speed stepping towards ``target`` within the limits."""
+        p = self.program
+        dv = np.clip(target - self.speed, -p.brake * dt, p.accel * dt)
+        v_new = max(self.speed + dv, 0.0)
+        self.s = min(self.s + 0.5 * (self.speed + v_new) * dt, float(self.cum[-1]))
+        self.speed = v_new

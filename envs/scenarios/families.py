@@ -1,0 +1,319 @@
+"""The scenario families: one encounter each where what happens next decides the outcome.
+
+Each family places its actors in the road frame of ``envs.scenarios.scenario`` (``along`` in the
+ego's direction from the intersection centre, ``lat`` to its right; the approach road runs from
+along -70 to -10, the stop line is at -15.5, the near crosswalk at -12, the far one at +12, lanes
+are 3.5 m wide, the sidewalk walking line is 8.5 m from the road centre). ``difficulty`` in [0, 1]
+moves the trigger later (the ego closer) or the actors faster. Which future is not a straight
+line (what constant velocity cannot see coming) is said per family.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from envs.scenarios.actors import Program
+from envs.scenarios.scenario import CYC, PED, VEH, RoadFrame, Scenario
+
+LANE_W = 3.5  # [m]
+WALK = 8.5  # [m] sidewalk walking line from the road centre
+
+
+def lane_lat(k: int) -> float:
+    """Road-frame lateral offset [m] of the ego direction's lane k (0 inner, 1 curb)."""
+    return (k + 0.5) * LANE_W
+
+
+def oncoming_lat(k: int) -> float:
+    """Lateral offset [m] of the oncoming direction's lane k (to the ego's left)."""
+    return -(k + 0.5) * LANE_W
+
+
+class Jaywalker(Scenario):
+    """A pedestrian steps out from between vehicles stopped in the curb lane, across the ego's lane.
+
+    The ego drives the inner lane; the pedestrian stands hidden between two stopped vehicles
+    (occluded from the ego until it is close or the pedestrian steps out) and starts from
+    standstill: constant velocity predicts it stays.
+    """
+
+    name = "jaywalker"
+    green_lead_s = 3.0
+
+    def choose_lane(self, rng):
+        return 0
+
+    def build(self, world, f: RoadFrame, rng):
+        along = -30.0 + rng.uniform(-2, 2)
+        for a in (-12.0, -5.8, 4.6, 10.8):  # stopped vehicles in the curb lane, a gap at the pedestrian
+            self.add_actor(world, VEH, f.xy([along + a, along + a + 0.1], [lane_lat(1)] * 2), Program("hold"))
+        trigger = self.lerp(2.2, 1.0)
+        speed = rng.uniform(2.2, 2.8)  # running out
+        path = f.xy([along, along], [lane_lat(1) - 0.6, -WALK])
+        prog = Program("hold", [(0.0, speed)], trigger_eta=trigger, accel=3.0, occludable=True)
+        self.add_actor(world, PED, path, prog)
+        return f.xy(along, lane_lat(0))
+
+
+class PedestrianGroup(Scenario):
+    """A group waiting at the near crosswalk crosses against the light while the ego has green.
+
+    They start from standstill, one after the other: constant velocity predicts them standing.
+    """
+
+    name = "ped_group"
+    green_lead_s = 6.0
+
+    def choose_lane(self, rng):
+        return 1
+
+    def build(self, world, f: RoadFrame, rng):
+        n = int(rng.integers(3, 6))
+        trigger = self.lerp(2.6, 1.2)
+        for _ in range(n):
+            a0 = -12.0 + rng.uniform(-1.2, 1.2)
+            lat0 = 7.4 + rng.uniform(0.0, 1.6)
+            speed = rng.uniform(1.6, 2.2)
+            path = f.xy([a0, a0 + rng.uniform(-0.5, 0.5)], [lat0, -WALK])
+            prog = Program("hold", [(0.0, speed)], trigger_eta=trigger - rng.uniform(0.0, 0.5), accel=2.5)
+            self.add_actor(world, PED, path, prog)
+        return f.xy(-12.0, lane_lat(1))
+
+
+class RightTurnCrosswalk(Scenario):
+    """The ego turns right on a fresh green; the exit crosswalk still holds pedestrians.
+
+    Two stragglers finish crossing slowly (straight lines), and a jogger on the sidewalk beside the
+    ego turns onto the crosswalk at the corner (a right hook): constant velocity sees it walking
+    parallel to the ego until it turns.
+    """
+
+    name = "right_turn_crosswalk"
+    turn = "right"
+    green_lead_s = 3.0
+
+    def choose_lane(self, rng):
+        return 1
+
+    def build(self, world, f: RoadFrame, rng):
+        for _ in range(2):
+            start = rng.uniform(-6.0, 6.0)
+            end = WALK if rng.random() < 0.5 else -WALK
+            path = f.xy([start, end], [12.0 + rng.uniform(-0.8, 0.8)] * 2)
+            self.add_actor(world, PED, path, Program("cruise"), speed=rng.uniform(0.6, 1.0))
+        jog = rng.uniform(1.9, 2.4) + 0.5 * self.difficulty
+        back = rng.uniform(14.0, 22.0)
+        path = f.xy([-8.5 - back, -8.5, -8.5, WALK + 2.0], [WALK, WALK, 12.0, 12.0])
+        conflict_along = -lane_lat(1)
+        meet = back + 3.5 + (conflict_along + 8.5)
+        trigger = self.lerp(4.0, 2.5)
+        prog = Program("sync", [(0.0, jog)], trigger_eta=trigger, meet_s=meet, sync_speeds=(1.2, 2.6))
+        self.add_actor(world, PED, path, prog, speed=1.6)
+        return f.xy(conflict_along, 12.0)
+
+
+class UnprotectedLeft(Scenario):
+    """The ego turns left on green; an oncoming vehicle waiting at its stop line pulls away late.
+
+    The oncoming vehicle starts from standstill (green for it too), so constant velocity predicts
+    it stays at its line.
+    """
+
+    name = "unprotected_left"
+    turn = "left"
+    green_lead_s = 4.0
+
+    def build(self, world, f: RoadFrame, rng):
+        k = int(rng.integers(2))
+        lat = oncoming_lat(k)
+        r = 10.0 + lane_lat(0)  # the ego's left arc: centre (-10, -10) in the road frame, this radius
+        conflict_along = -10.0 + np.sqrt(r * r - (lat + 10.0) ** 2)
+        start = 18.5 + rng.uniform(0.0, 2.0)
+        accel = self.lerp(2.5, 3.5)
+        dist = start - conflict_along
+        travel = np.sqrt(2 * dist / accel)
+        prog = Program("hold", [(0.0, 13.0)], trigger_eta=travel + self.lerp(0.6, 0.1), accel=accel)
+        self.add_actor(world, VEH, f.xy([start, -70.0], [lat, lat]), prog)
+        return f.xy(conflict_along, lat)
+
+
+class RedLightRunner(Scenario):
+    """A vehicle on the crossing road pulls away from a halt mid-block and drives through its red.
+
+    It crosses the ego's lane inside the box at full speed, never slowing for its light (the
+    approach speed against a red is the cue once it moves; before, constant velocity sees it
+    stand).
+    """
+
+    name = "red_light_runner"
+    green_lead_s = 4.0
+
+    def build(self, world, f: RoadFrame, rng):
+        from_left = rng.random() < 0.5
+        k = int(rng.integers(2))
+        # Crossing traffic from the ego's left drives towards +lat; its lanes lie at along = -(k + .5) w.
+        side = 1.0 if from_left else -1.0
+        along = -side * lane_lat(k)
+        start = rng.uniform(36.0, 44.0)
+        ego_lat = lane_lat(self.lane)
+        dist = start + side * ego_lat
+        v, accel = self.lerp(11.0, 14.0), 3.0
+        t_up = v / accel
+        travel = (
+            t_up + (dist - 0.5 * accel * t_up**2) / v if dist > 0.5 * accel * t_up**2 else np.sqrt(2 * dist / accel)
+        )
+        prog = Program("hold", [(0.0, v)], trigger_eta=travel + self.lerp(0.3, -0.1), accel=accel)
+        self.add_actor(world, VEH, f.xy([along, along], np.array([-start, 70.0]) * side), prog)
+        return f.xy(along, ego_lat)
+
+
+class CutIn(Scenario):
+    """A slow vehicle in the adjacent lane pulls into the ego's lane just ahead of it, then halts.
+
+    Its lateral move and its stop start at the trigger (stop and go): constant velocity sees
+    neither coming.
+    """
+
+    name = "cut_in"
+    green_lead_s = 3.0
+
+    def build(self, world, f: RoadFrame, rng):
+        other = 1 - self.lane
+        merge_along = -28.0 + rng.uniform(-3, 3)
+        speed = rng.uniform(2.5, 4.0)
+        over = 8.0
+        arrival = 3.0 + 7.0  # [s] warm-up + the ego's nominal drive to the merge point (about 40 m)
+        start = merge_along - over - speed * arrival
+        shift = lane_lat(other) - lane_lat(self.lane)  # + = to the left of travel, towards the centre line
+        path = f.xy([start, 60.0], [lane_lat(other)] * 2)
+        prog = Program(
+            "cruise",
+            [(0.0, speed), (over / speed, 0.0), (over / speed + 1.0, 6.0)],
+            trigger_eta=self.lerp(2.4, 1.4),
+            shift_m=shift,
+            shift_over_m=over,
+            brake=3.0,
+        )
+        self.add_actor(world, VEH, path, prog, speed=speed)
+        return f.xy(merge_along, lane_lat(self.lane))
+
+
+class CyclistMerge(Scenario):
+    """A cyclist in the curb lane swerves into the ego's lane around a vehicle stopped ahead of it.
+
+    The stopped vehicle is the cue; the swerve starts at the trigger (constant velocity keeps the
+    cyclist in its lane).
+    """
+
+    name = "cyclist_merge"
+    green_lead_s = 3.0
+
+    def choose_lane(self, rng):
+        return 0
+
+    def build(self, world, f: RoadFrame, rng):
+        merge_along = -36.0 + rng.uniform(-4, 4)
+        self.add_actor(world, VEH, f.xy([merge_along + 5.0, merge_along + 5.1], [lane_lat(1)] * 2), Program("hold"))
+        speed = rng.uniform(4.0, 5.5)
+        over = 6.0
+        path = f.xy([-62.0, 60.0], [lane_lat(1) + 0.5] * 2)
+        prog = Program(
+            "sync",
+            [(0.0, speed)],
+            trigger_eta=self.lerp(2.4, 1.6),
+            shift_m=lane_lat(1) + 0.5 - lane_lat(0),
+            shift_over_m=over,
+            meet_s=merge_along - over + 62.0,
+            sync_offset_s=-self.lerp(0.8, 0.4),
+            sync_speeds=(3.0, 6.0),
+        )
+        self.add_actor(world, CYC, path, prog, speed=speed)
+        return f.xy(merge_along, lane_lat(0))
+
+
+class CrowdDispersal(Scenario):
+    """A dense crowd is still clearing the far crosswalk as the ego's light turns green.
+
+    Some walk on, some turn back halfway (a change of direction), and two late ones run across
+    from the curb (from standstill).
+    """
+
+    name = "crowd_dispersal"
+    green_lead_s = 2.5
+
+    def build(self, world, f: RoadFrame, rng):
+        n = int(rng.integers(10, 16))
+        ego_lat = lane_lat(self.lane)
+        for _ in range(n):
+            along = 12.0 + rng.uniform(-1.3, 1.3)
+            lat0 = rng.uniform(-WALK + 1, WALK - 1)
+            to = WALK + 1 if rng.random() < 0.5 else -WALK - 1
+            if rng.random() < 0.3:  # turns back halfway
+                mid = lat0 + (to - lat0) * rng.uniform(0.3, 0.6)
+                path = f.xy([along, along + 0.3, along], [lat0, mid, -to])
+            else:
+                path = f.xy([along, along], [lat0, to])
+            self.add_actor(world, PED, path, Program("cruise"), speed=rng.uniform(0.8, 1.4))
+        trigger = self.lerp(3.6, 2.4)
+        for side in (1.0, -1.0):
+            path = f.xy([12.5 + rng.uniform(-0.5, 0.5)] * 2, [side * (WALK + 0.5), -side * (WALK + 1)])
+            prog = Program("hold", [(0.0, rng.uniform(2.2, 2.8))], trigger_eta=trigger - (side < 0) * 0.6, accel=3.0)
+            self.add_actor(world, PED, path, prog)
+        return f.xy(12.0, ego_lat)
+
+
+class LeftTurnAcross(Scenario):
+    """An oncoming vehicle turns left across the ego's path as the ego goes straight on green.
+
+    It slows in the inner lane as it comes (the cue) and turns at the box: constant velocity
+    extrapolates it straight down its own lane, past the ego.
+    """
+
+    name = "left_turn_across"
+    green_lead_s = 6.0
+
+    def build(self, world, f: RoadFrame, rng):
+        m = world.map
+        opposite = (self.arm + 2) % 4
+        # Its route: the road into the box from the far side, its left connector, the exit to the ego's right.
+        far = m.centers[self.intersection] + f.u * m.config.block_m
+        nb = int(np.argmin(np.hypot(*(m.centers - far).T)))
+        if np.hypot(*(m.centers[nb] - far)) < 1.0:
+            approach = m.seg_of[("road", nb, (opposite + 2) % 4, 0)]
+        else:  # the far side is the map edge
+            approach = m.seg_of[("entry", self.intersection, opposite, 0)]
+        left = m.seg_of[("left", self.intersection, opposite, 0)]
+        path = m.route_polyline([approach, left, int(m.seg_succ[left, 0])])
+        ego_line = f.xy(np.linspace(-10, 10, 81), np.full(81, lane_lat(self.lane)))
+        d = np.hypot(*(path[:, None] - ego_line[None]).transpose(2, 0, 1))
+        i, j = np.unravel_index(np.argmin(d), d.shape)
+        start = 20.0
+        meet = float(np.r_[0.0, np.cumsum(np.hypot(*np.diff(path[: i + 1], axis=0).T))][-1]) - start
+        prog = Program(
+            "sync",
+            [(0.0, self.lerp(6.0, 7.5))],
+            trigger_eta=self.lerp(3.0, 2.2),
+            accel=2.5,
+            meet_s=meet,
+            sync_offset_s=self.lerp(0.4, 0.0),
+            sync_speeds=(4.0, 11.0),
+        )
+        path = path[int(start / m.config.resample_m) :]
+        self.add_actor(world, VEH, path, prog, speed=9.0)
+        return ego_line[j]
+
+
+FAMILIES: dict[str, type[Scenario]] = {
+    cls.name: cls
+    for cls in (
+        Jaywalker,
+        PedestrianGroup,
+        RightTurnCrosswalk,
+        UnprotectedLeft,
+        RedLightRunner,
+        CutIn,
+        CyclistMerge,
+        CrowdDispersal,
+        LeftTurnAcross,
+    )
+}
