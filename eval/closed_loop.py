@@ -8,7 +8,8 @@ future: an upper bound), each for ``--episodes`` seeds, then prints a table and 
 ``OUT/results.json`` (a list ``runs`` with one row per configuration and agent count, plus every
 episode), ``OUT/results.csv``, ``OUT/outcomes.png`` (collision rate and progress per
 configuration) and ``OUT/latency_vs_agents.png`` with a planner latency benchmark section
-(``eval.closed_loop_bench``). Episodes run in a process pool; every finished episode is written
+(``eval.closed_loop_bench``). Episodes run in a process pool, or as Ray tasks with ``--ray``
+(``eval.sweep_runner``); every finished episode is written
 at once (atomically), a crashing episode is recorded with its seed and the others go on, and
 ``--resume`` skips the episodes already in OUT/results.json. An OUT that already holds results is
 never replaced silently: give ``--resume`` to continue it or ``--overwrite`` to start over.
@@ -21,21 +22,18 @@ documented in ``eval.closed_loop_episode``.
 from __future__ import annotations
 
 import argparse
-import concurrent.futures as cf
 import json
 import logging
-import multiprocessing as mp
 import os
 import sys
 import time
 from pathlib import Path
 
-from tqdm import tqdm
-
 from envs.background import CROWD_REACTIONS
 from eval.closed_loop_bench import benchmark_summary, latency_benchmark
-from eval.closed_loop_episode import PLANNER_FACTORIES, EpisodeSpec, build_predictor, run_episode
+from eval.closed_loop_episode import PLANNER_FACTORIES, EpisodeSpec, build_predictor
 from eval.closed_loop_report import benchmark_table, plot_latency, plot_outcomes, summarise, table, write_csv
+from eval.sweep_runner import import_ray, run_sweep, set_threads
 from stopnet.cli import run_main
 from stopnet.config import DataConfig, data_preset
 from stopnet.errors import CheckpointError, ConfigError
@@ -118,7 +116,16 @@ def build_parser() -> argparse.ArgumentParser:
         "--threads",
         type=int,
         default=None,
-        help="torch threads per process (default: CPU cores / workers; the benchmark uses the same)",
+        help="torch threads per process or Ray task (default: CPU cores / workers, 1 with --ray; the benchmark "
+        "uses the same)",
+    )
+    p.add_argument(
+        "--ray",
+        metavar="auto|ADDRESS",
+        default=None,
+        help="run the episodes as Ray tasks instead of --workers: auto = the cluster running here (or at "
+        "RAY_ADDRESS), else a local one started for the sweep; ADDRESS = a cluster's HOST:6379 or ray://HOST:10001 "
+        "(needs pip install .[ray]; each task reserves --threads CPUs)",
     )
     p.add_argument(
         "--resume", action="store_true", help="keep the episodes already in OUT/results.json and run only the rest"
@@ -313,19 +320,6 @@ def load_previous(path: Path, settings: dict) -> list[dict]:
     return [e for e in prev.get("episodes", []) if e.get("status") == "ok"]
 
 
-def _pool(workers: int, torch_threads: int) -> cf.ProcessPoolExecutor:
-    method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
-    return cf.ProcessPoolExecutor(
-        max_workers=workers, mp_context=mp.get_context(method), initializer=_init_worker, initargs=(torch_threads,)
-    )
-
-
-def _init_worker(threads: int) -> None:
-    import torch
-
-    torch.set_num_threads(threads)
-
-
 def _write(out: Path, settings: dict, episodes: list[dict], bench: list[dict], command: list[str]) -> list[dict]:
     runs = summarise(episodes)
     doc = {
@@ -363,50 +357,15 @@ def memory_summary(episodes: list[dict]) -> dict:
     }
 
 
-def run_sweep(specs: list[EpisodeSpec], workers: int, on_done, threads: int) -> None:
-    """Run specs in a process pool (or in-process for one worker); ``on_done(row)`` after each episode.
-
-    A worker that dies (segfault, OOM kill) breaks the pool: its in-flight episodes become error
-    rows and a fresh pool takes the rest.
-    """
-    bar = tqdm(total=len(specs), desc="episodes", unit="ep", file=sys.stderr)
-    if workers <= 1:
-        _init_worker(threads)
-        for s in specs:
-            on_done(run_episode(s))
-            bar.update()
-        bar.close()
-        return
-    todo = list(specs)
-    while todo:
-        with _pool(workers, threads) as pool:
-            futures = {pool.submit(run_episode, s): s for s in todo}
-            todo = []
-            for fut in cf.as_completed(futures):
-                s = futures[fut]
-                try:
-                    row = fut.result()
-                except cf.process.BrokenProcessPool as e:
-                    row = {
-                        "planner": s.planner,
-                        "predictor": s.predictor,
-                        "agents": s.agents,
-                        "seed": s.seed,
-                        "status": "error",
-                        "error": f"worker process died: {e}",
-                    }
-                on_done(row)
-                bar.update()
-    bar.close()
-
-
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(
         level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
     )
-    if args.episodes < 1 or args.max_steps < 1 or args.workers < 1:
-        raise ConfigError("--episodes, --max-steps and --workers must be >= 1")
+    if args.episodes < 1 or args.max_steps < 1 or args.workers < 1 or (args.threads is not None and args.threads < 1):
+        raise ConfigError("--episodes, --max-steps, --workers and --threads must be >= 1")
+    if args.ray is not None:
+        import_ray()  # a missing optional extra fails before any work
     configs = parse_configs(args)
     if args.scenario:
         if args.agents is not None:
@@ -460,12 +419,15 @@ def main(argv: list[str] | None = None) -> int:
         _write(out, settings, episodes, bench, command)
 
     t0 = time.perf_counter()
-    threads = args.threads or max(1, (os.cpu_count() or 2) // args.workers)
-    run_sweep(specs, args.workers, on_done, threads)
+    if args.threads:
+        threads = args.threads
+    else:
+        threads = 1 if args.ray is not None else max(1, (os.cpu_count() or 2) // args.workers)
+    run_sweep(specs, on_done, args.workers, threads, ray_address=args.ray)
     if not args.no_benchmark:
         # Same threads per process as the episodes: on a loaded 2-core machine a second torch
         # thread makes StopNet 10-20x slower (measured 47 ms vs 1,050 ms per call).
-        _init_worker(threads)
+        set_threads(threads)
         main_pred = "stopnet" if any(p == "stopnet" for _, p in configs) else "constant_velocity"
         bench.extend(
             latency_benchmark(

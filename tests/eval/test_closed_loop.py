@@ -52,8 +52,8 @@ def test_resume_skips_finished_episodes(tmp_path, monkeypatch):
     closed_loop.main(args + ["--episodes", "1"])
     first = _read(out)["episodes"]
     calls = []
-    real = closed_loop.run_episode
-    monkeypatch.setattr(closed_loop, "run_episode", lambda spec: calls.append(spec.seed) or real(spec))
+    real = closed_loop_episode.run_episode
+    monkeypatch.setattr(closed_loop_episode, "run_episode", lambda spec: calls.append(spec.seed) or real(spec))
     closed_loop.main(args + ["--episodes", "2", "--resume"])  # only seed 1 is new
     assert calls == [1]
     eps = _read(out)["episodes"]
@@ -220,7 +220,7 @@ def test_existing_results_are_never_replaced_without_resume_or_overwrite(tmp_pat
     ],
 )
 def test_config_names_are_validated_before_any_work(tmp_path, monkeypatch, flags, match):
-    monkeypatch.setattr(closed_loop, "run_episode", lambda spec: pytest.fail("an episode ran"))
+    monkeypatch.setattr(closed_loop_episode, "run_episode", lambda spec: pytest.fail("an episode ran"))
     out = tmp_path / "cl"
     with pytest.raises(ConfigError, match=match):
         closed_loop.main(TINY + flags + ["--out", str(out)])
