@@ -108,6 +108,23 @@ class DrivableRaster:
         return self.raster[i, j] & inside
 
 
+def occupancy_channels(mode: str, config: DataConfig) -> list[str]:
+    """Names of an image observation's channels, in order: ``predicted/<class>/t=<time>s`` (class-major),
+    ``current/<class>``, ``drivable``; ConfigError for "kinematics" (not an image)."""
+    if mode not in OBSERVATIONS or mode == "kinematics":
+        raise ConfigError(f"observation {mode!r} has no image channels; choose occupancy or predicted_occupancy")
+    classes = config.occupancy_class_names
+    names = []
+    if mode == "predicted_occupancy":
+        names += [f"predicted/{c}/t={_time_label(t)}s" for c in classes for t in config.future_times]
+    return names + [f"current/{c}" for c in classes] + ["drivable"]
+
+
+def _time_label(t: float) -> str:
+    """3 -> "3.0", 0.25 -> "0.25" (as stopnet.rerun_log names its occupancy images)."""
+    return f"{t:.1f}" if round(t, 1) == t else f"{t:g}"
+
+
 def occupancy_image(scene: Scene, config: DataConfig, road: np.ndarray, predicted: np.ndarray | None) -> np.ndarray:
     """uint8 [(C * T) + C + 1, H, W] (the predicted block only when ``predicted`` [C, T, H, W] is given)."""
     cur = current_occupancy(scene, config)

@@ -36,7 +36,7 @@ from planners.trajectory_planner import TrajectoryPlanner
 from stopnet.cli import rss_mb
 from stopnet.config import DataConfig
 from stopnet.geometry import box_distance, boxes_overlap
-from stopnet.prediction import Prediction, Predictor, make_predictor, warm_up
+from stopnet.prediction import Predictor, make_predictor, warm_up
 from stopnet.scene import HEADING, LENGTH, VX, VY, WIDTH, Scene, X, Y
 
 TTC_HORIZON_S = 3.0  # [s]
@@ -248,12 +248,12 @@ def _run(spec: EpisodeSpec) -> dict:
         getattr(planner, "reset", lambda: None)()
     u = env.unwrapped
     rec = None
-    if spec.rerun:
-        from stopnet import rerun_log
-
-        rec = rerun_log.open_recording(spec.rerun)
     try:
         obs, info = env.reset(seed=spec.seed)
+        if spec.rerun:
+            from eval.closed_loop_recording import EpisodeRecording
+
+            rec = EpisodeRecording(spec.rerun, u, cfg, observation="predicted_occupancy" if sb3 else None)
         env_agents = int(info["agents"])
         warm_up(predictor, u.current_scene())  # one-off costs (and the fast path's speed check) untimed
         pred_ms: list[float] = []
@@ -286,7 +286,17 @@ def _run(spec: EpisodeSpec) -> dict:
                 plan_ms.append((time.perf_counter() - t0) * 1e3)
                 action = u.control_to_action(*plan.control)
             if rec is not None and steps < spec.rerun_steps:
-                _log_step(rec, steps * dt, scene, prediction, plan, cfg)
+                rec.step(
+                    steps * dt,
+                    scene,
+                    speeds[-1],
+                    prediction,
+                    plan,
+                    predictor_ms=pred_ms[-1] if prediction is not None else _env_predictor_ms(u, policy),
+                    planner_ms=plan_ms[-1],
+                    observation=obs if policy is not None else None,
+                    action=action if policy is not None else None,
+                )
             obs, _, terminated, truncated, info = env.step(action)
             if policy is not None and u.predictor is not None:  # the env timed its predictor (not in info)
                 pred_ms.append(float(u.predictor_latency_ms))
@@ -296,9 +306,7 @@ def _run(spec: EpisodeSpec) -> dict:
     finally:
         env.close()
         if rec is not None:
-            from stopnet import rerun_log
-
-            rerun_log.close_recording(rec)
+            rec.close()
     collided = bool(info["collision"])
     hit = info.get("collision_with") or {}
     v = np.asarray(speeds)
@@ -335,21 +343,6 @@ def _run(spec: EpisodeSpec) -> dict:
     }
 
 
-def _log_step(rec, t: float, scene: Scene, prediction: Prediction | None, plan, cfg: DataConfig) -> None:
-    """One step of the recording, everything in that step's scene frame (the ego at the origin).
-
-    The map is logged per step under world/map_now (rerun_log.log_map logs it once, statically,
-    which only fits a fixed frame).
-    """
-    import rerun as rr
-
-    from stopnet import rerun_log
-
-    rerun_log.set_time(t, rec)
-    pts = scene.road_points.astype(np.float32) * np.array([1.0, -1.0], np.float32)  # rerun_log's (x, -y) view
-    rec.log("world/map_now", rr.Points2D(pts, radii=0.15, colors=(160, 160, 160)))
-    rerun_log.log_scene(scene, rec)
-    if prediction is not None:
-        rerun_log.log_prediction(prediction, scene, cfg, rec)
-    if plan is not None:
-        rerun_log.log_plan(plan.trajectory, rec)
+def _env_predictor_ms(env, policy) -> float | None:
+    """The env's own predictor latency of the observation a policy reads now [ms] (None without one)."""
+    return float(env.predictor_latency_ms) if policy is not None and env.predictor is not None else None

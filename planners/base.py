@@ -32,6 +32,8 @@ class Plan:
         cost: cost terms of the chosen trajectory by name (plus "total"); empty for rule-based planners.
         timing: wall time per stage [s], at least "total".
         info: small extras for logs (chosen candidate index, number of feasible candidates, ...).
+        candidates: float32 [M, N, 3] x, y, heading of every candidate the planner scored (the
+            chosen one is ``info["candidate"]``), for recordings; None for planners that sample none.
     """
 
     trajectory: np.ndarray
@@ -41,6 +43,7 @@ class Plan:
     cost: dict[str, float] = field(default_factory=dict)
     timing: dict[str, float] = field(default_factory=dict)
     info: dict = field(default_factory=dict)
+    candidates: np.ndarray | None = None
 
 
 @runtime_checkable

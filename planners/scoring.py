@@ -265,6 +265,7 @@ class CandidatePlanner:
                 "stop_line_gap": gap,
                 "emergency": int(emergency),
             },
+            candidates=cands.poses.astype(np.float32),
         )
 
     def select(self, total: np.ndarray, risk: np.ndarray, cands: Candidates) -> tuple[int, bool]:

@@ -216,6 +216,27 @@ def test_occupancy_observation_marks_the_ego_and_the_road():
     assert obs[-1].mean() < 200  # blocks are not drivable
 
 
+def test_occupancy_channels_name_every_channel_in_order():
+    from envs.observations import observation_space, occupancy_channels
+    from stopnet.config import DataConfig
+
+    cfg = DataConfig(fov_m=40.0, num_pillars=10, occupancy_size=20, future_times=(0.5, 1.0))
+    names = occupancy_channels("predicted_occupancy", cfg)
+    assert names == [
+        "predicted/vehicle/t=0.5s",
+        "predicted/vehicle/t=1.0s",
+        "predicted/pedestrian/t=0.5s",
+        "predicted/pedestrian/t=1.0s",
+        "current/vehicle",
+        "current/pedestrian",
+        "drivable",
+    ]
+    assert len(names) == observation_space("predicted_occupancy", cfg, 0).shape[0]
+    assert occupancy_channels("occupancy", cfg) == names[4:]
+    with pytest.raises(ConfigError, match="no image channels"):
+        occupancy_channels("kinematics", cfg)
+
+
 def test_non_reactive_crowd_ignores_the_ego():
     """A braking ego: the reactive crowd brakes/steps around it, the non-reactive one does not."""
 

@@ -149,6 +149,8 @@ def test_config_parsing_and_errors(tmp_path, monkeypatch):
 def test_rerun_recording_is_written(tmp_path):
     rrd = tmp_path / "loop.rrd"
     args = TINY + [
+        "--agents",
+        "80",  # enough that some are in view at once
         "--configs",
         "occupancy+constant_velocity",
         "--episodes",
@@ -161,6 +163,22 @@ def test_rerun_recording_is_written(tmp_path):
     closed_loop.main(args + ["--rerun", str(rrd)])
     data = rrd.read_bytes()
     assert len(data) > 10_000 and data[:4] == b"RRF2"
+    from rrd_contents import read_rrd
+
+    rrd = read_rrd(rrd)
+    # The env's whole map, once, in the world frame; the scene frame placed on it at every step.
+    assert {"/world/map/lane_center", "/world/map/road_edge", "/world/map/crosswalk"} <= rrd.static
+    assert not any(p.startswith("/world/map") for p in rrd.timelines)
+    assert rrd.rows["/world/scene"] == 4 and "Transform3D:translation" in rrd.components["/world/scene"]
+    boxes = [p for p, c in rrd.components.items() if p.startswith("/world/scene/agents/") and "Boxes2D:half_sizes" in c]
+    assert len(boxes) >= 3 and "Boxes2D:half_sizes" in rrd.components["/world/scene/ego"]
+    for p in ("/world/scene/plan/candidates", "/world/scene/plan/chosen", "/world/scene/prediction/trajectories"):
+        assert rrd.rows[p] == 4, p
+    assert any(p.startswith("/world/scene/occupancy/vehicle/t=") for p in rrd.components)
+    for p in ("/metrics/ego_speed", "/metrics/plan_risk", "/latency/predictor_ms", "/latency/planner_ms"):
+        assert rrd.rows[p] == 4 and "Scalars:scalars" in rrd.components[p], p
+    assert {"world", "ego view", "ego and plan", "latency [ms]"} <= set(rrd.views)
+    assert not any(p.startswith("/policy") for p in rrd.components)
 
 
 @pytest.mark.parametrize(

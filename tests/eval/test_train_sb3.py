@@ -43,12 +43,24 @@ def test_train_64_steps_then_drive_it_in_the_harness(tmp_path):
             f"sb3:{run}",
             "--out",
             str(out),
+            "--rerun",
+            str(tmp_path / "sb3.rrd"),
         ]
     )
     doc = json.loads((out / "results.json").read_text())
     (r,) = doc["runs"]
     assert r["planner"] == f"sb3:{run}" and r["predictor"] == "constant_velocity" and r["episodes"] == 1
     assert r["predictor_latency_ms"]["p50"] > 0 and r["planner_latency_ms"]["p50"] > 0
+    # Its recording holds the occupancy the policy sees (23 channels, one image each) and its action.
+    from rrd_contents import read_rrd
+
+    rrd = read_rrd(tmp_path / "sb3.rrd")
+    channels = [p for p in rrd.components if p.startswith("/policy/observation/")]
+    assert len(channels) == 23 and "/policy/observation/predicted/vehicle/t=0.6s" in channels
+    assert all(rrd.rows[p] == 5 and "Image:buffer" in rrd.components[p] for p in channels)
+    assert rrd.rows["/policy/action/accel"] == 5 and rrd.rows["/latency/predictor_ms"] == 5
+    assert "/world/scene/ego" in rrd.components and rrd.views["drivable"] == "/policy/observation/drivable"
+    assert "/policy/observation/predicted/pedestrian/t=3.0s" in channels  # named like the occupancy entities
     with pytest.raises(CheckpointError, match="model.zip"):
         SB3Policy.load(tmp_path)
 

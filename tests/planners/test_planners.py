@@ -23,6 +23,10 @@ def test_occupancy_planner_full_speed_on_empty_grid():
     assert plan.control[0] > 0  # speeding up from 8 towards 10 m/s
     assert abs(plan.control[1]) < 1e-6
     assert plan.trajectory.shape == (60, 3) and plan.speeds.shape == (60,)
+    # Every candidate it scored travels with the plan (for recordings); the chosen one is among them.
+    assert plan.candidates.shape == (plan.info["candidates"], 60, 3)
+    np.testing.assert_array_equal(plan.candidates[plan.info["candidate"]], plan.trajectory)
+    assert NoPredictionPlanner().plan(make_scene(8.0), None, ROUTE).candidates is None
 
 
 def test_occupancy_planner_swerves_around_a_block_in_its_lane():
