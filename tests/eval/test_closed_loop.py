@@ -52,8 +52,8 @@ def test_resume_skips_finished_episodes(tmp_path, monkeypatch):
     closed_loop.main(args + ["--episodes", "1"])
     first = _read(out)["episodes"]
     calls = []
-    real = closed_loop.run_episode
-    monkeypatch.setattr(closed_loop, "run_episode", lambda spec: calls.append(spec.seed) or real(spec))
+    real = closed_loop_episode.run_episode
+    monkeypatch.setattr(closed_loop_episode, "run_episode", lambda spec: calls.append(spec.seed) or real(spec))
     closed_loop.main(args + ["--episodes", "2", "--resume"])  # only seed 1 is new
     assert calls == [1]
     eps = _read(out)["episodes"]
@@ -149,6 +149,8 @@ def test_config_parsing_and_errors(tmp_path, monkeypatch):
 def test_rerun_recording_is_written(tmp_path):
     rrd = tmp_path / "loop.rrd"
     args = TINY + [
+        "--agents",
+        "80",  # enough that some are in view at once
         "--configs",
         "occupancy+constant_velocity",
         "--episodes",
@@ -161,6 +163,22 @@ def test_rerun_recording_is_written(tmp_path):
     closed_loop.main(args + ["--rerun", str(rrd)])
     data = rrd.read_bytes()
     assert len(data) > 10_000 and data[:4] == b"RRF2"
+    from rrd_contents import read_rrd
+
+    rrd = read_rrd(rrd)
+    # The env's whole map, once, in the world frame; the scene frame placed on it at every step.
+    assert {"/world/map/lane_center", "/world/map/road_edge", "/world/map/crosswalk"} <= rrd.static
+    assert not any(p.startswith("/world/map") for p in rrd.timelines)
+    assert rrd.rows["/world/scene"] == 4 and "Transform3D:translation" in rrd.components["/world/scene"]
+    boxes = [p for p, c in rrd.components.items() if p.startswith("/world/scene/agents/") and "Boxes2D:half_sizes" in c]
+    assert len(boxes) >= 3 and "Boxes2D:half_sizes" in rrd.components["/world/scene/ego"]
+    for p in ("/world/scene/plan/candidates", "/world/scene/plan/chosen", "/world/scene/prediction/trajectories"):
+        assert rrd.rows[p] == 4, p
+    assert any(p.startswith("/world/scene/occupancy/vehicle/t=") for p in rrd.components)
+    for p in ("/metrics/ego_speed", "/metrics/plan_risk", "/latency/predictor_ms", "/latency/planner_ms"):
+        assert rrd.rows[p] == 4 and "Scalars:scalars" in rrd.components[p], p
+    assert {"world", "ego view", "ego and plan", "latency [ms]"} <= set(rrd.views)
+    assert not any(p.startswith("/policy") for p in rrd.components)
 
 
 @pytest.mark.parametrize(
@@ -220,7 +238,7 @@ def test_existing_results_are_never_replaced_without_resume_or_overwrite(tmp_pat
     ],
 )
 def test_config_names_are_validated_before_any_work(tmp_path, monkeypatch, flags, match):
-    monkeypatch.setattr(closed_loop, "run_episode", lambda spec: pytest.fail("an episode ran"))
+    monkeypatch.setattr(closed_loop_episode, "run_episode", lambda spec: pytest.fail("an episode ran"))
     out = tmp_path / "cl"
     with pytest.raises(ConfigError, match=match):
         closed_loop.main(TINY + flags + ["--out", str(out)])
