@@ -25,6 +25,7 @@ from __future__ import annotations
 import os
 import time
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -109,6 +110,10 @@ class EpisodeSpec:
 def episode_key(row: dict) -> tuple:
     """What identifies an episode of a sweep, from a spec's fields or a result row: (planner, predictor, agents, family, seed)."""
     return (row["planner"], row["predictor"], row["agents"], row.get("family"), row["seed"])
+
+
+# Called after every env step of every episode in this process (the sweep's step counter), or None.
+STEP_HOOK: Callable[[], None] | None = None
 
 
 # ---------------------------------------------------------------------- construction (cached per process)
@@ -317,6 +322,8 @@ def _run(spec: EpisodeSpec) -> dict:
             obs, _, terminated, truncated, info = env.step(action)
             if policy is not None and u.predictor is not None:  # the env timed its predictor (not in info)
                 pred_ms.append(float(u.predictor_latency_ms))
+            if STEP_HOOK is not None:
+                STEP_HOOK()
             speeds.append(float(info["ego_speed"]))
             red += int(info.get("red_light_violation", False))
             steps += 1

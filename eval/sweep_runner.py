@@ -52,6 +52,9 @@ def error_row(spec: EpisodeSpec, why: str) -> dict:
         "predictor": spec.predictor,
         "agents": spec.agents,
         "seed": spec.seed,
+        "suite": spec.suite,
+        "family": spec.family,
+        "difficulty": spec.difficulty,
         "status": "error",
         "error": why,
     }
@@ -73,7 +76,8 @@ def run_sweep(
         threads: torch threads per process or Ray task (and CPUs each Ray task reserves).
         ray_address: None (no Ray), "auto" or a cluster address.
     """
-    bar = tqdm(total=len(specs), desc="episodes", unit="ep", file=sys.stderr)
+    bar = tqdm(total=len(specs), desc="episodes", unit="ep", file=sys.stderr, position=0)
+    steps = tqdm(desc="env steps", unit="step", file=sys.stderr, position=1)
 
     def done(row: dict) -> None:
         on_done(row)
@@ -86,34 +90,49 @@ def run_sweep(
             _run_ray(specs, done, threads, ray_address)
         elif workers <= 1:
             set_threads(threads)
-            for s in specs:
-                done(closed_loop_episode.run_episode(s))
+            closed_loop_episode.STEP_HOOK = steps.update
+            try:
+                for s in specs:
+                    done(closed_loop_episode.run_episode(s))
+            finally:
+                closed_loop_episode.STEP_HOOK = None
         else:
-            _run_pool(specs, done, workers, threads)
+            _run_pool(specs, done, workers, threads, steps)
     finally:
+        steps.close()
         bar.close()
 
 
 # ---------------------------------------------------------------------- process pool
-def _pool(workers: int, threads: int) -> cf.ProcessPoolExecutor:
-    method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
-    return cf.ProcessPoolExecutor(
-        max_workers=workers, mp_context=mp.get_context(method), initializer=set_threads, initargs=(threads,)
-    )
+def _init_pool_worker(threads: int, counter) -> None:
+    """A pool worker: torch threads, and every env step counted in the shared ``counter``."""
+    set_threads(threads)
+
+    def count() -> None:
+        with counter.get_lock():
+            counter.value += 1
+
+    closed_loop_episode.STEP_HOOK = count
 
 
-def _run_pool(specs: Sequence[EpisodeSpec], done: OnDone, workers: int, threads: int) -> None:
+def _run_pool(specs: Sequence[EpisodeSpec], done: OnDone, workers: int, threads: int, steps: tqdm) -> None:
+    ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+    counter = ctx.Value("q", 0)
     todo = list(specs)
     while todo:
-        with _pool(workers, threads) as pool:
-            futures = {pool.submit(closed_loop_episode.run_episode, s): s for s in todo}
+        with cf.ProcessPoolExecutor(workers, ctx, initializer=_init_pool_worker, initargs=(threads, counter)) as pool:
+            waiting = {pool.submit(closed_loop_episode.run_episode, s): s for s in todo}
             todo = []
-            for fut in cf.as_completed(futures):
-                try:
-                    row = fut.result()
-                except cf.process.BrokenProcessPool as e:
-                    row = error_row(futures[fut], f"worker process died: {e}")
-                done(row)
+            while waiting:
+                finished, _ = cf.wait(waiting, timeout=0.5, return_when=cf.FIRST_COMPLETED)
+                steps.update(counter.value - steps.n)  # the steps move within long episodes too
+                for fut in finished:
+                    spec = waiting.pop(fut)
+                    try:
+                        row = fut.result()
+                    except cf.process.BrokenProcessPool as e:
+                        row = error_row(spec, f"worker process died: {e}")
+                    done(row)
 
 
 # ---------------------------------------------------------------------- Ray

@@ -88,6 +88,8 @@ class Program:
             reached under ``accel`` / ``brake``.
         trigger_eta: the trigger fires when the ego's arrival time at the conflict is at most
             this [s] (``ego_arrival_s``; -inf: never, the actor only does ``before``).
+        trigger_s: ... or when the actor reaches this arc length of its path [m] (a cyclist
+            swerving round a stopped car does so when it gets there, whatever the ego does).
         shift_m, shift_over_m: at the start of ``after``, move the path sideways by ``shift_m``
             (+ left) over ``shift_over_m`` metres (a lane change or a swerve); 0 = none.
         accel, brake: speed change limits [m/s^2] (positive).
@@ -101,6 +103,7 @@ class Program:
     before: str = "hold"
     after: list[tuple[float, float]] = field(default_factory=list)
     trigger_eta: float = -np.inf
+    trigger_s: float = np.inf
     shift_m: float = 0.0
     shift_over_m: float = 10.0
     accel: float = 2.0
@@ -145,7 +148,7 @@ class Actor:
     def target_speed(self, now: float, ego_arrival: float) -> float:
         """The speed [m/s] the program asks for at sim time ``now`` [s], the ego ``ego_arrival`` [s] from the conflict."""
         p = self.program
-        if self.started_at is None and ego_arrival <= p.trigger_eta:
+        if self.started_at is None and (ego_arrival <= p.trigger_eta or self.s >= p.trigger_s):
             self.started_at = now
             if p.shift_m:
                 self.path = shifted(self.path, self.cum, self.s, p.shift_m, p.shift_over_m)

@@ -182,8 +182,7 @@ class CutIn(Scenario):
         merge_along = -28.0 + rng.uniform(-3, 3)
         speed = rng.uniform(2.5, 4.0)
         over = 8.0
-        arrival = 3.0 + 7.0  # [s] warm-up + the ego's nominal drive to the merge point (about 40 m)
-        start = merge_along - over - speed * arrival
+        start = merge_along - over - speed * self.nominal_arrival(merge_along)
         shift = lane_lat(other) - lane_lat(self.lane)  # + = to the left of travel, towards the centre line
         path = f.xy([start, 60.0], [lane_lat(other)] * 2)
         prog = Program(
@@ -212,20 +211,20 @@ class CyclistMerge(Scenario):
         return 0
 
     def build(self, world, f: RoadFrame, rng):
-        merge_along = -36.0 + rng.uniform(-4, 4)
-        self.add_actor(world, VEH, f.xy([merge_along + 5.0, merge_along + 5.1], [lane_lat(1)] * 2), Program("hold"))
+        merge_along = -32.0 + rng.uniform(-3, 3)
+        car = merge_along + 4.0
+        self.add_actor(world, VEH, f.xy([car, car + 0.1], [lane_lat(1)] * 2), Program("hold"))
         speed = rng.uniform(4.0, 5.5)
         over = 6.0
-        path = f.xy([-62.0, 60.0], [lane_lat(1) + 0.5] * 2)
+        start = merge_along - over - speed * self.nominal_arrival(merge_along)
+        path = f.xy([start, 60.0], [lane_lat(1) + 0.5] * 2)
         prog = Program(
-            "sync",
+            "cruise",
             [(0.0, speed)],
-            trigger_eta=self.lerp(2.4, 1.6),
+            trigger_eta=self.lerp(2.4, 1.4),
+            trigger_s=car - 4.5 - over - start,  # it swerves round the car in any case
             shift_m=lane_lat(1) + 0.5 - lane_lat(0),
             shift_over_m=over,
-            meet_s=merge_along - over + 62.0,
-            sync_offset_s=-self.lerp(0.8, 0.4),
-            sync_speeds=(3.0, 6.0),
         )
         self.add_actor(world, CYC, path, prog, speed=speed)
         return f.xy(merge_along, lane_lat(0))
@@ -287,7 +286,7 @@ class LeftTurnAcross(Scenario):
         ego_line = f.xy(np.linspace(-10, 10, 81), np.full(81, lane_lat(self.lane)))
         d = np.hypot(*(path[:, None] - ego_line[None]).transpose(2, 0, 1))
         i, j = np.unravel_index(np.argmin(d), d.shape)
-        start = 20.0
+        start = 2.0
         meet = float(np.r_[0.0, np.cumsum(np.hypot(*np.diff(path[: i + 1], axis=0).T))][-1]) - start
         prog = Program(
             "sync",
@@ -295,7 +294,7 @@ class LeftTurnAcross(Scenario):
             trigger_eta=self.lerp(3.0, 2.2),
             accel=2.5,
             meet_s=meet,
-            sync_offset_s=self.lerp(0.4, 0.0),
+            sync_offset_s=self.lerp(0.7, 0.3),
             sync_speeds=(4.0, 11.0),
         )
         path = path[int(start / m.config.resample_m) :]

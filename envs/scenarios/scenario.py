@@ -30,6 +30,7 @@ from stopnet.types import AgentType
 
 VEH, PED, CYC = int(AgentType.VEHICLE), int(AgentType.PEDESTRIAN), int(AgentType.CYCLIST)
 ACTOR_SIZE = {VEH: (4.6, 1.9), CYC: (1.8, 0.7), PED: (0.5, 0.5)}  # (length, width) [m]
+WARM_UP_S = 3.0  # [s] the env's default warm-up, for placing actors (triggers and syncs absorb the rest)
 GOAL_PAST_BOX_M = 10.0  # [m] the goal lies this far past the intersection box on the exit road
 
 
@@ -93,6 +94,10 @@ class Scenario:
     def build(self, world, frame: RoadFrame, rng: np.random.Generator) -> np.ndarray:
         """Place the actors (``add_actor``); return the conflict point, world xy [2], on the ego's route."""
         raise NotImplementedError
+
+    def nominal_arrival(self, along: float) -> float:
+        """Seconds from now (the start of the warm-up) until a nominal ego reaches road-frame ``along`` [m] (straight on)."""
+        return WARM_UP_S + ego_arrival_s(along - self.start_along, 0.0)
 
     def lerp(self, easy: float, hard: float) -> float:
         """``easy`` at difficulty 0, ``hard`` at 1."""

@@ -1,0 +1,139 @@
+"""The scenario families: reproducible encounters, scripted actors, triggers, occlusion, left turns."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import envs  # noqa: F401  (registers StopNetCrowd-v0)
+from envs.scenarios import FAMILIES, SUITES, make_scenario, suite_families
+from envs.scenarios.actors import Actor, Program, ego_arrival_s, shifted
+from envs.scenarios.scenario import _segment_hits_boxes
+from envs.urban_map import SEG_LEFT, MapConfig, build_map
+from stopnet.errors import ConfigError
+
+AGENTS = 60
+
+
+def _env(family: str, **kw):
+    return gym.make(
+        "StopNetCrowd-v0", agents=AGENTS, scenario_family=family, map_grid=(3, 3), policy_frequency=10, **kw
+    ).unwrapped
+
+
+def _actor_state(env) -> np.ndarray:
+    w = env.background
+    slots = [a.slot for a in w.scenario.actors]
+    return np.concatenate([w.pos[slots].ravel(), w.heading[slots], [env.ego.position[0], env.ego.position[1]]])
+
+
+@pytest.mark.parametrize("family", sorted(FAMILIES))
+def test_every_family_is_reproducible_by_seed_and_varies_across_seeds(family):
+    env = _env(family)
+    env.reset(seed=3)
+    a = _actor_state(env)
+    assert env.background.scenario.actors, "a family places at least one scripted actor"
+    assert env.background.scripted.sum() == len(env.background.scenario.actors)
+    env.reset(seed=3)
+    np.testing.assert_array_equal(a, _actor_state(env))
+    env.reset(seed=4)
+    b = _actor_state(env)
+    assert a.shape != b.shape or not np.allclose(a, b)
+    # The goal lies past the intersection of the encounter, the conflict on the way there.
+    sc = env.background.scenario
+    assert 0 < sc.conflict_s < env.goal
+    for _ in range(5):
+        env.step(np.zeros(2, np.float32))
+
+
+def test_the_crowd_keeps_its_target_beside_the_actors():
+    env = _env("crowd_dispersal")
+    _, info = env.reset(seed=0)
+    counts = env.background.counts()
+    assert sum(counts.values()) >= 0.9 * AGENTS  # scripted actors are on top of the crowd
+    assert info["agents"] >= sum(counts.values())
+
+
+def test_unknown_family_suite_and_bad_difficulty_are_config_errors():
+    with pytest.raises(ConfigError, match="unknown scenario family"):
+        gym.make("StopNetCrowd-v0", scenario_family="nope")
+    with pytest.raises(ConfigError, match="difficulty"):
+        gym.make("StopNetCrowd-v0", scenario_family="jaywalker", difficulty=1.5)
+    with pytest.raises(ConfigError, match="unknown suite"):
+        suite_families("nope")
+    with pytest.raises(ConfigError, match="difficulty"):
+        make_scenario("jaywalker", -0.1)
+    assert set(SUITES["hard"]) == set(FAMILIES)
+
+
+def test_hold_actors_stand_still_and_triggered_ones_ignore_the_ego():
+    env = _env("jaywalker", crowd_reaction="all")
+    env.reset(seed=1)
+    w, sc = env.background, env.background.scenario
+    parked = [a for a in sc.actors if a.program.trigger_eta == -np.inf]
+    assert len(parked) == 4
+    before = w.pos[[a.slot for a in parked]].copy()
+    walker = next(a for a in sc.actors if a.program.trigger_eta > -np.inf)
+    for _ in range(60):  # full throttle: the ego comes close, the pedestrian steps out
+        env.step(np.array([1.0, 0.0], np.float32))
+        if env.crashed:
+            break
+    np.testing.assert_allclose(w.pos[[a.slot for a in parked]], before)
+    assert walker.started_at is not None and walker.s > 0.5
+
+
+def test_actor_program_trigger_schedule_and_sync():
+    path = np.array([[0.0, 0.0], [100.0, 0.0]])
+    a = Actor(0, path, Program("hold", [(0.0, 5.0), (2.0, 1.0)], trigger_eta=2.0, accel=100.0, brake=100.0))
+    assert a.target_speed(0.0, ego_arrival=5.0) == 0.0 and a.started_at is None
+    assert a.target_speed(1.0, ego_arrival=1.9) == 5.0 and a.started_at == 1.0
+    assert a.target_speed(3.0, ego_arrival=9.0) == 1.0  # the schedule runs on, whatever the ego does
+    sync = Actor(0, path, Program("sync", meet_s=40.0, sync_speeds=(1.0, 20.0)))
+    assert sync.target_speed(0.0, ego_arrival=4.0) == pytest.approx(10.0)
+    cruise = Actor(0, path, Program("cruise", trigger_s=10.0), speed=3.0)
+    cruise.s = 10.5
+    cruise.target_speed(0.0, ego_arrival=99.0)
+    assert cruise.started_at == 0.0  # reached its trigger point
+
+
+def test_lane_change_path_shifts_smoothly():
+    path = np.stack([np.linspace(0, 50, 101), np.zeros(101)], -1)
+    cum = np.linspace(0, 50, 101)
+    out = shifted(path, cum, 10.0, 3.5, 10.0)
+    assert out[0, 1] == pytest.approx(0.0) and out[-1, 1] == pytest.approx(3.5)
+    assert np.all(np.diff(out[:, 1]) >= -1e-9)
+
+
+def test_ego_arrival_follows_the_nominal_profile():
+    assert ego_arrival_s(25.0, 0.0) == pytest.approx(5.0)  # 2 m/s^2 up to 10 m/s
+    assert ego_arrival_s(35.0, 0.0) == pytest.approx(6.0)
+    assert ego_arrival_s(20.0, 10.0) == pytest.approx(2.0)
+    assert ego_arrival_s(0.0, 3.0) == 0.0
+
+
+def test_occlusion_hides_the_jaywalker_from_the_scene_not_from_the_oracle():
+    env = _env("jaywalker")
+    env.reset(seed=2)
+    w, sc = env.background, env.background.scenario
+    walker = next(a for a in sc.actors if a.program.trigger_eta > -np.inf)
+    wid = int(w.aid[walker.slot])
+    assert walker.slot in sc.hidden(w)
+    assert wid not in env.current_scene().agent_id
+    assert wid in w.clone().snapshot().ids  # the oracle's future is the truth
+    box = np.array([[5.0, 0.0, 0.0, 4.0, 2.0]])
+    assert _segment_hits_boxes(np.zeros(2), np.array([10.0, 0.0]), box)
+    assert not _segment_hits_boxes(np.zeros(2), np.array([0.0, 10.0]), box)
+
+
+def test_left_turn_connectors_join_inner_lanes_and_leave_the_crowd_unchanged():
+    m = build_map(MapConfig())
+    left = np.flatnonzero(m.seg_kind == SEG_LEFT)
+    assert left.size == 4 * len(m.centers)
+    k = m.seg_of[("left", 4, 3, 0)]  # arriving from the south at the centre, turning west
+    n = m.seg_npts[k]
+    np.testing.assert_allclose(m.seg_xy[k, 0], [1.75, -10.0], atol=1e-6)
+    np.testing.assert_allclose(m.seg_xy[k, n - 1], [-10.0, 1.75], atol=1e-6)
+    assert m.seg_index[m.seg_succ[k, 0]][0] == "X4:W:out"
+    # The crowd never turns left: no road or entry lane leads into a left connector.
+    assert not np.isin(m.seg_succ[m.seg_kind != SEG_LEFT], left).any()
