@@ -6,9 +6,11 @@ seed and the traceback, so one crashing episode cannot lose the others.
 
 Metrics per episode (from the Scene before each step and the env's ``info`` after it):
     collision, collision_class, collision_pedestrian: what the env reported.
-    at_fault: heuristic for the collision: the other agent's centre was ahead of the ego
-        (x > 0 in the ego frame) and the ego closed the gap at least as fast as the other did
-        (v_ego . u >= -v_other . u, u the unit vector ego -> other) one step before contact.
+    collision_type, at_fault, collision_delta_v, no_ego_at_fault_collisions, drivable_area_compliance,
+        driving_direction_compliance, time_to_collision_within_bound, speed_limit_compliance,
+        ego_is_comfortable (and comfort), ego_progress_along_route_m, ...: nuPlan's metrics, defined
+        in ``eval.nuplan_metrics`` (at_fault by nuPlan's collision classes); the progress ratio
+        against the oracle and the CLS-like ``score`` are added at summary time.
     progress_m, success: metres along the route; goal reached without a collision.
     min_distance_m: smallest gap between the ego box and any agent box (exact box distance).
     min_ttc_s: smallest constant-velocity time to collision over the next 3 s (box overlap
@@ -29,6 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from eval import nuplan_metrics
 from planners.base import Planner
 from planners.no_prediction import NoPredictionPlanner
 from planners.occupancy_planner import OccupancyPlanner
@@ -180,24 +183,6 @@ def time_to_collision(scene: Scene) -> float:
     return float(t[np.argmax(hit)]) if hit.any() else TTC_HORIZON_S
 
 
-def at_fault(scene: Scene, other_id: int | None) -> bool | None:
-    """The heuristic of the module docstring; None when the other agent is not in the scene."""
-    if other_id is None:
-        return None
-    rows = np.flatnonzero(scene.agent_id == other_id)
-    if rows.size == 0 or not scene.current_valid[rows[0]]:
-        return None
-    o = scene.current_state[rows[0]].astype(np.float64)
-    e = scene.current_state[scene.ego_index].astype(np.float64)
-    rel = o[[X, Y]] - e[[X, Y]]
-    dist = float(np.hypot(*rel))
-    u = rel / dist if dist > 1e-6 else np.array([np.cos(e[HEADING]), np.sin(e[HEADING])])
-    ahead = rel @ np.array([np.cos(e[HEADING]), np.sin(e[HEADING])]) > 0
-    ego_closing = float(e[[VX, VY]] @ u)
-    other_closing = float(-(o[[VX, VY]] @ u))
-    return bool(ahead and ego_closing >= max(other_closing, 0.0) and ego_closing > 0.1)
-
-
 def _percentiles(samples: list[float]) -> dict[str, float | None]:
     if not samples:
         return {"p50": None, "p99": None, "mean": None}
@@ -261,6 +246,11 @@ def _run(spec: EpisodeSpec) -> dict:
         speeds: list[float] = [float(info["ego_speed"])]
         min_dist, ttcs, scene_agents, red = np.inf, [], [], 0
         dt = 1.0 / spec.policy_frequency
+        ego_rec = nuplan_metrics.EgoRecorder.from_env(u, dt)  # per-step ego records (world frame)
+        ego_rec.record_env(u)
+        speed_limit = float(getattr(u, "speed_limit_mps", None) or nuplan_metrics.SPEED_LIMIT_MPS)
+        nuplan_ttcs: list[float] = []
+        collision = None
         steps, terminated, truncated = 0, False, False
         scene = None
         while steps < spec.max_steps and not (terminated or truncated):
@@ -269,6 +259,8 @@ def _run(spec: EpisodeSpec) -> dict:
             if len(boxes):
                 min_dist = min(min_dist, float(box_distance(ego_box, boxes).min()))
             ttcs.append(time_to_collision(scene))
+            nuplan_ttcs.append(nuplan_metrics.time_to_collision(scene, ego_rec.last_wide_view))
+            ego_before = nuplan_metrics.ego_state_env(u)
             scene_agents.append(scene.num_agents)
             prediction, plan = None, None
             if policy is not None:
@@ -292,6 +284,10 @@ def _run(spec: EpisodeSpec) -> dict:
                 pred_ms.append(float(u.predictor_latency_ms))
             speeds.append(float(info["ego_speed"]))
             red += int(info.get("red_light_violation", False))
+            ego_rec.record_env(u)
+            if info["collision"] and collision is None:
+                hit_now = info.get("collision_with") or {}
+                collision = nuplan_metrics.collision_from_env(ego_rec, u, hit_now, ego_before, scene)
             steps += 1
     finally:
         env.close()
@@ -311,9 +307,6 @@ def _run(spec: EpisodeSpec) -> dict:
         "collision": collided,
         "collision_class": hit.get("class") if collided else None,
         "collision_pedestrian": bool(collided and hit.get("class") == "pedestrian"),
-        "at_fault": at_fault(scene, hit.get("id"))
-        if collided and scene is not None
-        else (False if not collided else None),
         "progress_m": float(info["progress_m"]),
         "goal_m": float(info.get("goal_m", spec.goal_m)),
         "goal_reached": bool(info["goal_reached"]),
@@ -325,6 +318,7 @@ def _run(spec: EpisodeSpec) -> dict:
         "max_abs_accel": float(np.abs(acc).max()) if acc.size else 0.0,
         "mean_speed": float(v.mean()),
         "red_light_violations": red,
+        **nuplan_metrics.episode_metrics(ego_rec.trace(), nuplan_ttcs, collision, speed_limit),
         "scene_agents_mean": float(np.mean(scene_agents)) if scene_agents else 0.0,
         "env_agents": env_agents,
         "predictor_path": getattr(predictor, "path", None),  # StopNet: "fast-fp32" / "fast-bf16" / "reference"
