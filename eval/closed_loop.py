@@ -35,7 +35,16 @@ from tqdm import tqdm
 from envs.background import CROWD_REACTIONS
 from eval.closed_loop_bench import benchmark_summary, latency_benchmark
 from eval.closed_loop_episode import PLANNER_FACTORIES, EpisodeSpec, build_predictor, run_episode
-from eval.closed_loop_report import benchmark_table, plot_latency, plot_outcomes, summarise, table, write_csv
+from eval.closed_loop_report import (
+    benchmark_table,
+    indistinguishable,
+    plot_collisions_vs_agents,
+    plot_latency,
+    plot_outcomes,
+    summary,
+    table,
+    write_csv,
+)
 from stopnet.cli import run_main
 from stopnet.config import DataConfig, data_preset
 from stopnet.errors import CheckpointError, ConfigError
@@ -327,13 +336,15 @@ def _init_worker(threads: int) -> None:
 
 
 def _write(out: Path, settings: dict, episodes: list[dict], bench: list[dict], command: list[str]) -> list[dict]:
-    runs = summarise(episodes)
+    report = summary(episodes)  # scored episodes, rows with intervals, paired comparisons
+    runs = report["runs"]
     doc = {
         "format": RESULTS_FORMAT,
         "command": "python -m eval.closed_loop " + " ".join(command),
         "settings": settings,
         "hardware": hardware_record(),
         "runs": runs,
+        "pairwise": report["pairwise"],
         "latency_benchmark": {"rows": bench, "summary": benchmark_summary(bench)} if bench else None,
         "memory": memory_summary(episodes),
         "errors": [
@@ -341,7 +352,7 @@ def _write(out: Path, settings: dict, episodes: list[dict], bench: list[dict], c
             for e in episodes
             if e["status"] != "ok"
         ],
-        "episodes": episodes,
+        "episodes": report["episodes"],
     }
     atomic_write_text(out / "results.json", json.dumps(doc, indent=1))
     write_csv(out / "results.csv", runs)
@@ -481,8 +492,11 @@ def main(argv: list[str] | None = None) -> int:
         )
     runs = _write(out, settings, episodes, bench, command)
     plot_outcomes(out / "outcomes.png", runs)
+    if len(args.agents) > 1:
+        plot_collisions_vs_agents(out / "collisions_vs_agents.png", runs)
     plot_latency(out / "latency_vs_agents.png", runs, bench)
     print(table(runs))
+    print(indistinguishable(summary(episodes)["pairwise"]))
     if bench:
         print()
         print("planner latency benchmark (same scenes for every row)")

@@ -44,6 +44,70 @@ def test_main_writes_results_with_the_required_keys(tmp_path):
     assert len(rows) == 2 and rows[0]["planner"] == "occupancy"
     for png in ("outcomes.png", "latency_vs_agents.png"):
         assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not (out / "collisions_vs_agents.png").exists()  # one agent count
+
+
+def test_results_carry_nuplan_metrics_intervals_and_pairs(tmp_path, capsys):
+    out = tmp_path / "cl"
+    configs = "no_prediction,occupancy+constant_velocity,occupancy+oracle"
+    assert closed_loop.main(TINY + ["--configs", configs, "--out", str(out), "--episodes", "2"]) == 0
+    doc = _read(out)
+    for e in doc["episodes"]:
+        for key in ("collision_type", "at_fault", "drivable_area_compliance", "driving_direction_compliance",
+                    "time_to_collision_within_bound", "speed_limit_compliance", "ego_is_comfortable",
+                    "ego_progress_ratio", "progress_reference", "score"):  # fmt: skip
+            assert key in e, key
+        assert 0.0 <= e["score"] <= 1.0 and e["progress_reference"] == "oracle"
+    oracle_eps = [e for e in doc["episodes"] if e["predictor"] == "oracle"]
+    for e in oracle_eps:  # its own reference (nuPlan's floor: at least 2 m)
+        p = e["ego_progress_along_route_m"]
+        assert e["progress_reference_m"] == p and e["ego_progress_ratio"] == pytest.approx(min(1.0, p / max(p, 2.0)))
+    for r in doc["runs"]:
+        for key in ("suite", "collision_rate_ci95", "score", "score_ci95", "gap_closed", "family_rates"):
+            assert key in r, key
+        lo, hi = r["collision_rate_ci95"]
+        assert lo <= r["collision_rate"] <= hi
+        assert r["score_ci95"][0] <= r["score"] <= r["score_ci95"][1]
+        assert r["family_rates"] == {"none": r["collision_rate"]}
+    by = {r["config"]: r for r in doc["runs"]}
+    assert by["no_prediction"]["gap_closed"] is None and by["occupancy+oracle"]["gap_closed"] is None
+    assert by["occupancy+constant_velocity"]["gap_closed_reason"]  # null with a reason, or a number
+    assert len(doc["pairwise"]) == 3 * 2
+    assert {(p["a"], p["b"]) for p in doc["pairwise"]} == {
+        ("no_prediction", "occupancy+constant_velocity"),
+        ("no_prediction", "occupancy+oracle"),
+        ("occupancy+constant_velocity", "occupancy+oracle"),
+    }
+    printed = capsys.readouterr().out
+    assert "coll [95% CI]" in printed and ("not distinguishable" in printed or "every pair" in printed)
+    header = next(csv.reader((out / "results.csv").open()))
+    assert {"collision_rate_ci95_lo", "score", "score_ci95_hi", "gap_closed", "suite"} <= set(header)
+
+
+def test_an_agent_sweep_plots_collisions_vs_agents(tmp_path):
+    out = tmp_path / "cl"
+    args = ["--agents", "10,20", "--max-steps", "6", "--no-benchmark", "--workers", "1", "--configs", "no_prediction"]
+    assert closed_loop.main(args + ["--out", str(out)]) == 0
+    assert [r["agents"] for r in _read(out)["runs"]] == [10, 20]
+    assert (out / "collisions_vs_agents.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_zero_rates_never_leave_an_empty_panel():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from eval.closed_loop_report import _rate_axis
+
+    fig, ax = plt.subplots()
+    ax.bar([0, 1], [0.0, 0.0])
+    _rate_axis(ax, [0.0, 0.0], [(0, 0.0, 12), (1, 0.0, 12)])
+    assert ax.get_ylim() == (0.0, 0.1)
+    assert [t.get_text() for t in ax.texts] == ["0 of 12", "0 of 12"]
+    _rate_axis(ax, [0.5], [])
+    assert ax.get_ylim()[1] == pytest.approx(0.575)
+    plt.close(fig)
 
 
 def test_resume_skips_finished_episodes(tmp_path, monkeypatch):
