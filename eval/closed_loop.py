@@ -34,7 +34,16 @@ from envs.background import CROWD_REACTIONS
 from envs.scenarios import FAMILIES, SUITES, check_family, suite_families
 from eval.closed_loop_bench import benchmark_summary, latency_benchmark
 from eval.closed_loop_episode import PLANNER_FACTORIES, EpisodeSpec, build_predictor, episode_key
-from eval.closed_loop_report import benchmark_table, plot_latency, plot_outcomes, summarise, table, write_csv
+from eval.closed_loop_report import (
+    benchmark_table,
+    indistinguishable,
+    plot_collisions_vs_agents,
+    plot_latency,
+    plot_outcomes,
+    summary,
+    table,
+    write_csv,
+)
 from eval.sweep_runner import import_ray, run_sweep, set_threads
 from stopnet.cli import run_main
 from stopnet.config import DataConfig, data_preset
@@ -355,13 +364,15 @@ def load_previous(path: Path, settings: dict) -> list[dict]:
 
 
 def _write(out: Path, settings: dict, episodes: list[dict], bench: list[dict], command: list[str]) -> list[dict]:
-    runs = summarise(episodes)
+    report = summary(episodes)  # scored episodes, rows with intervals, paired comparisons
+    runs = report["runs"]
     doc = {
         "format": RESULTS_FORMAT,
         "command": "python -m eval.closed_loop " + " ".join(command),
         "settings": settings,
         "hardware": hardware_record(),
         "runs": runs,
+        "pairwise": report["pairwise"],
         "latency_benchmark": {"rows": bench, "summary": benchmark_summary(bench)} if bench else None,
         "memory": memory_summary(episodes),
         "errors": [
@@ -369,7 +380,7 @@ def _write(out: Path, settings: dict, episodes: list[dict], bench: list[dict], c
             for e in episodes
             if e["status"] != "ok"
         ],
-        "episodes": episodes,
+        "episodes": report["episodes"],
     }
     atomic_write_text(out / "results.json", json.dumps(doc, indent=1))
     write_csv(out / "results.csv", runs)
@@ -485,8 +496,11 @@ def main(argv: list[str] | None = None) -> int:
         )
     runs = _write(out, settings, episodes, bench, command)
     plot_outcomes(out / "outcomes.png", runs)
+    if len(args.agents) > 1:
+        plot_collisions_vs_agents(out / "collisions_vs_agents.png", runs)
     plot_latency(out / "latency_vs_agents.png", runs, bench)
     print(table(runs))
+    print(indistinguishable(summary(episodes)["pairwise"]))
     if bench:
         print()
         print("planner latency benchmark (same scenes for every row)")
