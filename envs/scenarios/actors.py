@@ -26,17 +26,25 @@ EGO_NOMINAL_SPEED = 10.0  # [m/s] the planners' cruise speed
 
 
 def ego_arrival_s(distance_m: float, speed: float) -> float:
-    """Time [s] the ego needs for ``distance_m`` from ``speed`` [m/s] on its nominal profile (2 m/s^2 up to 10 m/s).
+    """Time [s] the ego needs for ``distance_m`` from ``speed`` [m/s] on its nominal free-road profile.
 
-    A slower or standing ego arrives later; an ego above 10 m/s keeps its speed.
+    The profile is the Intelligent Driver Model's free road towards 10 m/s with 2 m/s^2 (the
+    planners' cruise speed and acceleration; a = 2 (1 - (v / 10)^4)), integrated in 0.1 s steps;
+    an ego above 10 m/s keeps its speed. A slower or standing ego arrives later.
     """
     d, v = max(float(distance_m), 0.0), max(float(speed), 0.0)
-    a, vmax = EGO_NOMINAL_ACCEL, max(EGO_NOMINAL_SPEED, v)
-    t_up = (vmax - v) / a
-    d_up = v * t_up + 0.5 * a * t_up**2
-    if d <= d_up:
-        return float((-v + np.sqrt(v * v + 2 * a * d)) / a)
-    return float(t_up + (d - d_up) / vmax)
+    if v >= EGO_NOMINAL_SPEED:
+        return d / v
+    t, dt = 0.0, 0.1
+    while d > 0.0 and t < 60.0:
+        a = EGO_NOMINAL_ACCEL * (1.0 - (v / EGO_NOMINAL_SPEED) ** 4)
+        step = v * dt + 0.5 * a * dt * dt
+        if step >= d:
+            return t + dt * d / max(step, 1e-9)
+        d -= step
+        v += a * dt
+        t += dt
+    return t
 
 
 def resample(points: np.ndarray, step: float = 0.5) -> np.ndarray:
@@ -96,6 +104,9 @@ class Program:
         meet_s: arc length along the path where a "sync" actor meets the ego [m].
         sync_offset_s: arrival at ``meet_s`` this long after the ego's at the conflict [s].
         sync_speeds: (lowest, highest) speed a "sync" actor may use [m/s].
+        sync_after: keep syncing after the trigger (within ``sync_speeds``, ``after`` then only
+            starts it) until the ego is ``commit_eta`` [s] from the conflict; then hold the speed.
+        commit_eta: see ``sync_after`` [s].
         occludable: hidden from the ego's observations while a vehicle box stands in the line of
             sight (``envs.scenarios.scenario.Scenario.hidden``).
     """
@@ -111,6 +122,8 @@ class Program:
     meet_s: float = 0.0
     sync_offset_s: float = 0.0
     sync_speeds: tuple[float, float] = (4.0, 14.0)
+    sync_after: bool = False
+    commit_eta: float = 1.5
     occludable: bool = False
 
 
@@ -154,6 +167,11 @@ class Actor:
                 self.path = shifted(self.path, self.cum, self.s, p.shift_m, p.shift_over_m)
                 self.cum = arc_length(self.path)
                 self.s = 0.0
+        if self.started_at is not None and p.sync_after:
+            if ego_arrival <= p.commit_eta or self.s >= p.meet_s - 0.5:
+                p.sync_after = False  # committed: hold the speed from here on
+                return self.speed
+            return self._sync_speed(ego_arrival)
         if self.started_at is not None:
             target = self.speed
             for t_k, v_k in p.after:
@@ -164,7 +182,12 @@ class Actor:
             return 0.0
         if p.before == "cruise":
             return self.speed
-        remaining = p.meet_s - self.s  # sync: reach meet_s when the ego reaches the conflict (+ offset)
+        return self._sync_speed(ego_arrival)
+
+    def _sync_speed(self, ego_arrival: float) -> float:
+        """The speed that reaches ``meet_s`` when the ego reaches the conflict (+ the offset), within the limits."""
+        p = self.program
+        remaining = p.meet_s - self.s
         if remaining <= 0.5:
             return self.speed
         lo, hi = p.sync_speeds

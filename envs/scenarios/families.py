@@ -99,7 +99,8 @@ class RightTurnCrosswalk(Scenario):
         for _ in range(2):
             start = rng.uniform(-6.0, 6.0)
             end = WALK if rng.random() < 0.5 else -WALK
-            path = f.xy([start, end], [12.0 + rng.uniform(-0.8, 0.8)] * 2)
+            lat = 12.0 + rng.uniform(-0.8, 0.8)
+            path = f.xy([start, end, end], [lat, lat, 30.0])  # across, then away along the sidewalk
             self.add_actor(world, PED, path, Program("cruise"), speed=rng.uniform(0.6, 1.0))
         jog = rng.uniform(1.9, 2.4) + 0.5 * self.difficulty
         back = rng.uniform(14.0, 22.0)
@@ -157,12 +158,20 @@ class RedLightRunner(Scenario):
         start = rng.uniform(36.0, 44.0)
         ego_lat = lane_lat(self.lane)
         dist = start + side * ego_lat
-        v, accel = self.lerp(11.0, 14.0), 3.0
+        v, accel = 12.5, 3.0
         t_up = v / accel
-        travel = (
-            t_up + (dist - 0.5 * accel * t_up**2) / v if dist > 0.5 * accel * t_up**2 else np.sqrt(2 * dist / accel)
+        travel = t_up + (dist - 0.5 * accel * t_up**2) / v
+        prog = Program(
+            "hold",
+            [(0.0, v)],
+            trigger_eta=travel,
+            accel=accel,
+            sync_after=True,
+            commit_eta=self.lerp(2.0, 1.2),
+            meet_s=dist,
+            sync_offset_s=self.lerp(0.4, 0.0),
+            sync_speeds=(9.0, 15.0),
         )
-        prog = Program("hold", [(0.0, v)], trigger_eta=travel + self.lerp(0.3, -0.1), accel=accel)
         self.add_actor(world, VEH, f.xy([along, along], np.array([-start, 70.0]) * side), prog)
         return f.xy(along, ego_lat)
 
@@ -290,11 +299,13 @@ class LeftTurnAcross(Scenario):
         meet = float(np.r_[0.0, np.cumsum(np.hypot(*np.diff(path[: i + 1], axis=0).T))][-1]) - start
         prog = Program(
             "sync",
-            [(0.0, self.lerp(6.0, 7.5))],
-            trigger_eta=self.lerp(3.0, 2.2),
+            [(0.0, 7.0)],
+            trigger_eta=3.0,
             accel=2.5,
+            sync_after=True,
+            commit_eta=self.lerp(1.6, 0.8),
             meet_s=meet,
-            sync_offset_s=self.lerp(0.7, 0.3),
+            sync_offset_s=self.lerp(0.5, 0.0),
             sync_speeds=(4.0, 11.0),
         )
         path = path[int(start / m.config.resample_m) :]

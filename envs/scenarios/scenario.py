@@ -158,7 +158,7 @@ class Scenario:
             if a.started_at is not None:
                 self.triggered_any = True
             self._write(world, a)
-            if a.finished and a.program.before != "hold" and a.started_at is not None and a.speed > 0.5:
+            if a.finished:  # it has left (onto a sidewalk, off the map)
                 world.despawn(np.array([a.slot]))
 
     def ego_arrival(self, world, ego: EgoObstacle | None) -> float:

@@ -106,10 +106,11 @@ def test_lane_change_path_shifts_smoothly():
 
 
 def test_ego_arrival_follows_the_nominal_profile():
-    assert ego_arrival_s(25.0, 0.0) == pytest.approx(5.0)  # 2 m/s^2 up to 10 m/s
-    assert ego_arrival_s(35.0, 0.0) == pytest.approx(6.0)
-    assert ego_arrival_s(20.0, 10.0) == pytest.approx(2.0)
+    # Free-road IDM towards 10 m/s at 2 m/s^2: slower than constant acceleration, never faster.
+    assert 5.0 < ego_arrival_s(25.0, 0.0) < 6.5
+    assert ego_arrival_s(20.0, 10.0) == pytest.approx(2.0)  # at cruise speed
     assert ego_arrival_s(0.0, 3.0) == 0.0
+    assert ego_arrival_s(30.0, 0.0) > ego_arrival_s(30.0, 5.0) > ego_arrival_s(30.0, 9.0)
 
 
 def test_occlusion_hides_the_jaywalker_from_the_scene_not_from_the_oracle():

@@ -10,7 +10,7 @@ import pytest
 from eval import closed_loop, closed_loop_episode
 from stopnet.errors import CheckpointError, ConfigError
 
-TINY = ["--agents", "10", "--max-steps", "12", "--no-benchmark", "--workers", "1"]
+TINY = ["--suite", "none", "--agents", "10", "--max-steps", "12", "--no-benchmark", "--workers", "1"]
 
 
 def _read(out):
@@ -86,7 +86,19 @@ def test_results_carry_nuplan_metrics_intervals_and_pairs(tmp_path, capsys):
 
 def test_an_agent_sweep_plots_collisions_vs_agents(tmp_path):
     out = tmp_path / "cl"
-    args = ["--agents", "10,20", "--max-steps", "6", "--no-benchmark", "--workers", "1", "--configs", "no_prediction"]
+    args = [
+        "--suite",
+        "none",
+        "--agents",
+        "10,20",
+        "--max-steps",
+        "6",
+        "--no-benchmark",
+        "--workers",
+        "1",
+        "--configs",
+        "no_prediction",
+    ]
     assert closed_loop.main(args + ["--out", str(out)]) == 0
     assert [r["agents"] for r in _read(out)["runs"]] == [10, 20]
     assert (out / "collisions_vs_agents.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -152,6 +164,8 @@ def test_a_crashing_episode_is_reported_and_the_others_kept(tmp_path, monkeypatc
     # Two worker processes (fork inherits the patched factory): seed 1 fails, seeds 0 and 2 finish.
     closed_loop.main(
         [
+            "--suite",
+            "none",
             "--agents",
             "10",
             "--episodes",
@@ -259,7 +273,7 @@ def test_crowd_reaction_reaches_the_env_and_the_results(tmp_path, flags, reactio
     env.reset(seed=0)
     u = env.unwrapped
     seen = u._ego_seen()  # what the crowd (and the oracle's rolled-forward copy) steps with
-    assert (seen is None) if reaction == "none" else (seen.reaction == reaction)
+    assert seen.reaction == reaction
     assert u.oracle_scene().agent_future_valid.any()
     closed_loop.main(TINY + ["--configs", "no_prediction", "--episodes", "1", *flags, "--out", str(tmp_path / "cl")])
     assert _read(tmp_path / "cl")["settings"]["crowd_reaction"] == reaction
@@ -276,7 +290,19 @@ def test_build_predictor_hands_every_predictor_the_data_config():
         assert closed_loop_episode.build_predictor(name, cfg) is p  # cached
 
 
-QUICK = ["--agents", "10", "--max-steps", "3", "--no-benchmark", "--workers", "1", "--configs", "no_prediction"]
+QUICK = [
+    "--suite",
+    "none",
+    "--agents",
+    "10",
+    "--max-steps",
+    "3",
+    "--no-benchmark",
+    "--workers",
+    "1",
+    "--configs",
+    "no_prediction",
+]
 
 
 def test_existing_results_are_never_replaced_without_resume_or_overwrite(tmp_path):
@@ -345,3 +371,53 @@ def test_log_replay_records_the_agents_it_read(tmp_path, shared_data, capsys):
     doc = _read(tmp_path / "cl")
     assert doc["runs"][0]["agents"] == n and doc["episodes"][0]["agents"] == n
     assert f"{n} logged agents" in capsys.readouterr().out
+
+
+def test_suite_runs_every_family_with_the_contract_keys(tmp_path):
+    out = tmp_path / "suite"
+    args = [
+        "--suite",
+        "hard",
+        "--agents",
+        "20",
+        "--max-steps",
+        "8",
+        "--no-benchmark",
+        "--workers",
+        "1",
+        "--episodes",
+        "1",
+        "--configs",
+        "no_prediction,occupancy+constant_velocity",
+        "--out",
+        str(out),
+    ]
+    assert closed_loop.main(args) == 0
+    doc = _read(out)
+    from envs.scenarios import SUITES
+
+    assert {e["family"] for e in doc["episodes"]} == set(SUITES["hard"])
+    assert all(e["suite"] == "hard" and e["status"] == "ok" for e in doc["episodes"])
+    for r in doc["runs"]:
+        assert r["suite"] == "hard"
+        for key in ("collision_rate_ci95", "score", "score_ci95", "gap_closed", "family_rates"):
+            assert key in r
+        assert set(r["family_rates"]) == set(SUITES["hard"])
+    # Resume keys include the family: a second run with --resume has nothing left to do.
+    assert closed_loop.main(args[:-2] + ["--out", str(out), "--resume"]) == 0
+    assert len(_read(out)["episodes"]) == len(doc["episodes"])
+
+
+@pytest.mark.parametrize(
+    "flags,match",
+    [
+        (["--suite", "nope"], "unknown suite"),
+        (["--family", "jaywalker,nope"], "unknown scenario family"),
+        (["--difficulty", "2"], "difficulty"),
+        (["--family", "jaywalker", "--scenario", "x.tfrecord"], "cannot be combined"),
+    ],
+)
+def test_unknown_suite_or_family_fails_before_any_episode(tmp_path, flags, match):
+    with pytest.raises(ConfigError, match=match):
+        closed_loop.main(flags + ["--configs", "no_prediction", "--no-benchmark", "--out", str(tmp_path / "x")])
+    assert not (tmp_path / "x" / "results.json").exists()

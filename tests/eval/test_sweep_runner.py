@@ -12,6 +12,8 @@ from eval.closed_loop_episode import EpisodeSpec
 from stopnet.errors import ConfigError
 
 SWEEP = [
+    "--suite",
+    "none",
     "--agents",
     "10",
     "--max-steps",

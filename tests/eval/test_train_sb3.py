@@ -30,6 +30,8 @@ def test_train_64_steps_then_drive_it_in_the_harness(tmp_path):
     out = tmp_path / "cl"
     closed_loop.main(
         [
+            "--suite",
+            "none",
             "--agents",
             "10",
             "--episodes",
