@@ -138,6 +138,11 @@ class StopNetCrowdEnv(gym.Env):
         self.future_steps_idx = [
             self._whole_steps(t, "data_config.future_times") for t in self.data_config.future_times
         ]
+        self.oracle_stride = max(
+            k
+            for k in range(1, max(1, int(0.2 / self.sim_dt + 1e-9)) + 1)
+            if all(i % k == 0 for i in self.future_steps_idx)
+        )
         self.warmup_steps = max(
             self.data_config.history_steps * self.record_every, int(round(c["warmup"] / self.sim_dt))
         )
@@ -344,18 +349,24 @@ class StopNetCrowdEnv(gym.Env):
         )
 
     def oracle_scene(self) -> Scene:
-        """``current_scene`` with agent_future from rolling a copy of the background forward (ego at constant velocity)."""
+        """``current_scene`` with agent_future from rolling a copy of the background forward (ego at constant velocity).
+
+        The copy is stepped ``oracle_stride`` sim steps at a time (the largest stride that divides
+        every future step and is at most 0.2 s: 2 at 10 Hz with future times every 0.6 s), which
+        halves the oracle's cost; the scripted agents of a scenario move exactly either way.
+        """
         self._require_reset("oracle_scene")
         twin = self.background.clone()
         ego_state = self._ego_state()
         v = ego_state[5:7].astype(np.float64)
         box = self._ego_box()
+        stride = self.oracle_stride
         wanted = {k: i for i, k in enumerate(self.future_steps_idx)}
         future: list[Snapshot | None] = [None] * len(wanted)
-        for k in range(1, max(self.future_steps_idx) + 1):
+        for k in range(stride, max(self.future_steps_idx) + 1, stride):
             box = box.copy()
-            box[:2] += v * self.sim_dt
-            twin.step(self.sim_dt, self._ego_seen(EgoObstacle(box, v)), spawn=False)
+            box[:2] += v * self.sim_dt * stride
+            twin.step(self.sim_dt * stride, self._ego_seen(EgoObstacle(box, v)), spawn=False)
             if k in wanted:
                 st = ego_state.copy()
                 st[:2] = box[:2]

@@ -96,6 +96,13 @@ class LogReplay:
             width=max(float(st[WIDTH]), 0.5),
         )
 
+    def expert_progress_m(self) -> float:
+        """How far [m] the logged ego drove along its logged path from the start to now (nuPlan's expert progress)."""
+        e, start = self.log.ego_index, int(self.log.current_index)
+        ok = self.log.valid[e, start : self.index + 1]
+        path = self.log.states[e, start : self.index + 1][ok][:, [X, Y]].astype(np.float64)
+        return float(arc_length(path)[-1]) if len(path) > 1 else 0.0
+
     def warm_up(self, ego: EgoObstacle, ego_id: int, ego_state: np.ndarray, how: WarmUp) -> list[Snapshot]:
         """The logged past, no warm-up steps: every ``how.record_every``-th logged step before the start
         with the logged ego where it is valid, then now with the env's ego ``ego_state``."""
@@ -146,9 +153,8 @@ class LogReplay:
         return ids[pairs[hit]]
 
     def step(self, dt: float, ego: EgoObstacle | None = None, spawn: bool = True) -> None:
-        """Show the next logged step (the log does not react to the ego)."""
-        if not self.done:
-            self.index += 1
+        """Show the logged step ``dt`` [s] later (a whole number of log steps; the log does not react to the ego)."""
+        self.index = min(self.index + max(1, int(round(dt / self.log.dt))), self.log.num_steps - 1)
         self.time += dt
 
     def clone(self) -> LogReplay:

@@ -327,6 +327,8 @@ def _run(spec: EpisodeSpec) -> dict:
         env.close()
         if rec is not None:
             rec.close()
+    expert = getattr(u.background, "expert_progress_m", None)
+    expert_progress = float(expert()) if callable(expert) else None
     collided = bool(info["collision"])
     hit = info.get("collision_with") or {}
     v = np.asarray(speeds)
@@ -353,6 +355,7 @@ def _run(spec: EpisodeSpec) -> dict:
         **nuplan_metrics.episode_metrics(ego_rec.trace(), nuplan_ttcs, collision, speed_limit),
         "scene_agents_mean": float(np.mean(scene_agents)) if scene_agents else 0.0,
         "env_agents": env_agents,
+        "expert_progress_m": expert_progress,  # log replays: the logged ego's progress, the score's reference
         "predictor_path": getattr(predictor, "path", None),  # StopNet: "fast-fp32" / "fast-bf16" / "reference"
         "predictor_latency_ms": _percentiles(pred_ms),
         "planner_latency_ms": _percentiles(plan_ms),

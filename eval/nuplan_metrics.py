@@ -597,8 +597,9 @@ def score_episodes(episodes: list[dict]) -> list[dict]:
     """Copies of the rows with the progress reference, ``ego_progress_ratio``, ``ego_is_making_progress`` and ``score``.
 
     Rows that are not "ok" or predate the nuPlan fields are returned unchanged. The reference of
-    a key (``pair_key``) is the largest progress of its oracle episodes ("oracle"), or where none
-    ran, of all its episodes ("best").
+    a key (``pair_key``) is the logged ego's progress over the same time on a log replay
+    ("expert", nuPlan's reference), else the largest progress of its oracle episodes ("oracle"),
+    or where none ran, of all its episodes ("best").
     """
     scored = [e for e in episodes if e.get("status") == "ok" and "ego_progress_along_route_m" in e]
     oracle: dict[tuple, float] = {}
@@ -614,7 +615,10 @@ def score_episodes(episodes: list[dict]) -> list[dict]:
             out.append(e)
             continue
         k = pair_key(e)
-        ref, kind = (oracle[k], "oracle") if k in oracle else (best[k], "best")
+        if e.get("expert_progress_m") is not None:  # a log replay: the logged ego is the reference
+            ref, kind = float(e["expert_progress_m"]), "expert"
+        else:
+            ref, kind = (oracle[k], "oracle") if k in oracle else (best[k], "best")
         ratio = float(np.clip(float(e["ego_progress_along_route_m"]) / max(ref, PROGRESS_MIN_REFERENCE_M), 0.0, 1.0))
         row = {
             **e,

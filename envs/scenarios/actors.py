@@ -1,14 +1,13 @@
-"""Scripted agents of a scenario family: a path, a speed program, and a trigger tied to the ego.
+"""Scripted agents of a scenario family: a path and a speed program on a fixed clock.
 
 An ``Actor`` occupies one slot of the crowd (``CrowdWorld.scripted``) and is moved here instead of
 by the crowd's models: along its path polyline at a speed that follows its program. Before its
-trigger it holds still, cruises at a set speed, or *syncs* (adjusts its speed, within limits, so
-that it reaches its meeting point when the ego reaches the scenario's conflict point). Its trigger
-fires when the ego's arrival time at the conflict drops to ``Program.trigger_eta`` (the ego's own
-speed decides when); then it starts a fixed schedule of target speeds and optionally a lateral
-shift of its path (a lane change), and from then on it ignores the ego and everyone else: the
-threat is real. The crowd still sees it
-(vehicles brake for it, pedestrians step around it).
+trigger it holds still or cruises; at its trigger time it starts a fixed schedule of target speeds
+and optionally a lateral shift of its path (a lane change). The trigger times are set when the
+episode starts, from the arrival time of a *nominal* ego at the conflict point (``ego_arrival_s``):
+the actors never react to the ego or to anyone else, so the threat is real and the future is a
+function of time alone (the oracle's rolled-forward copy sees exactly what will happen). The crowd
+still sees the actors (vehicles brake for them, pedestrians step around them).
 
 World frame, metres, seconds. P path points.
 """
@@ -86,45 +85,43 @@ def pose_on(path: np.ndarray, cum: np.ndarray, s: float) -> tuple[np.ndarray, fl
 
 @dataclass
 class Program:
-    """What an actor does, before and after the trigger.
+    """What an actor does, before and after its trigger.
 
     Attributes:
-        before: "hold" (stand), "cruise" (keep ``speed``), or "sync" (tune the speed, within
-            ``sync_speeds`` and ``accel``, to reach ``meet_s`` along the path ``sync_offset_s`` after
-            the ego reaches the scenario's conflict; it stops syncing at the trigger).
+        before: "hold" (stand) or "cruise" (keep the speed it starts with).
         after: [(t [s] after the trigger, target speed [m/s])], each target held until the next,
             reached under ``accel`` / ``brake``.
-        trigger_eta: the trigger fires when the ego's arrival time at the conflict is at most
-            this [s] (``ego_arrival_s``; -inf: never, the actor only does ``before``).
+        lead_s: the trigger fires this long before a nominal ego reaches the conflict [s]
+            (``Scenario.before_warm_up`` turns it into ``trigger_at``); None: never.
         trigger_s: ... or when the actor reaches this arc length of its path [m] (a cyclist
-            swerving round a stopped car does so when it gets there, whatever the ego does).
-        shift_m, shift_over_m: at the start of ``after``, move the path sideways by ``shift_m``
-            (+ left) over ``shift_over_m`` metres (a lane change or a swerve); 0 = none.
+            swerving round a stopped car does so when it gets there).
+        shift_m, shift_over_m: at the trigger, move the path sideways by ``shift_m`` (+ left)
+            over ``shift_over_m`` metres (a lane change or a swerve); 0 = none.
         accel, brake: speed change limits [m/s^2] (positive).
-        meet_s: arc length along the path where a "sync" actor meets the ego [m].
-        sync_offset_s: arrival at ``meet_s`` this long after the ego's at the conflict [s].
-        sync_speeds: (lowest, highest) speed a "sync" actor may use [m/s].
-        sync_after: keep syncing after the trigger (within ``sync_speeds``, ``after`` then only
-            starts it) until the ego is ``commit_eta`` [s] from the conflict; then hold the speed.
-        commit_eta: see ``sync_after`` [s].
         occludable: hidden from the ego's observations while a vehicle box stands in the line of
             sight (``envs.scenarios.scenario.Scenario.hidden``).
+        trigger_at: sim time [s] of the trigger (set at the start of the episode).
     """
 
     before: str = "hold"
     after: list[tuple[float, float]] = field(default_factory=list)
-    trigger_eta: float = -np.inf
+    lead_s: float | None = None
     trigger_s: float = np.inf
     shift_m: float = 0.0
     shift_over_m: float = 10.0
     accel: float = 2.0
     brake: float = 4.0
-    meet_s: float = 0.0
-    sync_offset_s: float = 0.0
-    sync_speeds: tuple[float, float] = (4.0, 14.0)
-    sync_after: bool = False
-    commit_eta: float = 1.5
     occludable: bool = False
+    trigger_at: float = np.inf
+
+
+def go_time_s(distance_m: float, speed: float, accel: float) -> float:
+    """Seconds to cover ``distance_m`` from standstill, accelerating at ``accel`` [m/s^2] up to ``speed`` [m/s]."""
+    t_up = speed / accel
+    d_up = 0.5 * accel * t_up**2
+    if distance_m <= d_up:
+        return float(np.sqrt(2 * max(distance_m, 0.0) / accel))
+    return float(t_up + (distance_m - d_up) / speed)
 
 
 @dataclass
@@ -158,40 +155,22 @@ class Actor:
     def pose(self) -> tuple[np.ndarray, float]:
         return pose_on(self.path, self.cum, self.s)
 
-    def target_speed(self, now: float, ego_arrival: float) -> float:
-        """The speed [m/s] the program asks for at sim time ``now`` [s], the ego ``ego_arrival`` [s] from the conflict."""
+    def target_speed(self, now: float) -> float:
+        """The speed [m/s] the program asks for at sim time ``now`` [s] (starting the schedule at the trigger)."""
         p = self.program
-        if self.started_at is None and (ego_arrival <= p.trigger_eta or self.s >= p.trigger_s):
+        if self.started_at is None and (now >= p.trigger_at - 1e-9 or self.s >= p.trigger_s):
             self.started_at = now
             if p.shift_m:
                 self.path = shifted(self.path, self.cum, self.s, p.shift_m, p.shift_over_m)
                 self.cum = arc_length(self.path)
                 self.s = 0.0
-        if self.started_at is not None and p.sync_after:
-            if ego_arrival <= p.commit_eta or self.s >= p.meet_s - 0.5:
-                p.sync_after = False  # committed: hold the speed from here on
-                return self.speed
-            return self._sync_speed(ego_arrival)
-        if self.started_at is not None:
-            target = self.speed
-            for t_k, v_k in p.after:
-                if now - self.started_at >= t_k - 1e-9:
-                    target = v_k
-            return target
-        if p.before == "hold":
-            return 0.0
-        if p.before == "cruise":
-            return self.speed
-        return self._sync_speed(ego_arrival)
-
-    def _sync_speed(self, ego_arrival: float) -> float:
-        """The speed that reaches ``meet_s`` when the ego reaches the conflict (+ the offset), within the limits."""
-        p = self.program
-        remaining = p.meet_s - self.s
-        if remaining <= 0.5:
-            return self.speed
-        lo, hi = p.sync_speeds
-        return float(np.clip(remaining / max(ego_arrival + p.sync_offset_s, 0.1), lo, hi))
+        if self.started_at is None:
+            return 0.0 if p.before == "hold" else self.speed
+        target = self.speed
+        for t_k, v_k in p.after:
+            if now - self.started_at >= t_k - 1e-9:
+                target = v_k
+        return target
 
     def advance(self, dt: float, target: float) -> None:
         """Move along the path for ``dt`` [s], the speed stepping towards ``target`` within the limits."""

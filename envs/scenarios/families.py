@@ -4,15 +4,16 @@ Each family places its actors in the road frame of ``envs.scenarios.scenario`` (
 ego's direction from the intersection centre, ``lat`` to its right; the approach road runs from
 along -70 to -10, the stop line is at -15.5, the near crosswalk at -12, the far one at +12, lanes
 are 3.5 m wide, the sidewalk walking line is 8.5 m from the road centre). ``difficulty`` in [0, 1]
-moves the trigger later (the ego closer) or the actors faster. Which future is not a straight
-line (what constant velocity cannot see coming) is said per family.
+moves the trigger later (the nominal ego closer) or the actors faster. Every actor runs on a
+fixed clock set from a nominal ego's arrival (``envs.scenarios.actors``); which future is not a
+straight line (what constant velocity cannot see coming) is said per family.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from envs.scenarios.actors import Program
+from envs.scenarios.actors import Program, go_time_s
 from envs.scenarios.scenario import CYC, PED, VEH, RoadFrame, Scenario
 
 LANE_W = 3.5  # [m]
@@ -30,7 +31,7 @@ def oncoming_lat(k: int) -> float:
 
 
 class Jaywalker(Scenario):
-    """A pedestrian steps out from between vehicles stopped in the curb lane, across the ego's lane.
+    """A pedestrian runs out from between vehicles stopped in the curb lane, across the ego's lane.
 
     The ego drives the inner lane; the pedestrian stands hidden between two stopped vehicles
     (occluded from the ego until it is close or the pedestrian steps out) and starts from
@@ -47,10 +48,9 @@ class Jaywalker(Scenario):
         along = -30.0 + rng.uniform(-2, 2)
         for a in (-12.0, -5.8, 4.6, 10.8):  # stopped vehicles in the curb lane, a gap at the pedestrian
             self.add_actor(world, VEH, f.xy([along + a, along + a + 0.1], [lane_lat(1)] * 2), Program("hold"))
-        trigger = self.lerp(2.2, 1.0)
         speed = rng.uniform(2.2, 2.8)  # running out
         path = f.xy([along, along], [lane_lat(1) - 0.6, -WALK])
-        prog = Program("hold", [(0.0, speed)], trigger_eta=trigger, accel=3.0, occludable=True)
+        prog = Program("hold", [(0.0, speed)], lead_s=self.lerp(2.0, 1.0), accel=3.0, occludable=True)
         self.add_actor(world, PED, path, prog)
         return f.xy(along, lane_lat(0))
 
@@ -69,13 +69,12 @@ class PedestrianGroup(Scenario):
 
     def build(self, world, f: RoadFrame, rng):
         n = int(rng.integers(3, 6))
-        trigger = self.lerp(2.6, 1.2)
+        lead = self.lerp(2.4, 1.2)
         for _ in range(n):
             a0 = -12.0 + rng.uniform(-1.2, 1.2)
             lat0 = 7.4 + rng.uniform(0.0, 1.6)
-            speed = rng.uniform(1.6, 2.2)
             path = f.xy([a0, a0 + rng.uniform(-0.5, 0.5)], [lat0, -WALK])
-            prog = Program("hold", [(0.0, speed)], trigger_eta=trigger - rng.uniform(0.0, 0.5), accel=2.5)
+            prog = Program("hold", [(0.0, rng.uniform(1.6, 2.2))], lead_s=lead - rng.uniform(0.0, 0.5), accel=2.5)
             self.add_actor(world, PED, path, prog)
         return f.xy(-12.0, lane_lat(1))
 
@@ -84,7 +83,7 @@ class RightTurnCrosswalk(Scenario):
     """The ego turns right on a fresh green; the exit crosswalk still holds pedestrians.
 
     Two stragglers finish crossing slowly (straight lines), and a jogger on the sidewalk beside the
-    ego turns onto the crosswalk at the corner (a right hook): constant velocity sees it walking
+    ego turns onto the crosswalk at the corner (a right hook): constant velocity sees it running
     parallel to the ego until it turns.
     """
 
@@ -102,15 +101,13 @@ class RightTurnCrosswalk(Scenario):
             lat = 12.0 + rng.uniform(-0.8, 0.8)
             path = f.xy([start, end, end], [lat, lat, 30.0])  # across, then away along the sidewalk
             self.add_actor(world, PED, path, Program("cruise"), speed=rng.uniform(0.6, 1.0))
-        jog = rng.uniform(1.9, 2.4) + 0.5 * self.difficulty
-        back = rng.uniform(14.0, 22.0)
-        path = f.xy([-8.5 - back, -8.5, -8.5, WALK + 2.0], [WALK, WALK, 12.0, 12.0])
-        conflict_along = -lane_lat(1)
-        meet = back + 3.5 + (conflict_along + 8.5)
-        trigger = self.lerp(4.0, 2.5)
-        prog = Program("sync", [(0.0, jog)], trigger_eta=trigger, meet_s=meet, sync_speeds=(1.2, 2.6))
-        self.add_actor(world, PED, path, prog, speed=1.6)
-        return f.xy(conflict_along, 12.0)
+        jog = rng.uniform(2.4, 3.0) + 0.6 * self.difficulty
+        conflict = f.xy(-lane_lat(1), 12.0)
+        path = f.xy([-60.0, -8.5, -8.5, WALK + 2.0], [WALK, WALK, 12.0, 12.0])
+        meet = 51.5 + 3.5 + (8.5 - lane_lat(1))  # the path's arc length at the conflict
+        at = self.arrival_at(conflict) + self.lerp(0.6, 0.0)
+        self.add_actor(world, PED, path, Program("cruise"), speed=jog, s=meet - jog * at)
+        return conflict
 
 
 class UnprotectedLeft(Scenario):
@@ -125,15 +122,13 @@ class UnprotectedLeft(Scenario):
     green_lead_s = 4.0
 
     def build(self, world, f: RoadFrame, rng):
-        k = int(rng.integers(2))
-        lat = oncoming_lat(k)
+        lat = oncoming_lat(int(rng.integers(2)))
         r = 10.0 + lane_lat(0)  # the ego's left arc: centre (-10, -10) in the road frame, this radius
         conflict_along = -10.0 + np.sqrt(r * r - (lat + 10.0) ** 2)
         start = 18.5 + rng.uniform(0.0, 2.0)
         accel = self.lerp(2.5, 3.5)
-        dist = start - conflict_along
-        travel = np.sqrt(2 * dist / accel)
-        prog = Program("hold", [(0.0, 13.0)], trigger_eta=travel + self.lerp(0.6, 0.1), accel=accel)
+        lead = go_time_s(start - conflict_along, 13.0, accel) + self.lerp(0.6, 0.0)
+        prog = Program("hold", [(0.0, 13.0)], lead_s=lead, accel=accel)
         self.add_actor(world, VEH, f.xy([start, -70.0], [lat, lat]), prog)
         return f.xy(conflict_along, lat)
 
@@ -141,37 +136,21 @@ class UnprotectedLeft(Scenario):
 class RedLightRunner(Scenario):
     """A vehicle on the crossing road pulls away from a halt mid-block and drives through its red.
 
-    It crosses the ego's lane inside the box at full speed, never slowing for its light (the
-    approach speed against a red is the cue once it moves; before, constant velocity sees it
-    stand).
+    It crosses the ego's lane inside the box at full speed, never slowing for its light (its speed
+    against a red is the cue once it moves; before, constant velocity sees it stand).
     """
 
     name = "red_light_runner"
     green_lead_s = 4.0
 
     def build(self, world, f: RoadFrame, rng):
-        from_left = rng.random() < 0.5
-        k = int(rng.integers(2))
-        # Crossing traffic from the ego's left drives towards +lat; its lanes lie at along = -(k + .5) w.
-        side = 1.0 if from_left else -1.0
-        along = -side * lane_lat(k)
+        side = 1.0 if rng.random() < 0.5 else -1.0  # from the ego's left (towards +lat) or right
+        along = -side * lane_lat(int(rng.integers(2)))  # its lane: crossing traffic keeps to its right
         start = rng.uniform(36.0, 44.0)
         ego_lat = lane_lat(self.lane)
-        dist = start + side * ego_lat
         v, accel = 12.5, 3.0
-        t_up = v / accel
-        travel = t_up + (dist - 0.5 * accel * t_up**2) / v
-        prog = Program(
-            "hold",
-            [(0.0, v)],
-            trigger_eta=travel,
-            accel=accel,
-            sync_after=True,
-            commit_eta=self.lerp(2.0, 1.2),
-            meet_s=dist,
-            sync_offset_s=self.lerp(0.4, 0.0),
-            sync_speeds=(9.0, 15.0),
-        )
+        lead = go_time_s(start + side * ego_lat, v, accel) + self.lerp(0.4, 0.0)
+        prog = Program("hold", [(0.0, v)], lead_s=lead, accel=accel)
         self.add_actor(world, VEH, f.xy([along, along], np.array([-start, 70.0]) * side), prog)
         return f.xy(along, ego_lat)
 
@@ -189,25 +168,25 @@ class CutIn(Scenario):
     def build(self, world, f: RoadFrame, rng):
         other = 1 - self.lane
         merge_along = -28.0 + rng.uniform(-3, 3)
+        conflict = f.xy(merge_along, lane_lat(self.lane))
         speed = rng.uniform(2.5, 4.0)
         over = 8.0
-        start = merge_along - over - speed * self.nominal_arrival(merge_along)
-        shift = lane_lat(other) - lane_lat(self.lane)  # + = to the left of travel, towards the centre line
-        path = f.xy([start, 60.0], [lane_lat(other)] * 2)
+        lead = self.lerp(2.4, 1.4)
+        start = merge_along - over - speed * (self.arrival_at(conflict) - lead)
         prog = Program(
             "cruise",
             [(0.0, speed), (over / speed, 0.0), (over / speed + 1.0, 6.0)],
-            trigger_eta=self.lerp(2.4, 1.4),
-            shift_m=shift,
+            lead_s=lead,
+            shift_m=lane_lat(other) - lane_lat(self.lane),  # + = to the left of travel
             shift_over_m=over,
             brake=3.0,
         )
-        self.add_actor(world, VEH, path, prog, speed=speed)
-        return f.xy(merge_along, lane_lat(self.lane))
+        self.add_actor(world, VEH, f.xy([start, 60.0], [lane_lat(other)] * 2), prog, speed=speed)
+        return conflict
 
 
 class CyclistMerge(Scenario):
-    """A cyclist in the curb lane swerves into the ego's lane around a vehicle stopped ahead of it.
+    """A cyclist in the curb lane swerves into the ego's lane round a vehicle stopped ahead of it.
 
     The stopped vehicle is the cue; the swerve starts at the trigger (constant velocity keeps the
     cyclist in its lane).
@@ -221,22 +200,21 @@ class CyclistMerge(Scenario):
 
     def build(self, world, f: RoadFrame, rng):
         merge_along = -32.0 + rng.uniform(-3, 3)
-        car = merge_along + 4.0
-        self.add_actor(world, VEH, f.xy([car, car + 0.1], [lane_lat(1)] * 2), Program("hold"))
-        speed = rng.uniform(4.0, 5.5)
+        self.add_actor(world, VEH, f.xy([merge_along + 3.0, merge_along + 3.1], [lane_lat(1)] * 2), Program("hold"))
+        conflict = f.xy(merge_along, lane_lat(0))
+        speed = rng.uniform(4.5, 6.0)
         over = 6.0
-        start = merge_along - over - speed * self.nominal_arrival(merge_along)
-        path = f.xy([start, 60.0], [lane_lat(1) + 0.5] * 2)
+        lead = self.lerp(1.8, 0.8)
+        start = merge_along - over - speed * (self.arrival_at(conflict) - lead)
         prog = Program(
             "cruise",
             [(0.0, speed)],
-            trigger_eta=self.lerp(2.4, 1.4),
-            trigger_s=car - 4.5 - over - start,  # it swerves round the car in any case
+            lead_s=lead,
             shift_m=lane_lat(1) + 0.5 - lane_lat(0),
             shift_over_m=over,
         )
-        self.add_actor(world, CYC, path, prog, speed=speed)
-        return f.xy(merge_along, lane_lat(0))
+        self.add_actor(world, CYC, f.xy([start, 60.0], [lane_lat(1) + 0.5] * 2), prog, speed=speed)
+        return conflict
 
 
 class CrowdDispersal(Scenario):
@@ -251,7 +229,6 @@ class CrowdDispersal(Scenario):
 
     def build(self, world, f: RoadFrame, rng):
         n = int(rng.integers(10, 16))
-        ego_lat = lane_lat(self.lane)
         for _ in range(n):
             along = 12.0 + rng.uniform(-1.3, 1.3)
             lat0 = rng.uniform(-WALK + 1, WALK - 1)
@@ -262,19 +239,19 @@ class CrowdDispersal(Scenario):
             else:
                 path = f.xy([along, along], [lat0, to])
             self.add_actor(world, PED, path, Program("cruise"), speed=rng.uniform(0.8, 1.4))
-        trigger = self.lerp(3.6, 2.4)
+        lead = self.lerp(3.6, 2.4)
         for side in (1.0, -1.0):
             path = f.xy([12.5 + rng.uniform(-0.5, 0.5)] * 2, [side * (WALK + 0.5), -side * (WALK + 1)])
-            prog = Program("hold", [(0.0, rng.uniform(2.2, 2.8))], trigger_eta=trigger - (side < 0) * 0.6, accel=3.0)
+            prog = Program("hold", [(0.0, rng.uniform(2.2, 2.8))], lead_s=lead - (side < 0) * 0.6, accel=3.0)
             self.add_actor(world, PED, path, prog)
-        return f.xy(12.0, ego_lat)
+        return f.xy(12.0, lane_lat(self.lane))
 
 
 class LeftTurnAcross(Scenario):
-    """An oncoming vehicle turns left across the ego's path as the ego goes straight on green.
+    """An oncoming vehicle waiting in the inner lane turns left across the ego's path as it comes.
 
-    It slows in the inner lane as it comes (the cue) and turns at the box: constant velocity
-    extrapolates it straight down its own lane, past the ego.
+    It stands at its stop line on green (yielding, the cue) and pulls away into its turn as the
+    ego arrives: constant velocity predicts it stays.
     """
 
     name = "left_turn_across"
@@ -283,7 +260,6 @@ class LeftTurnAcross(Scenario):
     def build(self, world, f: RoadFrame, rng):
         m = world.map
         opposite = (self.arm + 2) % 4
-        # Its route: the road into the box from the far side, its left connector, the exit to the ego's right.
         far = m.centers[self.intersection] + f.u * m.config.block_m
         nb = int(np.argmin(np.hypot(*(m.centers - far).T)))
         if np.hypot(*(m.centers[nb] - far)) < 1.0:
@@ -295,21 +271,11 @@ class LeftTurnAcross(Scenario):
         ego_line = f.xy(np.linspace(-10, 10, 81), np.full(81, lane_lat(self.lane)))
         d = np.hypot(*(path[:, None] - ego_line[None]).transpose(2, 0, 1))
         i, j = np.unravel_index(np.argmin(d), d.shape)
-        start = 2.0
-        meet = float(np.r_[0.0, np.cumsum(np.hypot(*np.diff(path[: i + 1], axis=0).T))][-1]) - start
-        prog = Program(
-            "sync",
-            [(0.0, 7.0)],
-            trigger_eta=3.0,
-            accel=2.5,
-            sync_after=True,
-            commit_eta=self.lerp(1.6, 0.8),
-            meet_s=meet,
-            sync_offset_s=self.lerp(0.5, 0.0),
-            sync_speeds=(4.0, 11.0),
-        )
-        path = path[int(start / m.config.resample_m) :]
-        self.add_actor(world, VEH, path, prog, speed=9.0)
+        cum = np.r_[0.0, np.cumsum(np.hypot(*np.diff(path, axis=0).T))]
+        start = float(m.seg_stop_s[approach]) - 2.6  # its front at the stop line
+        v, accel = 7.0, self.lerp(2.0, 2.8)
+        lead = go_time_s(float(cum[i]) - start, v, accel) + self.lerp(0.5, 0.0)
+        self.add_actor(world, VEH, path, Program("hold", [(0.0, v)], lead_s=lead, accel=accel), s=start)
         return ego_line[j]
 
 

@@ -5,9 +5,9 @@ agent count and keeps its reaction to the ego, while the family's actors (``envs
 are moved by the scenario. The world calls four hooks:
 
     ego_start(world, rng, goal)  -> EgoStart   the route through the encounter, the actors placed
-    before_warm_up(world, how)                 lights timed for the ego's nominal arrival
+    before_warm_up(world, how)                 triggers and the ego's light timed for its nominal arrival
     after_warm_up(world)                       crowd vehicles cleared from the ego's way ahead
-    step(world, dt, ego)                       the ego's arrival time, the actors moved
+    step(world, dt, ego)                       the actors moved (on their clock, not by the ego)
 
 Geometry is written in an intersection's *road frame*: ``along`` [m] in the ego's direction of
 travel from the intersection centre (negative before it), ``lat`` [m] to the ego's right. A
@@ -31,6 +31,7 @@ from stopnet.types import AgentType
 VEH, PED, CYC = int(AgentType.VEHICLE), int(AgentType.PEDESTRIAN), int(AgentType.CYCLIST)
 ACTOR_SIZE = {VEH: (4.6, 1.9), CYC: (1.8, 0.7), PED: (0.5, 0.5)}  # (length, width) [m]
 WARM_UP_S = 3.0  # [s] the env's default warm-up, for placing actors (triggers and syncs absorb the rest)
+RIGHT_TURN_RADIUS_M = 6.5  # [m] the ego's right turn (see _wide_right_turn)
 GOAL_PAST_BOX_M = 10.0  # [m] the goal lies this far past the intersection box on the exit road
 
 
@@ -80,11 +81,8 @@ class Scenario:
         self.lane = 1
         self._route = np.zeros((0, 2))
         self._cum = np.zeros(1)
-        self._route_idx = 0
-        self._ego_s = 0.0
         self._start_time = 0.0
         self._ego_xy: np.ndarray | None = None
-        self.triggered_any = False
 
     # ------------------------------------------------------------------ to override
     def choose_lane(self, rng: np.random.Generator) -> int:
@@ -95,9 +93,9 @@ class Scenario:
         """Place the actors (``add_actor``); return the conflict point, world xy [2], on the ego's route."""
         raise NotImplementedError
 
-    def nominal_arrival(self, along: float) -> float:
-        """Seconds from now (the start of the warm-up) until a nominal ego reaches road-frame ``along`` [m] (straight on)."""
-        return WARM_UP_S + ego_arrival_s(along - self.start_along, 0.0)
+    def arrival_at(self, xy: np.ndarray) -> float:
+        """Seconds from the start of the warm-up until a nominal ego reaches the route point nearest ``xy`` [2]."""
+        return WARM_UP_S + ego_arrival_s(_arc_of(self._route, np.asarray(xy, np.float64)), 0.0)
 
     def lerp(self, easy: float, hard: float) -> float:
         """``easy`` at difficulty 0, ``hard`` at 1."""
@@ -115,6 +113,8 @@ class Scenario:
         start_xy = frame.xy(self.start_along, (self.lane + 0.5) * m.config.lane_width_m)
         s0 = float(np.clip(_arc_of(m.route_polyline([approach]), start_xy), 1.0, m.seg_len[approach] - 20.0))
         route, stops = route_geometry(m, segs, s0)
+        if self.turn == "right":
+            route = _wide_right_turn(route, frame, (self.lane + 0.5) * m.config.lane_width_m)
         self._route, self._cum = route, arc_length(route)
         conflict = self.build(world, frame, rng)
         self.conflict_s = _arc_of(route, conflict)
@@ -124,9 +124,13 @@ class Scenario:
         return EgoStart(0, xy[0], float(h[0]), 0.0, route, stops, goal, network=m.network)
 
     def before_warm_up(self, world, how: WarmUp) -> None:
-        """Time the ego's light: green ``green_lead_s`` before its nominal arrival at the conflict."""
+        """Set the triggers (``Program.lead_s`` before the nominal ego's arrival at the conflict) and
+        the ego's light (green ``green_lead_s`` before it)."""
         self._start_time = world.time + how.steps * how.dt
         arrival = self._start_time + ego_arrival_s(self.conflict_s, 0.0)
+        for a in self.actors:
+            if a.program.lead_s is not None:
+                a.program.trigger_at = arrival - a.program.lead_s
         cfg = world.config.lights
         axis = 0 if abs(ARMS[self.arm][0]) > 0.5 else 1
         half = cfg.green_s + cfg.yellow_s + cfg.walk_s
@@ -149,28 +153,16 @@ class Scenario:
         world.despawn(live[hit])
 
     def step(self, world, dt: float, ego: EgoObstacle | None) -> None:
-        """Move the actors by ``dt`` [s] after the crowd has moved (the ego's arrival decides their triggers)."""
-        arrival = self.ego_arrival(world, ego)
+        """Move the actors by ``dt`` [s] after the crowd has moved (``ego`` is only where occlusion looks from)."""
+        if ego is not None:
+            self._ego_xy = np.asarray(ego.box[:2], np.float64)
         for a in self.actors:
             if not world.alive[a.slot]:
                 continue
-            a.advance(dt, a.target_speed(world.time, arrival))
-            if a.started_at is not None:
-                self.triggered_any = True
+            a.advance(dt, a.target_speed(world.time))
             self._write(world, a)
             if a.finished:  # it has left (onto a sidewalk, off the map)
                 world.despawn(np.array([a.slot]))
-
-    def ego_arrival(self, world, ego: EgoObstacle | None) -> float:
-        """The ego's nominal time [s] to the conflict point from where it is now (warm-up time included)."""
-        if ego is not None:
-            self._ego_xy = np.asarray(ego.box[:2], np.float64)
-            self._project(self._ego_xy)
-            speed = float(np.hypot(*ego.velocity))
-        else:
-            speed = 0.0
-        wait = max(self._start_time - world.time, 0.0)
-        return wait + ego_arrival_s(self.conflict_s - self._ego_s, speed)
 
     def hidden(self, world) -> np.ndarray:
         """int64 [h] slots of occludable actors that a vehicle box hides from the ego now."""
@@ -188,10 +180,13 @@ class Scenario:
         return np.asarray(out, np.int64)
 
     # ------------------------------------------------------------------ helpers for families
-    def add_actor(self, world, kind: int, path: np.ndarray, program: Program, speed: float = 0.0) -> Actor:
-        """A scripted agent of ``kind`` at the start of ``path`` (world [P, 2]) doing ``program``."""
+    def add_actor(
+        self, world, kind: int, path: np.ndarray, program: Program, speed: float = 0.0, s: float = 0.0
+    ) -> Actor:
+        """A scripted agent of ``kind`` at arc length ``s`` [m] of ``path`` (world [P, 2]) doing ``program``."""
         slot = int(world.new_scripted_slot(kind, *ACTOR_SIZE[kind]))
         actor = Actor(slot, path, program, speed=speed)
+        actor.s = float(np.clip(s, 0.0, actor.cum[-1]))
         self.actors.append(actor)
         self._write(world, actor)
         return actor
@@ -201,18 +196,6 @@ class Scenario:
         k = a.slot
         world.pos[k], world.heading[k] = xy, h
         world.vel[k] = a.speed * np.array([np.cos(h), np.sin(h)])
-
-    def _project(self, xy: np.ndarray) -> None:
-        lo = max(0, self._route_idx - 10)
-        hi = min(len(self._route) - 1, self._route_idx + 60)
-        p0, p1 = self._route[lo:hi], self._route[lo + 1 : hi + 1]
-        if len(p0) == 0:
-            return
-        d = p1 - p0
-        t = np.clip(((xy - p0) * d).sum(-1) / np.maximum((d * d).sum(-1), 1e-12), 0.0, 1.0)
-        k = int(np.argmin(np.hypot(*(xy - (p0 + t[:, None] * d)).T)))
-        self._route_idx = lo + k
-        self._ego_s = float(self._cum[lo + k] + t[k] * np.hypot(*d[k]))
 
     def _pick_approach(self, m: UrbanMap, rng: np.random.Generator) -> tuple[int, int, list[int]]:
         """(intersection, arm the ego arrives on, route segments) with a full-length road before the box."""
@@ -236,6 +219,25 @@ class Scenario:
         """Road-frame (along, lat) where the ego's route leaves the box."""
         b, off = m.config.box_m, (self.lane + 0.5) * m.config.lane_width_m
         return {"straight": (b, off), "right": (-off, b), "left": (off, -b)}[self.turn]
+
+
+def _wide_right_turn(route: np.ndarray, f: RoadFrame, lat: float, radius: float = RIGHT_TURN_RADIUS_M) -> np.ndarray:
+    """The route with its right turn at the box redrawn as an arc of ``radius`` [m] from lane offset ``lat`` [m] to the same.
+
+    The map's curb-lane right turn (radius 4.75 m) is tighter than the ego can steer
+    (highway-env's bicycle at 45 degrees and a 4.8 m length turns no tighter than about 5.4 m),
+    so the ego's route starts its turn a little before the box and ends it a little after it,
+    as drivers do; the crowd keeps the map's connector.
+    """
+    rel = route - f.center
+    along, side = rel @ f.u, rel @ f.r
+    a0, s1 = -lat - radius, lat + radius  # the arc's start (along) and end (lat) in the road frame
+    before = (along <= a0) & (np.abs(side - lat) < 0.5)
+    after = (side >= s1) & (np.abs(along + lat) < 0.5)
+    phi = np.linspace(0.0, np.pi / 2, 24)
+    arc = f.xy(a0 + radius * np.sin(phi), lat + radius * (1 - np.cos(phi)))
+    first_after = int(np.argmax(after))
+    return np.vstack([route[: int(np.flatnonzero(before)[-1]) + 1], arc, route[first_after:]])
 
 
 def _arc_of(line: np.ndarray, xy: np.ndarray) -> float:

@@ -8,7 +8,7 @@ import pytest
 
 import envs  # noqa: F401  (registers StopNetCrowd-v0)
 from envs.scenarios import FAMILIES, SUITES, make_scenario, suite_families
-from envs.scenarios.actors import Actor, Program, ego_arrival_s, shifted
+from envs.scenarios.actors import Actor, Program, ego_arrival_s, go_time_s, shifted
 from envs.scenarios.scenario import _segment_hits_boxes
 from envs.urban_map import SEG_LEFT, MapConfig, build_map
 from stopnet.errors import ConfigError
@@ -71,30 +71,43 @@ def test_hold_actors_stand_still_and_triggered_ones_ignore_the_ego():
     env = _env("jaywalker", crowd_reaction="all")
     env.reset(seed=1)
     w, sc = env.background, env.background.scenario
-    parked = [a for a in sc.actors if a.program.trigger_eta == -np.inf]
+    parked = [a for a in sc.actors if a.program.lead_s is None]
     assert len(parked) == 4
     before = w.pos[[a.slot for a in parked]].copy()
-    walker = next(a for a in sc.actors if a.program.trigger_eta > -np.inf)
-    for _ in range(60):  # full throttle: the ego comes close, the pedestrian steps out
-        env.step(np.array([1.0, 0.0], np.float32))
-        if env.crashed:
-            break
+    walker = next(a for a in sc.actors if a.program.lead_s is not None)
+    for _ in range(90):  # the ego stands; the pedestrian runs out on its clock all the same
+        env.step(np.zeros(2, np.float32))
     np.testing.assert_allclose(w.pos[[a.slot for a in parked]], before)
-    assert walker.started_at is not None and walker.s > 0.5
+    assert walker.started_at is not None
 
 
-def test_actor_program_trigger_schedule_and_sync():
+def test_actor_program_trigger_and_schedule():
     path = np.array([[0.0, 0.0], [100.0, 0.0]])
-    a = Actor(0, path, Program("hold", [(0.0, 5.0), (2.0, 1.0)], trigger_eta=2.0, accel=100.0, brake=100.0))
-    assert a.target_speed(0.0, ego_arrival=5.0) == 0.0 and a.started_at is None
-    assert a.target_speed(1.0, ego_arrival=1.9) == 5.0 and a.started_at == 1.0
-    assert a.target_speed(3.0, ego_arrival=9.0) == 1.0  # the schedule runs on, whatever the ego does
-    sync = Actor(0, path, Program("sync", meet_s=40.0, sync_speeds=(1.0, 20.0)))
-    assert sync.target_speed(0.0, ego_arrival=4.0) == pytest.approx(10.0)
+    a = Actor(0, path, Program("hold", [(0.0, 5.0), (2.0, 1.0)], accel=100.0, brake=100.0, trigger_at=1.0))
+    assert a.target_speed(0.5) == 0.0 and a.started_at is None
+    assert a.target_speed(1.0) == 5.0 and a.started_at == 1.0
+    assert a.target_speed(3.0) == 1.0  # the schedule runs on its own clock
     cruise = Actor(0, path, Program("cruise", trigger_s=10.0), speed=3.0)
+    assert cruise.target_speed(0.0) == 3.0 and cruise.started_at is None
     cruise.s = 10.5
-    cruise.target_speed(0.0, ego_arrival=99.0)
+    cruise.target_speed(0.0)
     assert cruise.started_at == 0.0  # reached its trigger point
+    assert go_time_s(8.0, 10.0, 4.0) == pytest.approx(2.0)
+    assert go_time_s(32.5, 10.0, 4.0) == pytest.approx(2.5 + 20.0 / 10.0)
+
+
+def test_the_actors_never_depend_on_the_ego():
+    """The same seed, two different egos: every actor is where it was (the oracle's future is exact)."""
+    tracks = []
+    for throttle in (0.0, 1.0):
+        env = _env("left_turn_across", crowd_reaction="none")
+        env.reset(seed=7)
+        w = env.background
+        slots = [a.slot for a in w.scenario.actors]
+        for _ in range(60):
+            env.step(np.array([throttle, 0.0], np.float32))
+        tracks.append(w.pos[slots].copy())
+    np.testing.assert_array_equal(tracks[0], tracks[1])
 
 
 def test_lane_change_path_shifts_smoothly():
@@ -117,7 +130,7 @@ def test_occlusion_hides_the_jaywalker_from_the_scene_not_from_the_oracle():
     env = _env("jaywalker")
     env.reset(seed=2)
     w, sc = env.background, env.background.scenario
-    walker = next(a for a in sc.actors if a.program.trigger_eta > -np.inf)
+    walker = next(a for a in sc.actors if a.program.lead_s is not None)
     wid = int(w.aid[walker.slot])
     assert walker.slot in sc.hidden(w)
     assert wid not in env.current_scene().agent_id
@@ -138,3 +151,20 @@ def test_left_turn_connectors_join_inner_lanes_and_leave_the_crowd_unchanged():
     assert m.seg_index[m.seg_succ[k, 0]][0] == "X4:W:out"
     # The crowd never turns left: no road or entry lane leads into a left connector.
     assert not np.isin(m.seg_succ[m.seg_kind != SEG_LEFT], left).any()
+
+
+def test_oracle_future_of_a_scripted_actor_is_where_it_goes():
+    env = _env("cut_in")
+    env.reset(seed=5)
+    assert env.oracle_stride == 2  # 10 Hz, future times every 0.6 s: the copy steps 0.2 s at a time
+    w = env.background
+    straggler = next(a for a in w.scenario.actors if a.program.before == "cruise")  # the slow car beside
+    oracle = env.oracle_scene()
+    row = int(np.flatnonzero(oracle.agent_id == int(w.aid[straggler.slot]))[0])
+    assert oracle.agent_future_valid[row, 0]
+    x, y = oracle.agent_future[row, 0, :2].astype(np.float64)
+    c, s = np.cos(oracle.meta.origin_heading), np.sin(oracle.meta.origin_heading)
+    predicted = np.array(oracle.meta.origin_xy) + np.array([c * x - s * y, s * x + c * y])
+    for _ in range(int(round(oracle.meta.future_times[0] * 10))):
+        env.step(np.zeros(2, np.float32))
+    np.testing.assert_allclose(predicted, w.pos[straggler.slot], atol=0.02)
