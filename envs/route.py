@@ -7,9 +7,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from envs.urban_map import SEG_ROAD, UrbanMap
+from envs.urban_map import SEG_RIGHT, SEG_ROAD, UrbanMap
 
 ROUTE_MARGIN_M = 20.0  # [m] route length planned beyond the goal
+RIGHT_TURN_RADIUS_M = 6.5  # [m] the ego's right turns (``wide_right_turn``)
 
 
 def plan_route(
@@ -39,18 +40,52 @@ def plan_route(
 def route_geometry(umap: UrbanMap, segs: list[int], s0: float) -> tuple[np.ndarray, np.ndarray]:
     """(route polyline float64 [P, 2] from arc length ``s0`` [m] of ``segs`` on, stop lines [S, 2] along it).
 
-    A stop line is (arc length from the start [m], light group id).
+    A stop line is (arc length from the start [m], light group id). Right turns are drawn wider
+    than the map's curb-lane connector (``wide_right_turn``): that one is tighter than the ego can
+    steer.
     """
-    full = umap.route_polyline(segs)
-    cum = arc_length(full)
-    start = int(np.searchsorted(cum, s0))
-    route = full[start:]
+    parts = [umap.seg_xy[k, : umap.seg_npts[k]] for k in segs]
     stops, base = [], 0.0
-    for seg in segs:
+    for i, seg in enumerate(segs):
         if umap.seg_light[seg] >= 0:
             stops.append((base + umap.seg_stop_s[seg] - s0, umap.seg_light[seg]))
+        if umap.seg_kind[seg] == SEG_RIGHT and 0 < i < len(segs) - 1:
+            before = arc_length(np.vstack([parts[i - 1], parts[i][1:], parts[i + 1][1:]]))[-1]
+            parts[i - 1], parts[i], parts[i + 1] = wide_right_turn(parts[i - 1], parts[i], parts[i + 1])
+            after = arc_length(np.vstack([parts[i - 1], parts[i], parts[i + 1]]))[-1]
+            base += after - before  # what the wider turn adds to the route up to here
         base += umap.seg_len[seg]
-    return route, np.array(stops, np.float64).reshape(-1, 2)
+    full = np.concatenate(
+        [parts[0]] + [p[1:] if len(p) and np.allclose(p[0], q[-1]) else p for q, p in zip(parts, parts[1:])]
+    )
+    cum = arc_length(full)
+    start = int(np.searchsorted(cum, s0))
+    return full[start:], np.array(stops, np.float64).reshape(-1, 2)
+
+
+def wide_right_turn(
+    before: np.ndarray, turn: np.ndarray, after: np.ndarray, radius: float = RIGHT_TURN_RADIUS_M
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The polylines [.., 2] before, of and after a right-turn connector, redrawn with an arc of ``radius`` [m].
+
+    The map's curb-lane right turn (radius 4.75 m on the default map) is tighter than the ego can
+    steer (highway-env's bicycle at 45 degrees with a 4.8 m length turns no tighter than about
+    5.4 m), so the ego's route starts its turn a little before the box and ends it a little after,
+    as drivers do; the crowd keeps the map's connector. Both arcs are tangent to the same two lane
+    lines.
+    """
+    p0, p1 = turn[0], turn[-1]
+    u = (before[-1] - before[-2]) / np.linalg.norm(before[-1] - before[-2])  # incoming direction (a straight lane)
+    r = (after[1] - after[0]) / np.linalg.norm(after[1] - after[0])  # outgoing direction
+    right = np.array([u[1], -u[0]])
+    r0 = abs(float((p1 - p0) @ right))  # the connector's own radius
+    grow = max(radius - r0, 0.0)
+    centre = p0 + right * r0 + grow * (right - u)
+    phi = np.linspace(0.0, np.pi / 2, 24)[:, None]
+    arc = centre - right * radius * np.cos(phi) + u * radius * np.sin(phi)
+    keep_before = before[(before - p0) @ u <= -grow - 1e-9]
+    keep_after = after[(after - p1) @ r >= grow + 1e-9]
+    return keep_before, arc, keep_after
 
 
 def arc_length(line: np.ndarray) -> np.ndarray:

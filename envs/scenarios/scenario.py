@@ -31,7 +31,6 @@ from stopnet.types import AgentType
 VEH, PED, CYC = int(AgentType.VEHICLE), int(AgentType.PEDESTRIAN), int(AgentType.CYCLIST)
 ACTOR_SIZE = {VEH: (4.6, 1.9), CYC: (1.8, 0.7), PED: (0.5, 0.5)}  # (length, width) [m]
 WARM_UP_S = 3.0  # [s] the env's default warm-up, for placing actors (triggers and syncs absorb the rest)
-RIGHT_TURN_RADIUS_M = 6.5  # [m] the ego's right turn (see _wide_right_turn)
 GOAL_PAST_BOX_M = 10.0  # [m] the goal lies this far past the intersection box on the exit road
 
 
@@ -113,8 +112,6 @@ class Scenario:
         start_xy = frame.xy(self.start_along, (self.lane + 0.5) * m.config.lane_width_m)
         s0 = float(np.clip(_arc_of(m.route_polyline([approach]), start_xy), 1.0, m.seg_len[approach] - 20.0))
         route, stops = route_geometry(m, segs, s0)
-        if self.turn == "right":
-            route = _wide_right_turn(route, frame, (self.lane + 0.5) * m.config.lane_width_m)
         self._route, self._cum = route, arc_length(route)
         conflict = self.build(world, frame, rng)
         self.conflict_s = _arc_of(route, conflict)
@@ -219,25 +216,6 @@ class Scenario:
         """Road-frame (along, lat) where the ego's route leaves the box."""
         b, off = m.config.box_m, (self.lane + 0.5) * m.config.lane_width_m
         return {"straight": (b, off), "right": (-off, b), "left": (off, -b)}[self.turn]
-
-
-def _wide_right_turn(route: np.ndarray, f: RoadFrame, lat: float, radius: float = RIGHT_TURN_RADIUS_M) -> np.ndarray:
-    """The route with its right turn at the box redrawn as an arc of ``radius`` [m] from lane offset ``lat`` [m] to the same.
-
-    The map's curb-lane right turn (radius 4.75 m) is tighter than the ego can steer
-    (highway-env's bicycle at 45 degrees and a 4.8 m length turns no tighter than about 5.4 m),
-    so the ego's route starts its turn a little before the box and ends it a little after it,
-    as drivers do; the crowd keeps the map's connector.
-    """
-    rel = route - f.center
-    along, side = rel @ f.u, rel @ f.r
-    a0, s1 = -lat - radius, lat + radius  # the arc's start (along) and end (lat) in the road frame
-    before = (along <= a0) & (np.abs(side - lat) < 0.5)
-    after = (side >= s1) & (np.abs(along + lat) < 0.5)
-    phi = np.linspace(0.0, np.pi / 2, 24)
-    arc = f.xy(a0 + radius * np.sin(phi), lat + radius * (1 - np.cos(phi)))
-    first_after = int(np.argmax(after))
-    return np.vstack([route[: int(np.flatnonzero(before)[-1]) + 1], arc, route[first_after:]])
 
 
 def _arc_of(line: np.ndarray, xy: np.ndarray) -> float:

@@ -168,3 +168,19 @@ def test_oracle_future_of_a_scripted_actor_is_where_it_goes():
     for _ in range(int(round(oracle.meta.future_times[0] * 10))):
         env.step(np.zeros(2, np.float32))
     np.testing.assert_allclose(predicted, w.pos[straggler.slot], atol=0.02)
+
+
+def test_ego_right_turns_are_drawn_wide_enough_to_steer():
+    from envs.route import RIGHT_TURN_RADIUS_M, arc_length, route_geometry
+
+    m = build_map(MapConfig())
+    approach, turn = m.seg_of[("road", 3, 0, 1)], m.seg_of[("right", 4, 2, 1)]
+    route, stops = route_geometry(m, [approach, turn, int(m.seg_succ[turn, 0])], 3.0)
+    d = np.diff(route, axis=0)
+    heading = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+    curvature = np.abs(np.diff(heading)) / np.hypot(*d[1:].T)
+    assert curvature.max() <= 1.05 / RIGHT_TURN_RADIUS_M  # no kink, no tighter than the radius
+    assert heading[-1] - heading[0] == pytest.approx(-np.pi / 2, abs=0.02)  # still a right turn
+    # The stop line before the turn keeps its place along the route.
+    np.testing.assert_allclose(stops[0, 0], m.seg_stop_s[approach] - 3.0)
+    assert arc_length(route)[-1] > 100.0
