@@ -4,7 +4,10 @@ At each check time the ego box (grown by safety margins) of every candidate is c
 points no farther apart than one occupancy cell; every point looks up, through
 ``stopnet.grid.Grid``, the predicted occupancy of each class at the prediction step nearest in
 time. A candidate's risk at that time is the largest class-weighted occupancy under its
-footprint (pedestrians weigh more), each probability first passed through the scoring config's
+footprint (pedestrians weigh more) in the two prediction steps around that time (the grids are
+0.6 s apart: at 10 m/s the ego moves 6 m between them while a crossing pedestrian moves 1.2 m, so
+one nearest step alone misses a pedestrian who is beside the ego's path at both steps and in it
+between; ``ped_group`` seed 1000 with the oracle drove into one that way), each probability first passed through the scoring config's
 soft threshold (``ScoringConfig.calibrated``: low, diffuse probabilities count as none). The
 footprint starts just behind the ego's centre (``ScoringConfig.rear_margin``). The work is M
 candidates x S check times x P footprint points x C classes lookups: it reads only the grids,
@@ -103,14 +106,15 @@ class OccupancyPlanner(CandidatePlanner):
         flat, inside = grid.flat_index(xy)  # [M, S, P]
         names = self.data_config.occupancy_class_names
         own = own_box_cells(grid, state)[flat] if set(w.own_box_classes) & set(names) else None  # [M, S, P]
-        step = self.prediction_step_of(scene.meta.future_times)  # [S]
-        idx = step[None, :, None] * (H * W) + flat  # [M, S, P] into one class's [T * H * W]
         flat_occ = occ.reshape(C, T * H * W)
-        weighted = np.zeros(idx.shape, np.float32)
-        for c in range(C):  # C is 2 or 3: one gather per class
-            risk_c = w.calibrated(np.take(flat_occ[c], idx), self.class_weights[c])
-            if own is not None and names[c] in w.own_box_classes:
-                risk_c[own] = 0.0
-            weighted += risk_c
-        risk = np.where(inside, weighted, 0.0).max(-1)  # [M, S]
-        return risk.astype(np.float64), {"convert": t1 - t0, "lookup": time.perf_counter() - t1}
+        risk = np.zeros(flat.shape[:2], np.float64)
+        for step in self.bracketing_steps(scene.meta.future_times):  # [S] each: the steps before and after
+            idx = step[None, :, None] * (H * W) + flat  # [M, S, P] into one class's [T * H * W]
+            weighted = np.zeros(idx.shape, np.float32)
+            for c in range(C):  # C is 2 or 3: one gather per class
+                risk_c = w.calibrated(np.take(flat_occ[c], idx), self.class_weights[c])
+                if own is not None and names[c] in w.own_box_classes:
+                    risk_c[own] = 0.0
+                weighted += risk_c
+            risk = np.maximum(risk, np.where(inside, weighted, 0.0).max(-1))  # [M, S]
+        return risk, {"convert": t1 - t0, "lookup": time.perf_counter() - t1}

@@ -295,7 +295,10 @@ class CandidatePlanner:
         n = max(1, int(round(self.scoring.switch_horizon / self.candidates.dt)))
         return cands.speeds[:, :n].mean(1)
 
-    def prediction_step_of(self, future_times: tuple[float, ...]) -> np.ndarray:
-        """int [S]: for each check time, the prediction step nearest in time (the first before it starts)."""
+    def bracketing_steps(self, future_times: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
+        """(int [S], int [S]): for each check time, the last prediction step at or before it and the
+        first at or after it (both the first step before the grids start, both the last after they end)."""
         ft = np.asarray(future_times, np.float64)
-        return np.abs(self.check_times[:, None] - ft[None, :]).argmin(1)
+        after = np.clip(np.searchsorted(ft, self.check_times - 1e-9), 0, len(ft) - 1)
+        before = np.clip(np.searchsorted(ft, self.check_times + 1e-9, side="right") - 1, 0, len(ft) - 1)
+        return before, after

@@ -20,16 +20,19 @@ import numpy as np
 
 from envs.route import arc_length
 
-EGO_NOMINAL_ACCEL = 2.0  # [m/s^2] the ego's nominal start, for arrival times (the planners' max_accel)
-EGO_NOMINAL_SPEED = 10.0  # [m/s] the planners' cruise speed
+# The nominal ego: the free-road IDM a = 1.8 (1 - (v / 9)^4) [m/s^2], fit to how both planners
+# (no_prediction and the occupancy planner) drive off from standstill on an empty road: they pass
+# 10 / 25 / 45 / 65 m at 3.3 / 5.5 / 7.8 / 10.2 s (red_light_runner seed 1001, 0 agents), the fit within 0.11 s of each.
+EGO_NOMINAL_ACCEL = 1.8  # [m/s^2]
+EGO_NOMINAL_SPEED = 9.0  # [m/s]
 
 
 def ego_arrival_s(distance_m: float, speed: float) -> float:
     """Time [s] the ego needs for ``distance_m`` from ``speed`` [m/s] on its nominal free-road profile.
 
-    The profile is the Intelligent Driver Model's free road towards 10 m/s with 2 m/s^2 (the
-    planners' cruise speed and acceleration; a = 2 (1 - (v / 10)^4)), integrated in 0.1 s steps;
-    an ego above 10 m/s keeps its speed. A slower or standing ego arrives later.
+    The profile is the free-road Intelligent Driver Model fit to the planners' drive
+    (``EGO_NOMINAL_ACCEL``, ``EGO_NOMINAL_SPEED``), integrated in 0.1 s steps; an ego above the
+    nominal speed keeps its speed. A slower or standing ego arrives later.
     """
     d, v = max(float(distance_m), 0.0), max(float(speed), 0.0)
     if v >= EGO_NOMINAL_SPEED:

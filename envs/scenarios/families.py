@@ -68,13 +68,13 @@ class PedestrianGroup(Scenario):
         return 1
 
     def build(self, world, f: RoadFrame, rng):
-        n = int(rng.integers(3, 6))
-        lead = self.lerp(2.4, 1.2)
+        n = int(rng.integers(4, 8))
+        lead = self.lerp(2.8, 1.6)
         for _ in range(n):
             a0 = -12.0 + rng.uniform(-1.2, 1.2)
             lat0 = 7.4 + rng.uniform(0.0, 1.6)
             path = f.xy([a0, a0 + rng.uniform(-0.5, 0.5)], [lat0, -WALK])
-            prog = Program("hold", [(0.0, rng.uniform(1.6, 2.2))], lead_s=lead - rng.uniform(0.0, 0.5), accel=2.5)
+            prog = Program("hold", [(0.0, rng.uniform(1.6, 2.2))], lead_s=lead - rng.uniform(0.0, 1.0), accel=2.5)
             self.add_actor(world, PED, path, prog)
         return f.xy(-12.0, lane_lat(1))
 
