@@ -69,12 +69,12 @@ class PedestrianGroup(Scenario):
 
     def build(self, world, f: RoadFrame, rng):
         n = int(rng.integers(4, 8))
-        lead = self.lerp(2.8, 1.6)
+        lead = self.lerp(3.0, 1.8)
         for _ in range(n):
             a0 = -12.0 + rng.uniform(-1.2, 1.2)
-            lat0 = 7.4 + rng.uniform(0.0, 1.6)
+            lat0 = 8.0 + rng.uniform(0.0, 1.5)
             path = f.xy([a0, a0 + rng.uniform(-0.5, 0.5)], [lat0, -WALK])
-            prog = Program("hold", [(0.0, rng.uniform(1.6, 2.2))], lead_s=lead - rng.uniform(0.0, 1.0), accel=2.5)
+            prog = Program("hold", [(0.0, rng.uniform(1.8, 2.4))], lead_s=lead - rng.uniform(0.0, 0.8), accel=2.5)
             self.add_actor(world, PED, path, prog)
         return f.xy(-12.0, lane_lat(1))
 
@@ -105,7 +105,7 @@ class RightTurnCrosswalk(Scenario):
         conflict = f.xy(-lane_lat(1), 12.0)
         path = f.xy([-60.0, -8.5, -8.5, WALK + 2.0], [WALK, WALK, 12.0, 12.0])
         meet = 51.5 + 3.5 + (8.5 - lane_lat(1))  # the path's arc length at the conflict
-        at = self.arrival_at(conflict) + self.lerp(0.6, 0.0)
+        at = self.arrival_at(conflict) + self.lerp(0.9, 0.1)
         self.add_actor(world, PED, path, Program("cruise"), speed=jog, s=meet - jog * at)
         return conflict
 
@@ -239,7 +239,7 @@ class CrowdDispersal(Scenario):
             else:
                 path = f.xy([along, along], [lat0, to])
             self.add_actor(world, PED, path, Program("cruise"), speed=rng.uniform(0.8, 1.4))
-        lead = self.lerp(3.6, 2.4)
+        lead = self.lerp(2.8, 1.6)
         for side in (1.0, -1.0):
             path = f.xy([12.5 + rng.uniform(-0.5, 0.5)] * 2, [side * (WALK + 0.5), -side * (WALK + 1)])
             prog = Program("hold", [(0.0, rng.uniform(2.2, 2.8))], lead_s=lead - (side < 0) * 0.6, accel=3.0)

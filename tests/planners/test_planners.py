@@ -245,3 +245,11 @@ def test_idm_scalar_matches_vectorised():
     cfg = IDMConfig()
     for v, gap, vl in [(8.0, 10.0, 0.0), (0.0, np.inf, 0.0), (5.0, 30.0, 6.0), (12.0, 0.05, 0.0)]:
         assert _idm_scalar(v, gap, vl, cfg) == pytest.approx(float(idm_accel(v, gap, vl, cfg)))
+
+
+def test_occupancy_planner_reads_the_grids_on_both_sides_of_each_check_time():
+    planner = OccupancyPlanner(CFG)
+    planner.check_times = np.array([0.2, 0.6, 0.8, 1.2, 1.5, 2.5])
+    before, after = planner.bracketing_steps((0.6, 1.2, 1.8))
+    np.testing.assert_array_equal(before, [0, 0, 0, 1, 1, 2])  # before the first grid: the first
+    np.testing.assert_array_equal(after, [0, 0, 1, 1, 2, 2])  # after the last grid: the last
