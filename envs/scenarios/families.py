@@ -221,7 +221,7 @@ class CrowdDispersal(Scenario):
     """A dense crowd is still clearing the far crosswalk as the ego's light turns green.
 
     Some walk on, some turn back halfway (a change of direction), and two late ones run across
-    from the curb (from standstill).
+    from the curbs (from standstill), timed to reach the ego's lane as it does.
     """
 
     name = "crowd_dispersal"
@@ -239,11 +239,12 @@ class CrowdDispersal(Scenario):
             else:
                 path = f.xy([along, along], [lat0, to])
             self.add_actor(world, PED, path, Program("cruise"), speed=rng.uniform(0.8, 1.4))
-        lead = self.lerp(2.8, 1.6)
-        for side in (1.0, -1.0):
-            path = f.xy([12.5 + rng.uniform(-0.5, 0.5)] * 2, [side * (WALK + 0.5), -side * (WALK + 1)])
-            prog = Program("hold", [(0.0, rng.uniform(2.2, 2.8))], lead_s=lead - (side < 0) * 0.6, accel=3.0)
-            self.add_actor(world, PED, path, prog)
+        ego_lat = lane_lat(self.lane)
+        for side in (1.0, -1.0):  # two late runners, one from each curb, timed to reach the ego's lane with it
+            v = rng.uniform(2.8, 3.4)
+            path = f.xy([12.5 + rng.uniform(-0.5, 0.5)] * 2, [side * (WALK + 1.0), -side * (WALK + 1)])
+            lead = go_time_s(WALK + 1.0 - side * ego_lat, v, 3.0) + self.lerp(0.8, 0.0) + (side < 0) * 0.8
+            self.add_actor(world, PED, path, Program("hold", [(0.0, v)], lead_s=lead, accel=3.0))
         return f.xy(12.0, lane_lat(self.lane))
 
 
