@@ -434,8 +434,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.scenario:
         env_kwargs["scenario"] = args.scenario
     specs = []
-    for agents, family, (planner, predictor), i in itertools.product(
-        args.agents, args.families, configs, range(args.episodes)
+    # Seed-major order: a sweep stopped early (or still running) holds every family and configuration.
+    for agents, i, family, (planner, predictor) in itertools.product(
+        args.agents, range(args.episodes), args.families, configs
     ):
         spec = EpisodeSpec(
             planner=planner,
