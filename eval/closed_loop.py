@@ -1,22 +1,27 @@
-"""The main job: drive the ego through the crowd with each planner + predictor and compare.
+"""The main job: drive the ego through the scenario suite with each planner + predictor and compare.
 
     python -m eval.closed_loop --agents 200
 
-runs, on the bundled ``crowd`` StopNet model, the main configuration occupancy+stopnet and the
-baselines no_prediction, occupancy+constant_velocity and occupancy+oracle (the ground-truth
-future: an upper bound), each for ``--episodes`` seeds, then prints a table and writes
-``OUT/results.json`` (a list ``runs`` with one row per configuration and agent count, plus every
-episode), ``OUT/results.csv``, ``OUT/outcomes.png`` (collision rate and progress per
-configuration) and ``OUT/latency_vs_agents.png`` with a planner latency benchmark section
-(``eval.closed_loop_bench``). Episodes run in a process pool, or as Ray tasks with ``--ray``
-(``eval.sweep_runner``); every finished episode is written
-at once (atomically), a crashing episode is recorded with its seed and the others go on, and
-``--resume`` skips the episodes already in OUT/results.json. An OUT that already holds results is
-never replaced silently: give ``--resume`` to continue it or ``--overwrite`` to start over.
+runs the ``hard`` suite (every family of ``envs.scenarios``, each for ``--episodes`` seeds, inside
+a crowd of ``--agents``; ``--suite none`` for the plain crowd with a random route) on the bundled
+``crowd`` StopNet model: the main configuration occupancy+stopnet and the baselines no_prediction,
+occupancy+constant_velocity and occupancy+oracle (the ground-truth future: an upper bound). It
+prints a table and writes ``OUT/results.json`` (``runs``: one row per configuration and agent count
+with 95% intervals, the gap closed and the per-family rates; ``pairwise``: paired comparisons;
+every episode), ``OUT/results.csv``, ``OUT/families.md`` (collision rate per family and
+configuration), ``OUT/outcomes.png`` (collision rate, score and progress with intervals),
+``OUT/collisions_vs_agents.png`` (with several agent counts) and ``OUT/latency_vs_agents.png``
+with a planner latency benchmark section (``eval.closed_loop_bench``).
+
+Episodes run in a process pool, or as Ray tasks with ``--ray`` (``eval.sweep_runner``); every
+finished episode is written at once (atomically), a crashing episode is recorded with its seed and
+the others go on, and ``--resume`` skips the episodes already in OUT/results.json. An OUT that
+already holds results is never replaced silently: give ``--resume`` to continue it or
+``--overwrite`` to start over.
 
 Configurations: ``--configs occupancy+stopnet,trajectory+constant_velocity,no_prediction,sb3:DIR``
 or the cross product of ``--planner`` and ``--predictor`` lists. The episode metrics are
-documented in ``eval.closed_loop_episode``.
+documented in ``eval.closed_loop_episode`` and ``eval.nuplan_metrics``.
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ from eval.closed_loop_bench import benchmark_summary, latency_benchmark
 from eval.closed_loop_episode import PLANNER_FACTORIES, EpisodeSpec, build_predictor, episode_key
 from eval.closed_loop_report import (
     benchmark_table,
+    family_table,
     indistinguishable,
     plot_collisions_vs_agents,
     plot_latency,
@@ -496,6 +502,8 @@ def main(argv: list[str] | None = None) -> int:
             )
         )
     runs = _write(out, settings, episodes, bench, command)
+    if any(f is not None for f in args.families):
+        atomic_write_text(out / "families.md", family_table(runs) + "\n")
     plot_outcomes(out / "outcomes.png", runs)
     if len(args.agents) > 1:
         plot_collisions_vs_agents(out / "collisions_vs_agents.png", runs)
