@@ -24,6 +24,7 @@ from stopnet.types import RoadType
 
 _TOL = 1e-6
 LANE_WIDTH_M = 4.0  # [m] drivable width around a logged lane centre
+EXPERT_CORRIDOR_M = 7.0  # [m] drivable width around the logged ego's path (its lane and half of each neighbour)
 
 
 class LogReplay:
@@ -66,17 +67,23 @@ class LogReplay:
         return np.zeros(0, np.int8)
 
     def drivable_boxes(self) -> np.ndarray:
-        """float64 [n, 5] boxes 4 m wide around every lane-centre segment of the logged map."""
+        """float64 [n, 5] boxes 4 m wide around every lane-centre segment of the logged map, and 7 m
+        wide along the logged ego's own path (where the expert drove is drivable, lane centres or
+        not: with the lane corridors alone even the oracle's ego left them by 1.8 m on the shared
+        WOMD sample, whose map holds no lane centre where the SDC drove)."""
         st = self.static
         pts, pid = st.road_points.astype(np.float64), st.road_polyline_id
         lane = st.road_type == int(RoadType.LANE_CENTER)
-        p, q = pts[:-1], pts[1:]
-        ok = lane[:-1] & lane[1:] & (pid[:-1] == pid[1:])
-        d = q[ok] - p[ok]
+        seg = lane[:-1] & lane[1:] & (pid[:-1] == pid[1:])
+        e = self.log.ego_index
+        path = self.log.states[e][self.log.valid[e]][:, [X, Y]].astype(np.float64)
+        p = np.concatenate([pts[:-1][seg], path[:-1]])
+        q = np.concatenate([pts[1:][seg], path[1:]])
+        d = q - p
         length = np.hypot(*d.T)
-        return np.column_stack(
-            [(p[ok] + q[ok]) / 2, np.arctan2(d[:, 1], d[:, 0]), length + 0.5, np.full(ok.sum(), LANE_WIDTH_M)]
-        )
+        width = np.r_[np.full(int(seg.sum()), LANE_WIDTH_M), np.full(len(path) - 1, EXPERT_CORRIDOR_M)]
+        keep = length > 1e-6
+        return np.column_stack([(p + q)[keep] / 2, np.arctan2(d[keep, 1], d[keep, 0]), length[keep] + 0.5, width[keep]])
 
     def ego_start(self, rng: np.random.Generator, goal_distance: float) -> EgoStart:
         """The logged ego's pose and size at the start; its logged path (valid steps) is the route and goal."""

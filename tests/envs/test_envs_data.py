@@ -173,3 +173,22 @@ def test_log_replay_implements_the_background_protocol(shared_data):
     twin = bg.clone()
     twin.step(0.1)
     assert twin.index == bg.index + 1 and bg.group_states().size == 0
+
+
+def test_log_replay_steps_whole_log_steps_and_knows_the_experts_progress(shared_data):
+    from envs.replay import LogReplay
+    from eval.nuplan_metrics import drivable_excess
+    from stopnet.data import load_logs
+
+    path = shared_data / WOMD
+    if not path.exists():
+        pytest.skip(f"{path} missing")
+    log = load_logs(path)[0]
+    bg = LogReplay(log, 0.1)
+    start = bg.ego_start(np.random.default_rng(0), 100.0)
+    # Where the logged ego drove is drivable (the map's lane corridors alone miss part of it).
+    assert drivable_excess(start.route, bg.drivable_boxes()).max() == 0.0
+    assert bg.expert_progress_m() == 0.0
+    twin = bg.clone()
+    twin.step(0.2)  # the oracle's stride: two log steps at once
+    assert twin.index == bg.index + 2 and twin.expert_progress_m() > 0.0
