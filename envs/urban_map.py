@@ -308,21 +308,7 @@ def build_map(config: MapConfig | None = None) -> UrbanMap:
                 )
             k = L - 1
             a_out = int(np.argmax(ARMS @ r))  # turning right: leave along the arm pointing to the right
-            p0 = c + ARMS[a] * b + r * offs[k]
-            p1 = c + ARMS[a_out] * b + _right(ARMS[a_out]) * offs[k]
-            corner = c + ARMS[a] * b + ARMS[a_out] * b
-            ph0 = np.arctan2(*(p0 - corner)[::-1])
-            ph1 = np.arctan2(*(p1 - corner)[::-1])
-            dph = float(np.mod(ph1 - ph0 + np.pi, 2 * np.pi) - np.pi)
-            lane = CircularLane(
-                corner,
-                b - offs[k],
-                ph0,
-                ph0 + dph,
-                clockwise=dph > 0,
-                width=lw,
-                line_types=(LineType.NONE, LineType.NONE),
-            )
+            lane = _turn_lane(c, a, a_out, offs[k], b, b - offs[k], lw)
             add(f"X{x}:{ARM_NAMES[a]}:in", f"X{x}:{ARM_NAMES[a_out]}:out", k, lane, SEG_RIGHT, ("right", x, a, k))
 
     # Left turns from the inner lane (routes and scripted agents only, see the module docstring),
@@ -333,21 +319,7 @@ def build_map(config: MapConfig | None = None) -> UrbanMap:
             u = -ARMS[a]
             r = _right(u)
             a_out = int(np.argmax(ARMS @ _left(u)))
-            p0 = c + ARMS[a] * b + r * offs[0]
-            p1 = c + ARMS[a_out] * b + _right(ARMS[a_out]) * offs[0]
-            corner = c + ARMS[a] * b + ARMS[a_out] * b
-            ph0 = np.arctan2(*(p0 - corner)[::-1])
-            ph1 = np.arctan2(*(p1 - corner)[::-1])
-            dph = float(np.mod(ph1 - ph0 + np.pi, 2 * np.pi) - np.pi)
-            lane = CircularLane(
-                corner,
-                b + offs[0],
-                ph0,
-                ph0 + dph,
-                clockwise=dph > 0,
-                width=lw,
-                line_types=(LineType.NONE, LineType.NONE),
-            )
+            lane = _turn_lane(c, a, a_out, offs[0], b, b + offs[0], lw)
             add(f"X{x}:{ARM_NAMES[a]}:in", f"X{x}:{ARM_NAMES[a_out]}:out", 0, lane, SEG_LEFT, ("left", x, a, 0))
 
     nseg = len(lanes)
@@ -428,6 +400,25 @@ def build_map(config: MapConfig | None = None) -> UrbanMap:
     )
     _add_geometry(m, inter_id)
     return m
+
+
+def _turn_lane(
+    c: np.ndarray, arm_in: int, arm_out: int, offset: float, box: float, radius: float, width: float
+) -> CircularLane:
+    """The arc from the lane ``offset`` [m] right of centre arriving on ``arm_in`` to the one leaving on ``arm_out``.
+
+    Its centre is the box corner between the two arms; ``radius`` is box - offset for a right
+    turn, box + offset for a left one.
+    """
+    p0 = c + ARMS[arm_in] * box + _right(-ARMS[arm_in]) * offset
+    p1 = c + ARMS[arm_out] * box + _right(ARMS[arm_out]) * offset
+    corner = c + ARMS[arm_in] * box + ARMS[arm_out] * box
+    ph0 = np.arctan2(*(p0 - corner)[::-1])
+    ph1 = np.arctan2(*(p1 - corner)[::-1])
+    dph = float(np.mod(ph1 - ph0 + np.pi, 2 * np.pi) - np.pi)
+    return CircularLane(
+        corner, radius, ph0, ph0 + dph, clockwise=dph > 0, width=width, line_types=(LineType.NONE, LineType.NONE)
+    )
 
 
 def _pose_on(xy: np.ndarray, ds: float, n: int, s: float) -> tuple[np.ndarray, int]:

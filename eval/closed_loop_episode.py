@@ -109,6 +109,11 @@ class EpisodeSpec:
     def key(self) -> tuple:
         return episode_key(self.__dict__)
 
+    def identity(self) -> dict:
+        """The fields every result row of this episode starts with (what it is, not how it went)."""
+        names = ("planner", "predictor", "agents", "seed", "suite", "family", "difficulty")
+        return {n: getattr(self, n) for n in names}
+
 
 def episode_key(row: dict) -> tuple:
     """What identifies an episode of a sweep, from a spec's fields or a result row: (planner, predictor, agents, family, seed)."""
@@ -213,17 +218,7 @@ def _percentiles(samples: list[float]) -> dict[str, float | None]:
 def run_episode(spec: EpisodeSpec) -> dict:
     """Run one episode; a dict row (see the module docstring), ``status`` "ok" or "error"."""
     t_start = time.perf_counter()
-    row: dict = {
-        "planner": spec.planner,
-        "predictor": spec.predictor,
-        "agents": spec.agents,
-        "seed": spec.seed,
-        "suite": spec.suite,
-        "family": spec.family,
-        "difficulty": spec.difficulty,
-        "pid": os.getpid(),
-        "rss_mb_start": rss_mb(),
-    }
+    row: dict = {**spec.identity(), "pid": os.getpid(), "rss_mb_start": rss_mb()}
     try:
         row.update(_run(spec))
         row["status"] = "ok"

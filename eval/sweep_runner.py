@@ -47,17 +47,7 @@ def set_threads(threads: int) -> None:
 
 def error_row(spec: EpisodeSpec, why: str) -> dict:
     """The row of an episode whose worker died before it could return one (``status: "error"``)."""
-    return {
-        "planner": spec.planner,
-        "predictor": spec.predictor,
-        "agents": spec.agents,
-        "seed": spec.seed,
-        "suite": spec.suite,
-        "family": spec.family,
-        "difficulty": spec.difficulty,
-        "status": "error",
-        "error": why,
-    }
+    return {**spec.identity(), "status": "error", "error": why}
 
 
 def run_sweep(
