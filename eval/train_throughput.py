@@ -36,6 +36,7 @@ from stopnet.model.config import model_preset
 from stopnet.model.losses import compute_losses
 from stopnet.model.registry import build_model
 from stopnet.scene_io import atomic_write_text, output_file
+from stopnet.train import PRECISIONS, training_dtype
 from stopnet.train_data import make_batch, sample_indices
 
 STAGES = ("data", "forward", "backward", "optimizer")  # "forward" includes the losses
@@ -55,6 +56,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=positive_int, default=20, help="timed steps (default %(default)s)")
     p.add_argument("--warmup", type=positive_int, default=3, help="untimed steps first (default %(default)s)")
     p.add_argument("--threads", type=positive_int, default=1, help="torch threads (default %(default)s, as trained)")
+    p.add_argument(
+        "--precision",
+        default="auto",
+        choices=PRECISIONS,
+        help="as stopnet.train: bf16 autocast only where this CPU's bf16 is native and fast (default %(default)s)",
+    )
     p.add_argument("--seed", type=seed_int, default=0, help="scene and weight seed (default %(default)s)")
     p.add_argument("--json", type=Path, default=None, help="write the record here (and a .md beside it)")
     return p
@@ -63,6 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
 def measure(args: argparse.Namespace) -> dict:
     """Time ``args.warmup + args.steps`` training steps; the JSON record (see the module docstring)."""
     torch.set_num_threads(args.threads)
+    dtype = training_dtype(args.precision)
     cfg = model_preset(args.preset, variant=args.variant)
     t0 = time.perf_counter()
     pool = generate_scenes(args.seed, args.scenes, parse_agents_arg(args.agents), cfg.data)
@@ -79,7 +87,8 @@ def measure(args: argparse.Namespace) -> dict:
         batch, target = make_batch([pool[i] for i in idx], cfg.data, cfg.predicts_occupancy, None, (args.seed, step))
         t1 = time.perf_counter()
         optimizer.zero_grad(set_to_none=True)
-        losses = compute_losses(model(batch), batch, cfg, anchors, target)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype is not None):
+            losses = compute_losses(model(batch), batch, cfg, anchors, target)
         t2 = time.perf_counter()
         losses["total"].backward()
         t3 = time.perf_counter()
@@ -98,6 +107,7 @@ def measure(args: argparse.Namespace) -> dict:
         "omp_wait_policy": OMP_WAIT_POLICY,
         "settings": {k: getattr(args, k) for k in ("preset", "variant", "batch_size", "agents", "scenes", "steps")},
         "threads": args.threads,
+        "precision": "bf16" if dtype is not None else "fp32",
         "pool_agents_mean": float(np.mean([s.num_agents for s in pool])),
         "pool_generate_s": generate_s,
         "stage_ms_p50": p50,
@@ -112,7 +122,7 @@ def format_table(result: dict) -> str:
     hw, s = result["hardware"], result["settings"]
     lines = [
         f"Training step, preset `{s['preset']}` M_{s['variant']}, batch {s['batch_size']}, {result['threads']} "
-        f"thread(s), {result['pool_agents_mean']:.0f} agents per scene on average; {hw['cpu_model']} "
+        f"thread(s), {result.get('precision', 'fp32')}, {result['pool_agents_mean']:.0f} agents per scene on average; {hw['cpu_model']} "
         f"({hw['cpu_capability']}).",
         "",
         "| " + " | ".join(STAGES) + " | step | samples / s | samples / CPU-s |",

@@ -3,7 +3,12 @@
     python -m stopnet.train --preset small --variant TO --data sim:DIR --out RUN_DIR
     torchrun --nproc_per_node 2 -m stopnet.train ...      # data-parallel (DDP, gloo on CPU)
 
-Adam (lr 4e-4), global batch 8, gradient-norm clip 0.1 (the paper's settings). Every
+Adam (lr 4e-4), global batch 8, gradient-norm clip 0.1 (the paper's settings); ``--lr-schedule cosine``
+decays the rate to ``COSINE_FLOOR`` of it over ``--steps`` after ``--warmup-steps`` of linear warm-up
+(the rate is a function of the step, so a resume continues it exactly). ``--precision auto`` (the
+default) trains under bf16 autocast only where this CPU's bf16 is native and measured fast
+(``stopnet.fast.hardware.bf16_is_fast``: AMX / AVX512-BF16), in float32 elsewhere (AVX2 CPUs emulate
+bf16 hundreds of times slower); the losses are float32 either way. Every
 ``--ckpt-every`` steps ``RUN_DIR/last.safetensors`` (+ .json) is written atomically with the model,
 the optimizer state, the step and the RNG state; ``--resume`` continues from it exactly (batches are
 a pure function of seed and step). A run directory that already holds a run is refused
@@ -59,6 +64,36 @@ from stopnet.train_data import Augmentation, TrainData, load_dataset, make_batch
 
 log = logging.getLogger("stopnet.train")
 MODELS_DIR = Path(__file__).parent / "models"
+LR_SCHEDULES = ("constant", "cosine")
+COSINE_FLOOR = 0.05  # the cosine schedule ends at this share of --lr
+PRECISIONS = ("auto", "fp32", "bf16")
+
+
+def learning_rate(step: int, base: float, schedule: str, total_steps: int, warmup_steps: int) -> float:
+    """The learning rate of optimizer step ``step`` (0-based): linear warm-up, then constant or cosine."""
+    if warmup_steps and step < warmup_steps:
+        return base * (step + 1) / warmup_steps
+    if schedule == "constant":
+        return base
+    span = max(1, total_steps - warmup_steps)
+    progress = min(1.0, (step - warmup_steps) / span)
+    return base * (COSINE_FLOOR + (1 - COSINE_FLOOR) * 0.5 * (1 + math.cos(math.pi * progress)))
+
+
+def training_dtype(precision: str) -> torch.dtype | None:
+    """bf16 (autocast) or None (float32) for ``--precision``; ConfigError for bf16 where it is emulated."""
+    from stopnet.fast.hardware import bf16_is_fast, cpu_model
+
+    if precision == "fp32":
+        return None
+    fast = bf16_is_fast()
+    if precision == "bf16" and not fast:
+        raise ConfigError(
+            f"--precision bf16: this CPU ({cpu_model()}) has no fast native bf16 (no AMX / AVX512-BF16, or the "
+            "probe measured bf16 GEMMs slower than float32): training would be emulated, hundreds of times "
+            "slower. Use --precision auto (float32 here) or fp32"
+        )
+    return torch.bfloat16 if fast else None
 
 
 # ---------------------------------------------------------------------- evaluation
@@ -215,6 +250,7 @@ def _defining_options(meta: dict) -> dict[str, object]:
         "clip": "--clip",
         "eval_fraction": "--eval-fraction",
         "eval_k": "--eval-k",
+        "lr_schedule": "--lr-schedule / --warmup-steps (/ --steps for cosine)",
     }
     out: dict[str, object] = {flag: meta[key] for key, flag in flags.items() if key in meta}
     if "world_size" in meta and "grad_accum" in meta:  # BatchNorm pieces per step: P processes x G
@@ -271,7 +307,12 @@ def train(args: argparse.Namespace) -> dict:
         "eval_fraction": args.eval_fraction,
         "eval_k": args.eval_k,
         "augment": {"rotate": args.augment_rotation, "max_scale": args.augment_scale},
+        "lr_schedule": {"name": args.lr_schedule, "warmup_steps": args.warmup_steps},
     }
+    if args.lr_schedule == "cosine":  # the cosine's length is part of the run
+        meta["lr_schedule"]["total_steps"] = args.steps
+    dtype = training_dtype(args.precision)
+    meta["precision"] = "bf16" if dtype is not None else "fp32"
     stored = (read_header(last).get("meta") or {}) if resuming else None
     if stored is not None:
         _check_resume_options(last, stored, meta)  # before the data loads: a typo fails fast
@@ -298,7 +339,8 @@ def train(args: argparse.Namespace) -> dict:
         optimizer.load_state_dict(ckpt.optimizer_state)
         if ckpt.rng_state is not None:
             torch.set_rng_state(ckpt.rng_state)
-        meta["lr"] = optimizer.param_groups[0]["lr"]  # what the restored optimizer uses
+        if args.lr_schedule == "constant" and not args.warmup_steps:
+            meta["lr"] = optimizer.param_groups[0]["lr"]  # what the restored optimizer uses
         log.info("resumed %s at step %d", last, step)
     net: nn.Module = nn.parallel.DistributedDataParallel(model) if world > 1 else model
     anchors = model.anchors
@@ -348,6 +390,9 @@ def train(args: argparse.Namespace) -> dict:
     t0 = time.time()
     while step < args.steps:
         net.train()
+        lr = learning_rate(step, args.lr, args.lr_schedule, args.steps, args.warmup_steps)
+        for group in optimizer.param_groups:
+            group["lr"] = lr
         optimizer.zero_grad(set_to_none=True)
         totals: dict[str, float] = {}
         for m in range(args.grad_accum):
@@ -356,7 +401,7 @@ def train(args: argparse.Namespace) -> dict:
             scenes = [data.train[i] for i in idx]
             batch, target = make_batch(scenes, cfg.data, cfg.predicts_occupancy, augment, (args.seed, step, piece))
             sync = contextlib.nullcontext() if (world == 1 or m == args.grad_accum - 1) else net.no_sync()
-            with sync:
+            with sync, torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype is not None):
                 losses = compute_losses(net(batch), batch, cfg, anchors, target)
                 (losses["total"] / args.grad_accum).backward()
             for key, v in losses.items():
@@ -370,6 +415,7 @@ def train(args: argparse.Namespace) -> dict:
             for key, v in totals.items():
                 writer.add_scalar(f"loss/{key}", v, step)
             writer.add_scalar("train/grad_norm", grad_norm, step)
+            writer.add_scalar("train/lr", lr, step)
             bar.set_postfix(loss=f"{totals['total']:.3g}", ade=f"{totals.get('ade', float('nan')):.2f}")
             bar.update(1)
             if select and step % args.eval_every == 0:
@@ -435,6 +481,22 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--batch-size", type=positive_int, default=8, help="global batch size (default: 8, the paper's)")
     p.add_argument("--lr", type=positive_float, default=4e-4, help="Adam learning rate, > 0 (default: 4e-4)")
+    p.add_argument(
+        "--lr-schedule",
+        default="constant",
+        choices=LR_SCHEDULES,
+        help=f"constant, or cosine from --lr to {COSINE_FLOOR} x --lr over --steps (default: constant)",
+    )
+    p.add_argument(
+        "--warmup-steps", type=non_negative_int, default=0, help="linear learning-rate warm-up steps (default: 0)"
+    )
+    p.add_argument(
+        "--precision",
+        default="auto",
+        choices=PRECISIONS,
+        help="auto: bf16 autocast where this CPU's bf16 is native and fast (AMX, AVX512-BF16), float32 elsewhere; "
+        "bf16 is refused where it would be emulated (default: auto)",
+    )
     p.add_argument("--clip", type=positive_float, default=0.1, help="gradient-norm clip, > 0 (default: 0.1)")
     p.add_argument(
         "--regression-loss", default="l2", choices=["l2", "nll"], help="in-anchor regression loss (default: l2)"

@@ -16,7 +16,7 @@ import torch
 from tiny_stopnet import tiny_config, write_sim_dir
 
 from stopnet import train
-from stopnet.checkpoint import load_checkpoint
+from stopnet.checkpoint import load_checkpoint, read_header
 from stopnet.errors import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -274,3 +274,41 @@ def test_ddp_two_processes_match_one_process_with_accumulation(setup, tmp_path):
         if "running" in k or "num_batches" in k:
             continue  # BatchNorm running statistics: rank 0's micro-batch only under DDP
         torch.testing.assert_close(v, b.state_dict[k], rtol=1e-4, atol=1e-5, msg=k)
+
+
+def test_learning_rate_warms_up_then_follows_the_cosine_to_its_floor():
+    lr = [train.learning_rate(s, 1e-3, "cosine", 100, 10) for s in range(100)]
+    assert lr[0] == pytest.approx(1e-4) and lr[9] == pytest.approx(1e-3)  # linear warm-up over 10 steps
+    assert lr[10] == pytest.approx(1e-3) and all(a >= b for a, b in zip(lr[10:], lr[11:]))  # then decreasing
+    assert lr[-1] == pytest.approx(1e-3 * train.COSINE_FLOOR, rel=0.01)
+    assert train.learning_rate(500, 1e-3, "cosine", 100, 10) == pytest.approx(1e-3 * train.COSINE_FLOOR)
+    assert {train.learning_rate(s, 1e-3, "constant", 100, 0) for s in range(100)} == {1e-3}
+
+
+def test_precision_bf16_is_refused_where_the_cpu_emulates_it(monkeypatch):
+    import stopnet.fast.hardware as hw
+
+    monkeypatch.setattr(hw, "bf16_is_fast", lambda: False)
+    assert train.training_dtype("auto") is None and train.training_dtype("fp32") is None
+    with pytest.raises(ConfigError, match="--precision bf16: this CPU .* no fast native bf16"):
+        train.training_dtype("bf16")
+    monkeypatch.setattr(hw, "bf16_is_fast", lambda: True)
+    assert train.training_dtype("auto") is torch.bfloat16 and train.training_dtype("bf16") is torch.bfloat16
+    assert train.training_dtype("fp32") is None
+
+
+def test_cosine_run_resumes_exactly_and_records_its_schedule(setup, tmp_path):
+    data, cfg = setup
+    sched = ["--steps", "6", "--ckpt-every", "2", "--lr-schedule", "cosine", "--warmup-steps", "2"]
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    assert train.main(_args(data, cfg, full, *sched, "--no-eval")) == 0
+    assert train.main(_args(data, cfg, cut, *sched, "--stop-after", "3")) == 0
+    assert train.main(_args(data, cfg, cut, *sched, "--resume", "--no-eval")) == 0
+    _assert_same_state(full / "last.safetensors", cut / "last.safetensors")
+    meta = read_header(full / "last.safetensors")["meta"]
+    assert meta["lr_schedule"] == {"name": "cosine", "warmup_steps": 2, "total_steps": 6}
+    assert meta["precision"] in ("fp32", "bf16")
+    # The cosine's length defines the run: resuming it with another --steps is refused.
+    other = ["--steps", "8", "--ckpt-every", "2", "--lr-schedule", "cosine", "--warmup-steps", "2"]
+    with pytest.raises(ConfigError, match="--lr-schedule"):
+        train.train(train.build_parser().parse_args(_args(data, cfg, cut, *other, "--resume", "--command", "x")))

@@ -53,6 +53,10 @@ class ModelConfig:
             consistency); the paper's defaults.
         regression_loss: "l2" (squared L2 in the assigned anchor, the paper) or "nll" (Gaussian NLL).
         consistency_softness_m: edge softness of the soft box rendering in the consistency loss [m].
+        occupancy_class_weights: a weight per occupancy class on its cross entropy (in L_o and L_c),
+            or () for 1 everywhere. A class weight scales that channel's gradient, not its optimum
+            (the minimiser of a weighted BCE is still the cell's probability), so a rare class (a few
+            pedestrian cells among 10^4) learns faster without inflated probabilities.
     """
 
     data: DataConfig = field(default_factory=DataConfig)
@@ -76,6 +80,7 @@ class ModelConfig:
     lambda_c: float = 10.0
     regression_loss: str = "l2"
     consistency_softness_m: float = 0.2  # [m]
+    occupancy_class_weights: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         own = "ModelConfig"
@@ -112,6 +117,16 @@ class ModelConfig:
         for name in ("lambda_o", "lambda_s", "lambda_r", "lambda_c"):
             check_float(own, name, getattr(self, name), 0.0, MAX_LOSS_WEIGHT, lo_open=False)
         check_bool(own, "agent_state_in_head", self.agent_state_in_head)
+        weights = self.occupancy_class_weights
+        if not isinstance(weights, tuple) or len(weights) not in (0, self.data.num_occupancy_classes):
+            raise ConfigError(
+                f"{own}.occupancy_class_weights must be () or a tuple of one weight per occupancy class "
+                f"({self.data.num_occupancy_classes}: {', '.join(self.data.occupancy_class_names)}), got {weights!r}"[
+                    :300
+                ]
+            )
+        for w in weights:
+            check_float(own, "occupancy_class_weights", w, 0.0, MAX_LOSS_WEIGHT, lo_open=False)
 
     @property
     def predicts_trajectories(self) -> bool:
@@ -139,12 +154,12 @@ class ModelConfig:
         if unknown:
             raise ConfigError(f"ModelConfig.from_dict: unknown fields {sorted(unknown)}")
         d["data"] = DataConfig.from_dict(d["data"])
-        for name in ("backbone_channels", "backbone_blocks", "backbone_strides"):
+        for name in ("backbone_channels", "backbone_blocks", "backbone_strides", "occupancy_class_weights"):
             if name in d:
                 try:
                     d[name] = tuple(d[name])
                 except TypeError:
-                    raise ConfigError(f"ModelConfig.{name} must be a list of integers, got {d[name]!r}"[:300]) from None
+                    raise ConfigError(f"ModelConfig.{name} must be a list of numbers, got {d[name]!r}"[:300]) from None
         return cls(**d)
 
 

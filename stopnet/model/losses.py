@@ -2,7 +2,8 @@
 
     L = lambda_o L_o + lambda_s L_s + lambda_r L_r + lambda_c L_c        (the paper's eq. 3)
 
-* L_o: binary cross entropy per cell, summed over classes and steps, averaged over cells (and scenes).
+* L_o: binary cross entropy per cell, summed over classes (weighted by ``occupancy_class_weights``)
+  and steps, averaged over cells (and scenes).
 * L_s: softmax cross entropy over anchors, the target being the anchor closest (squared L2 over the
   valid steps, agent frame) to the ground truth.
 * L_r: squared L2 between the assigned mode's waypoints and the ground truth over valid steps
@@ -36,10 +37,30 @@ from stopnet.model.render import (
 )
 
 
-def occupancy_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Logits, target [B, C, T, H, W] -> scalar: BCE summed over C and T, mean over cells and scenes."""
-    ce = F.binary_cross_entropy_with_logits(logits, target.to(logits.dtype), reduction="none")
-    return ce.sum(dim=(1, 2)).mean()
+def occupancy_loss(logits: torch.Tensor, target: torch.Tensor, class_weights: tuple[float, ...] = ()) -> torch.Tensor:
+    """Logits, target [B, C, T, H, W] -> scalar: BCE summed over C (weighted) and T, mean over cells and scenes."""
+    return occupancy_losses(logits, [target], class_weights)[0]
+
+
+def occupancy_losses(
+    logits: torch.Tensor, targets: list[torch.Tensor], class_weights: tuple[float, ...] = ()
+) -> list[torch.Tensor]:
+    """``occupancy_loss`` of one logit grid against several targets [B, C, T, H, W] (L_o and L_c).
+
+    BCE with logits is ``softplus(l) - l * y``; the softplus, the costly part, is computed once for
+    every target (the same values as ``binary_cross_entropy_with_logits``, to float rounding).
+    """
+    soft = F.softplus(logits)
+    w = None
+    if class_weights:
+        w = torch.tensor(class_weights, dtype=logits.dtype, device=logits.device).view(1, -1, 1, 1, 1)
+    out = []
+    for target in targets:
+        ce = soft - logits * target.to(logits.dtype)
+        if w is not None:
+            ce = ce * w
+        out.append(ce.sum(dim=(1, 2)).mean())
+    return out
 
 
 def trajectory_agents(batch: SceneBatch, cfg: ModelConfig) -> torch.Tensor:
@@ -121,16 +142,21 @@ def compute_losses(
     """
     losses: dict[str, torch.Tensor] = {}
     total = torch.zeros((), device=batch.agent_history.device)
-    if cfg.predicts_occupancy:
-        if occupancy_target is None:
-            occupancy_target = render_future_occupancy(batch, cfg.data)
-        losses["occupancy"] = occupancy_loss(output.occupancy_logits, occupancy_target)
-        total = total + cfg.lambda_o * losses["occupancy"]
     if cfg.predicts_trajectories:
         losses.update(trajectory_losses(output, batch, cfg, anchors))
         total = total + cfg.lambda_s * losses["anchor"] + cfg.lambda_r * losses["regression"]
-    if cfg.predicts_occupancy and cfg.predicts_trajectories:
-        losses["consistency"] = occupancy_loss(output.occupancy_logits, most_likely_occupancy(output, batch, cfg))
-        total = total + cfg.lambda_c * losses["consistency"]
+    if cfg.predicts_occupancy:
+        if occupancy_target is None:
+            occupancy_target = render_future_occupancy(batch, cfg.data)
+        targets = [occupancy_target]
+        if cfg.predicts_trajectories:
+            targets.append(most_likely_occupancy(output, batch, cfg))
+        logits = output.occupancy_logits.float()  # the loss in float32, also under bf16 autocast
+        ce = occupancy_losses(logits, targets, cfg.occupancy_class_weights)
+        losses["occupancy"] = ce[0]
+        total = total + cfg.lambda_o * ce[0]
+        if cfg.predicts_trajectories:
+            losses["consistency"] = ce[1]
+            total = total + cfg.lambda_c * ce[1]
     losses["total"] = total
     return losses

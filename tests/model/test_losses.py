@@ -9,8 +9,9 @@ import torch
 from tiny_stopnet import make_scene, tiny_config
 
 from stopnet.batch import collate_scenes
+from stopnet.errors import ConfigError
 from stopnet.model.frames import agent_pose, from_agent_frame
-from stopnet.model.losses import compute_losses, occupancy_loss, trajectory_agents
+from stopnet.model.losses import compute_losses, occupancy_loss, occupancy_losses, trajectory_agents
 from stopnet.model.output import ModelOutput
 
 
@@ -86,3 +87,29 @@ def test_to_variant_has_all_terms_and_consistency_reacts_to_trajectories():
     losses["consistency"].backward()
     assert out.trajectories.grad.abs().sum() > 0
     assert out.occupancy_logits.grad.abs().sum() > 0
+
+
+def test_occupancy_losses_match_torch_bce_and_weight_each_class():
+    g = torch.Generator().manual_seed(0)
+    logits = torch.randn(2, 2, 3, 6, 6, generator=g) * 4
+    a = (torch.rand(2, 2, 3, 6, 6, generator=g) < 0.2).float()
+    b = torch.rand(2, 2, 3, 6, 6, generator=g)  # a soft target (the consistency rendering)
+    ref = [torch.nn.functional.binary_cross_entropy_with_logits(logits, t, reduction="none") for t in (a, b)]
+    got = occupancy_losses(logits, [a, b])
+    for r, v in zip(ref, got):
+        torch.testing.assert_close(v, r.sum(dim=(1, 2)).mean(), rtol=1e-5, atol=1e-6)
+    # Class weights scale each class's share: weight (1, 0) keeps class 0 only, (1, 3) triples class 1's.
+    per_class = [r.sum(dim=(2,)).mean(dim=(0, 2, 3)) for r in ref[:1]][0]  # [C], mean over B and cells
+    torch.testing.assert_close(occupancy_loss(logits, a, (1.0, 0.0)), per_class[0], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(
+        occupancy_loss(logits, a, (1.0, 3.0)), per_class[0] + 3 * per_class[1], rtol=1e-5, atol=1e-6
+    )
+
+
+def test_occupancy_class_weights_are_checked_against_the_classes():
+    with pytest.raises(ConfigError, match="one weight per occupancy class"):
+        tiny_config(occupancy_class_weights=(1.0, 2.0, 3.0))
+    with pytest.raises(ConfigError, match="occupancy_class_weights"):
+        tiny_config(occupancy_class_weights=(1.0, -2.0))
+    cfg = tiny_config(occupancy_class_weights=(1.0, 4.0))
+    assert type(cfg).from_dict(cfg.to_dict()) == cfg  # lists in JSON come back as the tuple
