@@ -9,6 +9,9 @@ Dataset specs (``load_dataset``):
   trains on the fold's train split, holds out its val split.
 * ``womd:PATH`` / ``av2:PATH`` — any file/folder ``stopnet.data.load_scenes`` reads (smoke tests);
   the last ``eval_fraction`` is held out.
+* ``mix:FILE_OR_NAME`` — simulated and logged sources with sampling weights, held out by whole
+  log (``stopnet.train_mix``; named mixes in ``stopnet/data/mixes/``). ``dut:DIR`` and
+  ``eth_ucy10:DIR`` are one-source mixes of weight 1 (sliding 10 Hz windows, held out by log).
 
 Every scene is mapped to the scene frame (``to_scene_frame``) once. Batches are a pure function of
 (seed, step, rank): resuming at step s replays exactly the batches an uninterrupted run would see.
@@ -16,9 +19,11 @@ Every scene is mapped to the scene frame (``to_scene_frame``) once. Batches are 
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,11 +42,16 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class TrainData:
-    """Train and held-out scenes (scene frame) plus a JSON identity of where they came from."""
+    """Train and held-out scenes (scene frame) plus a JSON identity of where they came from.
 
-    train: list[Scene]
+    ``train`` is a list, or for a mix a ``train_mix.MixedScenes`` (a sequence whose uniform
+    draws follow the source weights); ``eval_sources`` holds a mix's held-out scenes by source.
+    """
+
+    train: Sequence[Scene]
     eval: list[Scene]
     identity: dict = field(default_factory=dict)
+    eval_sources: dict[str, list[Scene]] = field(default_factory=dict)
 
 
 def _check_steps(scenes: list[Scene], cfg: DataConfig, spec: str) -> None:
@@ -103,7 +113,15 @@ def load_dataset(spec: str, cfg: DataConfig, eval_fraction: float = 0.1) -> Trai
     """Parse a dataset spec (module docstring) into train / held-out scene lists in the scene frame."""
     kind, _, rest = spec.partition(":")
     if not rest:
-        raise ConfigError(f"dataset spec {spec!r} must look like sim:DIR, eth_ucy:DATA_DIR:FOLD, womd:PATH or av2:PATH")
+        raise ConfigError(
+            f"dataset spec {spec!r} must look like sim:DIR, eth_ucy:DATA_DIR:FOLD, womd:PATH, av2:PATH, "
+            "mix:FILE_OR_NAME, dut:DIR or eth_ucy10:DIR"
+        )
+    if kind in ("mix", "dut", "eth_ucy10"):
+        from stopnet.train_mix import MixConfig, SourceConfig, load_mix, read_mix
+
+        mix = read_mix(rest) if kind == "mix" else MixConfig((SourceConfig(spec, 1.0, name=kind),), name=kind)
+        return load_mix(mix, cfg, eval_fraction, spec)
     if kind == "sim":
         scenes, extra = _load_sim(rest, cfg)
         train, held = _split(_scene_frame(scenes), eval_fraction)
@@ -122,7 +140,9 @@ def load_dataset(spec: str, cfg: DataConfig, eval_fraction: float = 0.1) -> Trai
         train, held = _split(_scene_frame(load_source_scenes(rest, cfg)), eval_fraction)
         extra = {}
     else:
-        raise ConfigError(f"dataset spec {spec!r}: unknown kind {kind!r} (sim, eth_ucy, womd, av2)")
+        raise ConfigError(
+            f"dataset spec {spec!r}: unknown kind {kind!r} (sim, eth_ucy, womd, av2, mix, dut, eth_ucy10)"
+        )
     _check_steps(train + held, cfg, spec)
     if not train:
         raise DataFormatError(f"dataset {spec!r} has no training scenes")
@@ -140,9 +160,16 @@ def sample_indices(n: int, global_batch: int, step: int, seed: int, piece: int =
     for i in range(piece, global_batch, pieces):
         p = step * global_batch + i
         epoch, pos = divmod(p, n)
-        perm = np.random.default_rng([seed, epoch]).permutation(n)
-        out.append(int(perm[pos]))
+        out.append(int(_epoch_permutation(n, seed, epoch)[pos]))
     return out
+
+
+@functools.lru_cache(maxsize=2)
+def _epoch_permutation(n: int, seed: int, epoch: int) -> np.ndarray:
+    """The permutation of epoch ``epoch`` (cached: a step's batch mostly lies in one epoch)."""
+    perm = np.random.default_rng([seed, epoch]).permutation(n)
+    perm.flags.writeable = False
+    return perm
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""Real-data loaders: Waymo Open Motion, Argoverse 2 motion forecasting, ETH/UCY.
+"""Real-data loaders: Waymo Open Motion, Argoverse 2 motion forecasting, ETH/UCY, DUT.
 
 ``load_logs(path)`` reads any supported file or folder into ``Log`` objects (a whole recorded
 scene over time); ``load_scenes(path, config)`` cuts each log at its own current index into a
@@ -11,9 +11,10 @@ world-frame ``Scene``. Formats are detected by content first, then by file name:
 | AV2 motion-forecasting scenario| parquet magic ``PAR1`` or ``.parquet``; a     | ``av2.load_av2``              |
 |                                | folder with one ``scenario_*.parquet``        |                               |
 | ETH/UCY 4-column text          | ``.txt``                                      | ``eth_ucy.load_4col``         |
+| DUT vehicle-crowd clip (10 Hz) | ``*_traj_ped_filtered.csv`` (or ``_veh_``)    | ``dut.load_dut_clip``         |
 
 A folder is searched recursively for these files (AV2 map jsons, READMEs and other files are
-skipped). Anything else, or a corrupt, truncated or empty file, raises ``DataFormatError`` naming
+skipped; a DUT clip is read once, from its pedestrian csv). Anything else, or a corrupt, truncated or empty file, raises ``DataFormatError`` naming
 the file. For the ETH/UCY benchmark windows use ``eth_ucy.load_eth_ucy``.
 """
 
@@ -33,7 +34,7 @@ _PARQUET_MAGIC = b"PAR1"
 
 
 def detect_format(path: str | Path) -> str:
-    """ "womd", "av2" or "eth_ucy" for a file or AV2 scenario folder; DataFormatError otherwise."""
+    """ "womd", "av2", "eth_ucy" or "dut" for a file or AV2 scenario folder; DataFormatError otherwise."""
     from stopnet.data.tfrecord import looks_like_tfrecord
 
     path = Path(path)
@@ -59,31 +60,38 @@ def detect_format(path: str | Path) -> str:
         return "av2"
     if name.endswith(".txt"):
         return "eth_ucy"
+    if name.endswith(("_traj_ped_filtered.csv", "_traj_veh_filtered.csv")):
+        return "dut"
     if name.endswith(".json"):
         raise DataFormatError(f"{path}: a JSON file on its own is not a scenario (pass the AV2 scenario folder)")
     raise DataFormatError(
         f"{path}: unknown data format (expected a WOMD Scenario TFRecord, an AV2 scenario parquet or folder, "
-        "or an ETH/UCY 4-column .txt)"
+        "an ETH/UCY 4-column .txt, or a DUT *_traj_ped_filtered.csv)"
     )
 
 
 def _readers() -> dict[str, Callable[[Path], list[Log]]]:
-    from stopnet.data import av2, eth_ucy, womd
+    from stopnet.data import av2, dut, eth_ucy, womd
 
     return {
         "womd": womd.load_womd,
         "av2": lambda p: [av2.load_av2(p)],
         "eth_ucy": lambda p: [eth_ucy.load_4col(p)],
+        "dut": lambda p: [dut.load_dut_clip(dut.dut_clip_files(p)[0])],
     }
 
 
 def supported_files(folder: str | Path) -> list[Path]:
-    """Every loadable input under ``folder`` (recursive, sorted): TFRecords, AV2 scenario folders, .txt."""
+    """Every loadable input under ``folder`` (recursive, sorted): TFRecords, AV2 scenario folders, .txt,
+    DUT pedestrian csvs (one per clip)."""
     folder = Path(folder)
     found: list[Path] = []
     for p in sorted(folder.rglob("*")):
         name = p.name.lower()
-        if p.is_file() and (".tfrecord" in name or name.endswith(".txt")) and not name.startswith("readme"):
+        skip = name.startswith("readme") or name.endswith("_ratio_pixel2meter.txt")  # DUT's video scales
+        if p.is_file() and (".tfrecord" in name or name.endswith(".txt")) and not skip:
+            found.append(p)
+        elif p.is_file() and name.endswith("_traj_ped_filtered.csv"):
             found.append(p)
         elif p.is_file() and name.startswith("scenario_") and name.endswith(".parquet"):
             found.append(p.parent)

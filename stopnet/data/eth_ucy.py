@@ -8,6 +8,12 @@ direction of the last displacement (kept while standing, 0 before the first move
 map. Positions are rounded to 4 decimals, as Social-GAN's loader does.
 
 ``load_eth_ucy`` cuts the benchmark windows (see its docstring).
+
+``load_4col_resampled`` reads the same files onto another time base (the model's 0.1 s) for
+training with simulated scenes: time from the video frame ids (``frame_seconds``), positions
+linearly interpolated between consecutive annotations (``stopnet.data.resample``), never
+extrapolated past a track's first or last annotation nor across a gap in its annotations.
+``benchmark_test_files`` names the files some leave-one-out fold tests on.
 """
 
 from __future__ import annotations
@@ -18,12 +24,17 @@ import numpy as np
 
 from stopnet.config import DataConfig, data_preset
 from stopnet.data.log import Log, build_states
+from stopnet.data.resample import resample_tracks, time_grid
 from stopnet.errors import ConfigError, DataFormatError
 from stopnet.scene import Scene
 from stopnet.types import AgentType
 
 ETH_UCY_DT = 0.4  # [s] one benchmark step (2.5 Hz)
 SPLITS = ("train", "val", "test")
+FRAME_SECONDS = 0.04  # [s] per video frame id (25 fps: annotations every 10 frames = 0.4 s)
+# biwi_eth.txt was resampled every 10 frames of a 15 fps video (annotated every 6 = 0.4 s; see
+# shared/data/eth_ucy/README.md): one of its steps is 0.667 s, not 0.4 s.
+FRAME_SECONDS_BY_FILE = {"biwi_eth": 0.4 / 6}
 
 
 def read_4col(path: str | Path) -> np.ndarray:
@@ -94,6 +105,60 @@ def load_4col(path: str | Path) -> Log:
         dt=ETH_UCY_DT,
         extra={"path": str(path), "first_frame": float(frames[0])},
     ).validate()
+
+
+def frame_seconds(path: str | Path) -> float:
+    """Seconds per frame id of a 4-column file: 0.04 s, except biwi_eth's 1/15 s (its true rate)."""
+    return FRAME_SECONDS_BY_FILE.get(Path(path).stem, FRAME_SECONDS)
+
+
+def load_4col_resampled(path: str | Path, dt: float = 0.1) -> Log:
+    """One Log of a 4-column file on the time base ``dt`` [s] (module docstring).
+
+    Step k is at ``k * dt`` s after the file's first frame (frame id ``f`` is at
+    ``(f - f0) * frame_seconds(path)``). A pedestrian is valid at step k only between two of its
+    annotations at most 1.5 annotation intervals apart (the file's most common step between
+    frame ids, 10 frames = 0.4 s), where its position is linear in time; exactly at an annotation
+    it is the annotated position (rounded to 4 decimals as ``load_4col``). Velocity and
+    acceleration are finite differences at ``dt``, heading the direction of motion (kept while
+    standing), extent 0.6 x 0.6 m; no ego, no map; current index step 10 (or the last step).
+    """
+    path = Path(path)
+    rows = read_4col(path)
+    peds, track = np.unique(rows[:, 1].astype(np.int64), return_inverse=True)
+    sec = frame_seconds(path)
+    t = (rows[:, 0] - rows[:, 0].min()) * sec
+    frames = np.unique(rows[:, 0])
+    steps, counts = np.unique(np.diff(frames), return_counts=True)
+    interval = float(steps[np.argmax(counts)]) * sec if steps.size else dt  # [s] between annotations
+    grid = time_grid(0.0, float(t.max()), dt)
+    xy, valid = resample_tracks(t, track, np.round(rows[:, 2:4], 4), grid, max_gap=1.5 * interval, where=str(path))
+    agent_type = np.full(len(peds), AgentType.PEDESTRIAN, np.int8)
+    S = len(grid)
+    return Log(
+        times=grid,
+        states=build_states(xy, valid, agent_type, dt),
+        valid=valid,
+        agent_type=agent_type,
+        agent_id=peds.astype(np.int64),
+        ego_index=None,
+        road_points=np.zeros((0, 2), np.float32),
+        road_type=np.zeros(0, np.int8),
+        road_polyline_id=np.zeros(0, np.int32),
+        light_points=np.zeros((0, 2), np.float32),
+        light_state=np.zeros((0, S), np.int8),
+        light_valid=np.zeros((0, S), bool),
+        source="eth_ucy",
+        scene_id=path.stem,
+        current_index=min(10, S - 1),
+        dt=float(dt),
+        extra={"path": str(path), "first_frame": float(frames[0]), "annotation_interval_s": interval},
+    ).validate()
+
+
+def benchmark_test_files(data_dir: str | Path) -> list[str]:
+    """Stems of the files in any ``<data_dir>/<scene>/test/`` folder (what the leave-one-out folds test on)."""
+    return sorted({p.stem for p in Path(data_dir).glob("*/test/*.txt")})
 
 
 def window_scenes(log: Log, config: DataConfig, min_peds: int = 2) -> list[Scene]:

@@ -299,3 +299,35 @@ def heading_from_motion(displacement: np.ndarray, valid: np.ndarray, min_step: f
     last = np.maximum.accumulate(last, axis=1)  # index of the latest moving step so far
     out = np.take_along_axis(raw, np.maximum(last, 0), axis=1)
     return np.where(last >= 0, out, 0.0)
+
+
+def window_indices(log: Log, config: DataConfig, stride_s: float) -> np.ndarray:
+    """int [W] current indices of the sliding windows of ``log`` whose history and future lie inside it.
+
+    A window's t = 0 is at ``back = (H - 1) * round(history_dt / dt)`` steps from the log's start,
+    then every ``round(stride_s / dt)`` steps while its last future step is inside the log.
+
+    Raises:
+        ConfigError: history_dt, a future time or stride_s is not a whole number of log steps.
+    """
+    back = (config.history_steps - 1) * log._stride(config.history_dt, "history_dt")
+    ahead = max(log._stride(t, "future time") for t in config.future_times)
+    return np.arange(back, log.num_steps - ahead, log._stride(stride_s, "window stride"), dtype=np.int64)
+
+
+def sliding_scenes(log: Log, config: DataConfig, stride_s: float, min_agents: int = 1) -> list[Scene]:
+    """World-frame Scenes cut from ``log`` at every ``window_indices`` index (``Log.scene_at``).
+
+    A window is kept when at least ``min_agents`` tracks of an occupancy class of ``config`` are
+    observed at its t = 0 and, for a log with an ego, the ego is observed then too (the scene
+    frame is centred on it). Tracks observed anywhere in the window come with the scene.
+    """
+    classed = np.isin(log.agent_type, list(config.occupancy_class_of()))
+    out = []
+    for c in window_indices(log, config, stride_s):
+        if int((log.valid[:, c] & classed).sum()) < min_agents:
+            continue
+        if log.ego_index is not None and not log.valid[log.ego_index, c]:
+            continue
+        out.append(log.scene_at(int(c), config))
+    return out
