@@ -244,7 +244,9 @@ class MixedScenes(Sequence):
             raise IndexError(f"mixed epoch position {i} outside [0, {len(self)})")
         return int(np.searchsorted(self.offsets, i, side="right") - 1)
 
-    def __getitem__(self, i: int) -> Scene:
+    def __getitem__(self, i: int | slice) -> Scene | list[Scene]:
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(len(self)))]
         i = int(i) + (len(self) if int(i) < 0 else 0)
         s = self.source_of(i)
         part = self.parts[s]

@@ -96,6 +96,7 @@ def test_weighted_sampling_is_deterministic_and_follows_the_weights():
     # One epoch holds every scene of every source, each source in its weight's share of positions.
     assert mixed.slots.sum() == len(mixed) == 60 and mixed.slots.tolist() == [30, 18, 12]
     epoch = [mixed[i] for i in range(len(mixed))]
+    assert mixed[28:32] == ["a28", "a29", "b0", "b1"] and mixed[-1] == "c1" and list(mixed) == epoch
     assert set(epoch) == {x for p in parts for x in p}
     counts = Counter(s[0] for s in epoch)
     assert counts == {"a": 30, "b": 18, "c": 12}
