@@ -51,6 +51,7 @@ from eval.closed_loop_report import (
     write_csv,
 )
 from eval.sweep_runner import import_ray, run_sweep, set_threads
+from planners.sb3_policy import TRUST_PICKLE_HELP
 from stopnet.cli import run_main
 from stopnet.config import DataConfig, data_preset
 from stopnet.errors import CheckpointError, ConfigError
@@ -108,7 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--configs",
         default=None,
-        help=f"comma list of PLANNER+PREDICTOR, no_prediction or sb3:DIR (default {DEFAULT_CONFIGS})",
+        help=f"comma list of PLANNER+PREDICTOR, no_prediction or sb3:NAME/DIR (a bundled or trained SB3 policy; default {DEFAULT_CONFIGS})",
     )
     p.add_argument(
         "--planner",
@@ -143,6 +144,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--rerun-steps", type=int, default=100, help="steps logged to the recording (default 100)")
     p.add_argument("--device", default="cpu", help="torch device of learned predictors (default cpu)")
+    p.add_argument("--trust-pickle", action="store_true", help="sb3: policies: " + TRUST_PICKLE_HELP)
     p.add_argument(
         "--workers", type=int, default=2, help="worker processes for episodes (default 2; 1 = in this process)"
     )
@@ -247,13 +249,7 @@ def parse_configs(args: argparse.Namespace) -> list[tuple[str, str]]:
         if item.startswith("sb3:"):
             from planners.sb3_policy import SB3Policy
 
-            folder = Path(item[4:])
-            if not folder.exists():
-                raise ConfigError(
-                    f"config {item!r}: {folder} does not exist (an SB3 policy folder, written by "
-                    "python -m eval.train_sb3 --out DIR)"
-                )
-            out.append((item, SB3Policy.load(folder).predictor))
+            out.append((item, SB3Policy.load(item[4:], trust_pickle=args.trust_pickle).predictor))
             continue
         planner, _, predictor = item.partition("+")
         if planner not in PLANNER_FACTORIES:
@@ -301,7 +297,9 @@ def check_outputs(args: argparse.Namespace) -> None:
         )
 
 
-def resolve_data_config(configs: list[tuple[str, str]], model: str, device: str) -> DataConfig:
+def resolve_data_config(
+    configs: list[tuple[str, str]], model: str, device: str, trust_pickle: bool = False
+) -> DataConfig:
     """The StopNet model's data config when a configuration uses it (so every predictor shares its grid), else "small".
 
     A missing bundled model is a CheckpointError naming the command that trains it.
@@ -317,7 +315,7 @@ def resolve_data_config(configs: list[tuple[str, str]], model: str, device: str)
         if planner.startswith("sb3:"):
             from planners.sb3_policy import SB3Policy
 
-            return SB3Policy.load(planner[4:]).data_config
+            return SB3Policy.load(planner[4:], trust_pickle=trust_pickle).data_config
     return data_preset("small")
 
 
@@ -431,7 +429,7 @@ def main(argv: list[str] | None = None) -> int:
     elif args.agents is None:
         args.agents = [200]
     check_outputs(args)
-    cfg = resolve_data_config(configs, args.model, args.device)
+    cfg = resolve_data_config(configs, args.model, args.device, args.trust_pickle)
     out: Path = args.out
     settings = _settings(args, cfg)
     episodes = load_previous(out / "results.json", settings) if args.resume else []
@@ -454,6 +452,7 @@ def main(argv: list[str] | None = None) -> int:
             model=args.model,
             trajectory_classes=args.trajectory_classes,
             device=args.device,
+            trust_pickle=args.trust_pickle,
             policy_frequency=args.policy_frequency,
             goal_m=args.goal_m,
             map_grid=args.map_grid,

@@ -70,6 +70,7 @@ class EpisodeSpec:
         trajectory_classes: occupancy classes or agent types the "stopnet" predictor also renders
             from its trajectory head (``stopnet.predictors.stopnet_model``), e.g. ("pedestrian", "cyclist").
         device: torch device for learned predictors.
+        trust_pickle: an ``sb3:`` planner may load SB3's pickle format (``planners.sb3_policy``).
         policy_frequency: planner / action rate [Hz].
         goal_m: route distance to the goal [m].
         map_grid: intersections per side of the env map (fixed, so more agents = denser).
@@ -94,6 +95,7 @@ class EpisodeSpec:
     model: str = "crowd"
     trajectory_classes: tuple[str, ...] = ()
     device: str = "cpu"
+    trust_pickle: bool = False
     policy_frequency: int = 10
     goal_m: float = 120.0
     map_grid: int = 3
@@ -240,7 +242,7 @@ def _run(spec: EpisodeSpec) -> dict:
     if sb3:
         from planners.sb3_policy import SB3Policy
 
-        policy = SB3Policy.load(spec.planner[4:], device=spec.device)
+        policy = SB3Policy.load(spec.planner[4:], device=spec.device, trust_pickle=spec.trust_pickle)
         env = make_env(spec, cfg, observation="predicted_occupancy", predictor=predictor)
         planner = None
     else:

@@ -5,15 +5,16 @@
 The env observes ``observation="predicted_occupancy"`` (uint8 [C, H, W]: predicted occupancy per
 class and future step, current occupancy, drivable area) from ``--predictor`` (constant_velocity
 by default; ``stopnet`` uses the bundled model). The policy is SB3's CnnPolicy with
-``planners.features.OccupancyExtractor``. Writes DIR/model.zip, DIR/config.json (how it was
-trained, which the harness reads), TensorBoard logs under DIR/tb and a progress bar. Evaluate it
-with ``python -m eval.closed_loop --configs sb3:DIR,no_prediction``.
+``planners.features.OccupancyExtractor``. Writes the policy network as DIR/policy.safetensors +
+DIR/policy.json (its SB3 class, spaces and how it was trained, which the harness reads; loading it
+unpickles nothing: ``planners.sb3_policy``), TensorBoard logs under DIR/tb and a progress bar.
+SB3's pickle format (model.zip) is not written. Evaluate it with
+``python -m eval.closed_loop --configs sb3:DIR,no_prediction``.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import signal
 import sys
@@ -21,11 +22,11 @@ import time
 from pathlib import Path
 
 from planners.features import OccupancyExtractor
-from planners.sb3_policy import algorithms
+from planners.sb3_policy import algorithms, save_policy
 from stopnet.cli import int_in, int_list, positive_float, positive_int, run_main, seed_int
 from stopnet.config import DataConfig, data_preset
+from stopnet.errors import ConfigError
 from stopnet.prediction import make_predictor
-from stopnet.scene_io import atomic_write_text
 
 log = logging.getLogger("eval.train_sb3")
 
@@ -39,7 +40,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--timesteps", type=positive_int, default=20_000, help="environment steps to train for (default 20000)"
     )
-    p.add_argument("--out", type=Path, required=True, help="output folder: model.zip, config.json, tb/")
+    p.add_argument(
+        "--out", type=Path, required=True, help="output folder: policy.safetensors, policy.json, tb/ (TensorBoard)"
+    )
     p.add_argument(
         "--predictor",
         default="constant_velocity",
@@ -100,9 +103,11 @@ def _raise_interrupt(signum, frame) -> None:
 
 
 def train(args: argparse.Namespace) -> Path:
-    """Train and save; returns DIR/model.zip."""
+    """Train and save; returns DIR/policy.safetensors."""
     import torch
 
+    if args.algo == "dqn":
+        raise ConfigError("--algo dqn needs a discrete action space; the env's action is continuous")
     algo = algorithms()[args.algo]
     data_config = data_preset("small")
     env = make_env(args, data_config)
@@ -139,9 +144,6 @@ def train(args: argparse.Namespace) -> Path:
         log.warning("training interrupted after %d timesteps; saving the model so far", model.num_timesteps)
     finally:
         signal.signal(signal.SIGTERM, previous)
-    args.out.mkdir(parents=True, exist_ok=True)
-    path = args.out / "model.zip"
-    model.save(path)
     config = {
         "algo": args.algo,
         "agents": args.agents,
@@ -162,7 +164,7 @@ def train(args: argparse.Namespace) -> Path:
         "train_seconds": time.perf_counter() - t0,
         "command": "python -m eval.train_sb3 " + " ".join(sys.argv[1:]),
     }
-    atomic_write_text(args.out / "config.json", json.dumps(config, indent=1))
+    path = save_policy(args.out, args.algo, model.policy, config)
     env.close()
     return path
 

@@ -7,7 +7,9 @@ A checkpoint ``NAME.safetensors`` has a sibling ``NAME.json``:
      "optimizer": {...param groups...} | null, "train_state": {...step, seed...} | null}
 
 Tensors are stored under "model/<state-dict key>", and for training checkpoints also
-"optim/<param index>/<name>" (Adam moments and steps) and "rng/torch".
+"optim/<param index>/<name>" (Adam moments and steps) and "rng/torch". ``save_tensors`` /
+``load_tensors`` write and check the same file pair for any header format (SB3 policies:
+``planners.sb3_policy``).
 
 The weights file is the single commit point: its safetensors metadata carries the whole header
 (key ``"stopnet"``), so one atomic rename publishes a checkpoint and a kill at any moment leaves
@@ -132,7 +134,35 @@ def save_checkpoint(
         "optimizer": opt_json,
         "train_state": train_state,
     }
+    save_tensors(path, tensors, header)
+
+
+def save_tensors(path: str | Path, tensors: dict[str, torch.Tensor], header: dict) -> None:
+    """Write ``tensors`` with ``header`` embedded (the commit point), then the readable ``.json`` copy.
+
+    The one writer of this module's file pair, for any format: StopNet checkpoints
+    (``save_checkpoint``) and SB3 policies (``planners.sb3_policy``) alike. ``header`` must carry a
+    ``"format"`` string and be JSON-serialisable.
+    """
+    path = Path(path)
+    if path.suffix != ".safetensors":
+        raise CheckpointError(f"checkpoint path {path} must end in .safetensors")
+    tensors = {k: v.detach().cpu().contiguous() for k, v in tensors.items()}
     _write(path, st_save(tensors, metadata={HEADER_KEY: json.dumps(header)}), header)
+
+
+def load_tensors(path: str | Path, fmt: str) -> tuple[dict[str, torch.Tensor], dict]:
+    """(tensors, header) of a file pair written by ``save_tensors`` whose header's format is ``fmt``.
+
+    The same checks as ``load_checkpoint``: CheckpointError naming the file when it is missing,
+    truncated, not safetensors, of another format, or when its ``.json`` copy was edited.
+    """
+    path, blob = _read_weights(path)
+    try:
+        tensors = st_load(blob)
+    except (SafetensorError, ValueError, RuntimeError) as e:
+        raise CheckpointError(f"{path}: cannot read safetensors weights, truncated or corrupt ({e})") from e
+    return tensors, _header(path, blob, fmt)
 
 
 def _write(path: Path, blob: bytes, header: dict) -> None:
@@ -210,7 +240,7 @@ def _json_header(jpath: Path) -> dict:
     try:
         return _loads(jpath.read_text(encoding="utf-8"), str(jpath))
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise CheckpointError(f"{jpath}: not a StopNet checkpoint header (invalid JSON: {e})") from e
+        raise CheckpointError(f"{jpath}: not a checkpoint header (invalid JSON: {e})") from e
 
 
 def _canonical(obj: object) -> str:
@@ -238,15 +268,15 @@ def _short(value: object) -> str:
     return text if len(text) <= 60 else text[:57] + "..."
 
 
-def _header(path: Path, blob: bytes) -> dict:
-    """The authoritative header of the checkpoint ``path`` whose bytes are ``blob``."""
+def _header(path: Path, blob: bytes, fmt: str = FORMAT) -> dict:
+    """The authoritative header (of format ``fmt``) of the checkpoint ``path`` whose bytes are ``blob``."""
     jpath = json_path(path)
     sha = hashlib.sha256(blob).hexdigest()
     embedded = _embedded_header(path, blob)
     header = _json_header(jpath) if embedded is None else embedded
-    if not isinstance(header, dict) or header.get("format") != FORMAT:
+    if not isinstance(header, dict) or header.get("format") != fmt:
         got = header.get("format") if isinstance(header, dict) else type(header).__name__
-        raise CheckpointError(f"{path}: not a {FORMAT} checkpoint (format {got!r})")
+        raise CheckpointError(f"{path}: not a {fmt} checkpoint (format {got!r})")
     if embedded is None:  # saved before headers were embedded: the JSON must match the weights
         if header.get("weights_sha256") != sha:
             raise CheckpointError(
@@ -299,12 +329,8 @@ def load_checkpoint(path: str | Path, expected_config: ModelConfig | None = None
         path: ``NAME.safetensors`` (or ``NAME.json``).
         expected_config: when given, the stored config must equal it.
     """
-    path, blob = _read_weights(path)
-    try:
-        tensors = st_load(blob)
-    except (SafetensorError, ValueError, RuntimeError) as e:
-        raise CheckpointError(f"{path}: cannot read safetensors weights, truncated or corrupt ({e})") from e
-    header = _header(path, blob)
+    path = Path(path).with_suffix(".safetensors")
+    tensors, header = load_tensors(path, FORMAT)
     try:
         cfg = ModelConfig.from_dict(header["config"])
     except (KeyError, TypeError, ValueError, AttributeError) as e:  # StopNetError is a ValueError

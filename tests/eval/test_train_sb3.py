@@ -1,4 +1,4 @@
-"""eval.train_sb3: a 64-step PPO run writes a policy that SB3Policy loads and the closed-loop harness drives."""
+"""eval.train_sb3: a 64-step PPO run writes a safe policy that SB3Policy loads and the closed-loop harness drives."""
 
 import json
 
@@ -17,10 +17,11 @@ def test_train_64_steps_then_drive_it_in_the_harness(tmp_path):
         train_sb3.main(args + ["--cnn-channels", "8,8,8,8", "--features-dim", "32", "--out", str(run), "--no-progress"])
         == 0
     )
-    cfg = json.loads((run / "config.json").read_text())
-    assert (
-        cfg["algo"] == "ppo" and cfg["predictor"] == "constant_velocity" and cfg["observation"] == "predicted_occupancy"
-    )
+    header = json.loads((run / "policy.json").read_text())
+    cfg = header["train"]
+    assert header["format"] == "stopnet-sb3-policy-v1" and header["algo"] == "ppo"
+    assert cfg["predictor"] == "constant_velocity" and cfg["observation"] == "predicted_occupancy"
+    assert sorted(p.name for p in run.iterdir()) == ["policy.json", "policy.safetensors", "tb"]  # no pickle
     assert any((run / "tb").rglob("events.out.tfevents.*"))
     policy = SB3Policy.load(run)
     assert isinstance(policy, ObservationPolicy)
@@ -63,7 +64,7 @@ def test_train_64_steps_then_drive_it_in_the_harness(tmp_path):
     assert rrd.rows["/policy/action/accel"] == 5 and rrd.rows["/latency/predictor_ms"] == 5
     assert "/world/scene/ego" in rrd.components and rrd.views["drivable"] == "/policy/observation/drivable"
     assert "/policy/observation/predicted/pedestrian/t=3.0s" in channels  # named like the occupancy entities
-    with pytest.raises(CheckpointError, match="model.zip"):
+    with pytest.raises(CheckpointError, match=r"policy\.safetensors does not exist; train one"):
         SB3Policy.load(tmp_path)
 
 
