@@ -243,7 +243,9 @@ def _run(spec: EpisodeSpec) -> dict:
         from planners.sb3_policy import SB3Policy
 
         policy = SB3Policy.load(spec.planner[4:], device=spec.device, trust_pickle=spec.trust_pickle)
-        env = make_env(spec, cfg, observation="predicted_occupancy", predictor=predictor)
+        from eval.sb3_actions import wrap_actions
+
+        env = wrap_actions(make_env(spec, cfg, observation=policy.observation, predictor=predictor), policy.action, cfg)
         planner = None
     else:
         policy = None
@@ -257,7 +259,13 @@ def _run(spec: EpisodeSpec) -> dict:
         if spec.rerun:
             from eval.closed_loop_recording import EpisodeRecording
 
-            rec = EpisodeRecording(spec.rerun, u, cfg, observation="predicted_occupancy" if sb3 else None)
+            rec = EpisodeRecording(
+                spec.rerun,
+                u,
+                cfg,
+                observation=policy.observation if sb3 else None,
+                action=policy.action if sb3 else None,
+            )
         env_agents = int(info["agents"])
         warm_up(predictor, u.current_scene())  # one-off costs (and the fast path's speed check) untimed
         pred_ms: list[float] = []

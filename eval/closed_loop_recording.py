@@ -8,8 +8,12 @@ world (``world/scene``), its agents as Boxes2D by class, trails and lights, the 
 ``Plan.info["max_risk"]``; occupancy and trajectory planners), ``latency/predictor_ms`` and
 ``latency/planner_ms``. An SB3 configuration has no Prediction or Plan to log: its recording holds
 the observation its policy sees, one image per channel (``policy/observation/<channel>``, named by
-``envs.observations.occupancy_channels``), and its action (``policy/action/accel``, ``.../steer``,
-normalised to [-1, 1]). Entity layout and frames: ``stopnet.rerun_log``.
+``envs.observations.occupancy_channels``), the predicted occupancy in it also in the scene frame
+(``world/scene/occupancy/<class>/t=<t>s``, as a predictor's occupancy, so the ego view shows what the
+policy saw), and its action as scalars named by its action mode
+(``planners.action_modes.action_names``: ``policy/action/accel``, ``.../steer`` normalised to
+[-1, 1]; ``policy/action/meta``, the meta-action's index; ``.../residual_accel``,
+``.../residual_steer``). Entity layout and frames: ``stopnet.rerun_log``.
 """
 
 from __future__ import annotations
@@ -23,13 +27,13 @@ from stopnet.config import DataConfig
 from stopnet.prediction import Prediction
 from stopnet.scene import Scene
 
-ACTION_NAMES = ("accel", "steer")  # the env's normalised (acceleration, steering) action
-
 
 class EpisodeRecording:
     """A .rrd recording of one episode: ``step(...)`` per policy step, then ``close()``."""
 
-    def __init__(self, path: str | Path, env, config: DataConfig, observation: str | None = None) -> None:
+    def __init__(
+        self, path: str | Path, env, config: DataConfig, observation: str | None = None, action: str | None = None
+    ) -> None:
         """Open the recording and log what never changes.
 
         Args:
@@ -38,19 +42,25 @@ class EpisodeRecording:
             config: the data config of the episode (field of view, occupancy classes).
             observation: the env's observation mode when a policy reads images
                 ("predicted_occupancy" / "occupancy"), else None.
+            action: the policy's action mode (``planners.action_modes.ACTION_MODES``; default
+                "continuous" with an observation).
         """
         self.config = config
         self.rec = rerun_log.open_recording(path)
         self.channels: list[str] = []
+        self.action_names: tuple[str, ...] = ()
+        self.observation = observation
         if observation is not None:
             from envs.observations import occupancy_channels
+            from planners.action_modes import action_names
 
             self.channels = occupancy_channels(observation, config)
+            self.action_names = action_names(action or "continuous")
         rerun_log.send_blueprint(
             self.rec,
             fov_m=config.fov_m,
             policy_channels=self.channels,
-            policy_actions=ACTION_NAMES if self.channels else (),
+            policy_actions=self.action_names,
         )
         rerun_log.log_series_styles(self.rec)
         static = env.static
@@ -84,8 +94,13 @@ class EpisodeRecording:
         rerun_log.log_scalar("latency/planner_ms", planner_ms, rec)
         if observation is not None and self.channels:
             rerun_log.log_policy_observation(observation, self.channels, rec)
+            if self.observation == "predicted_occupancy":
+                from planners.action_modes import observed_occupancy
+
+                occ = observed_occupancy(observation, self.config)
+                rerun_log.log_occupancy(occ, self.config, self.config.future_times, recording=rec)
         if action is not None and self.channels:
-            rerun_log.log_policy_action(action, ACTION_NAMES, rec)
+            rerun_log.log_policy_action(action, self.action_names, rec)
 
     def close(self) -> None:
         rerun_log.close_recording(self.rec)

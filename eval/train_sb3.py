@@ -2,7 +2,10 @@
 
     python -m eval.train_sb3 --algo ppo --agents 100 --timesteps 20000 --out runs/sb3
 
-The env observes ``observation="predicted_occupancy"`` (uint8 [C, H, W]: predicted occupancy per
+``--action`` picks what the policy's action means (``planners.action_modes``: continuous controls,
+highway-env's discrete meta-actions, or a residual on the occupancy planner; ``eval.sb3_actions``
+wraps the env); PPO and A2C train any of them, DQN the meta-actions, SAC and TD3 the continuous
+ones. The env observes ``observation="predicted_occupancy"`` (uint8 [C, H, W]: predicted occupancy per
 class and future step, current occupancy, drivable area) from ``--predictor`` (constant_velocity
 by default; ``stopnet`` uses the bundled model). The policy is SB3's CnnPolicy with
 ``planners.features.OccupancyExtractor``. Writes the policy network as DIR/policy.safetensors +
@@ -21,6 +24,8 @@ import sys
 import time
 from pathlib import Path
 
+from eval.sb3_actions import wrap_actions
+from planners.action_modes import ACTION_MODES
 from planners.features import OccupancyExtractor
 from planners.sb3_policy import algorithms, save_policy
 from stopnet.cli import int_in, int_list, positive_float, positive_int, run_main, seed_int
@@ -47,6 +52,21 @@ def build_parser() -> argparse.ArgumentParser:
         "--predictor",
         default="constant_velocity",
         help="predictor behind the observation: constant_velocity (default), stopnet, oracle",
+    )
+    p.add_argument(
+        "--action",
+        choices=ACTION_MODES,
+        default="continuous",
+        help="what the policy's action means (planners.action_modes): continuous (normalised acceleration, "
+        "steering; default), meta (highway-env's 5 discrete meta-actions, tracked by the controller), "
+        "residual (a correction to the occupancy planner's control)",
+    )
+    p.add_argument(
+        "--buffer-size",
+        type=positive_int,
+        default=10_000,
+        help="replay buffer of dqn/sac/td3 in transitions (default 10000; each holds two uint8 observations, "
+        "2 x 23 x 100 x 100 bytes at the small preset: about 4.6 GB at the default)",
     )
     p.add_argument("--model", default="crowd", help="StopNet model with --predictor stopnet (default crowd)")
     p.add_argument("--seed", type=seed_int, default=0, help="seed of the policy and the env (default 0)")
@@ -95,7 +115,7 @@ def make_env(args: argparse.Namespace, data_config: DataConfig):
         goal_distance=args.goal_m,
         map_grid=(args.map_grid, args.map_grid),
     )
-    return Monitor(env)
+    return Monitor(wrap_actions(env, args.action, env.unwrapped.data_config))
 
 
 def _raise_interrupt(signum, frame) -> None:
@@ -106,8 +126,12 @@ def train(args: argparse.Namespace) -> Path:
     """Train and save; returns DIR/policy.safetensors."""
     import torch
 
-    if args.algo == "dqn":
-        raise ConfigError("--algo dqn needs a discrete action space; the env's action is continuous")
+    discrete_only, continuous_only = args.algo == "dqn", args.algo in ("sac", "td3")
+    if (discrete_only and args.action != "meta") or (continuous_only and args.action == "meta"):
+        raise ConfigError(
+            f"--algo {args.algo} with --action {args.action}: dqn needs the discrete meta-actions (--action meta), "
+            "sac and td3 a continuous action (continuous, residual); ppo and a2c take any"
+        )
     algo = algorithms()[args.algo]
     data_config = data_preset("small")
     env = make_env(args, data_config)
@@ -129,8 +153,10 @@ def train(args: argparse.Namespace) -> Path:
         kwargs["n_steps"] = args.n_steps
     if args.algo == "ppo":
         kwargs.update(batch_size=args.batch_size, n_epochs=args.n_epochs)
-    if args.algo in ("sac", "td3"):
-        kwargs["buffer_size"] = min(50_000, max(1_000, args.timesteps))
+    if args.algo in ("dqn", "sac", "td3"):
+        kwargs["buffer_size"] = max(min(args.buffer_size, args.timesteps), args.batch_size)  # never more than used
+    if args.algo == "dqn":
+        kwargs.update(learning_starts=min(1_000, args.timesteps // 4), batch_size=args.batch_size)
     torch.manual_seed(args.seed)
     model = algo("CnnPolicy", env, **kwargs)
     t0 = time.perf_counter()
@@ -151,6 +177,7 @@ def train(args: argparse.Namespace) -> Path:
         "timesteps_done": int(model.num_timesteps),
         "interrupted": interrupted,
         "observation": "predicted_occupancy",
+        "action": args.action,
         "predictor": args.predictor,
         "model": args.model if args.predictor == "stopnet" else None,
         "seed": args.seed,

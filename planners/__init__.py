@@ -7,5 +7,6 @@
 * ``planners.no_prediction``: IDM-like following of what is visible now.
 * ``planners.control``: speed P-control + pure pursuit for highway-env's bicycle.
 * ``planners.rules``: red lights and lane directions, shared by every planner.
+* ``planners.action_modes``: what an RL policy's action means (continuous, meta-actions, residual on the occupancy planner).
 * ``planners.features`` / ``planners.sb3_policy``: the SB3 policy on occupancy images (trained by ``python -m eval.train_sb3``; safetensors + JSON, bundled ones in ``planners/policies/``).
 """

@@ -15,7 +15,7 @@ One ``log_*`` function per kind of thing, path-like entity names:
     metrics/ego_speed, metrics/plan_risk      Scalars [m/s], the chosen plan's peak risk (occupancy planners)
     latency/predictor_ms, latency/planner_ms  Scalars, wall time of the step [ms]
     policy/observation/<channel>              an SB3 policy's observation, one grayscale image per channel
-    policy/action/<name>                      Scalars, the action it took (normalised to [-1, 1])
+    policy/action/<name>                      Scalars, the action it took (its action mode's components)
 
 Frames: everything read off a Scene is logged as it is, in the scene frame (ego at the origin, +x
 along its heading), under ``world/scene``; ``log_scene_pose`` places that frame in the world with

@@ -7,7 +7,7 @@ import pytest
 
 from eval import closed_loop, train_sb3
 from planners.sb3_policy import ObservationPolicy, SB3Policy
-from stopnet.errors import CheckpointError
+from stopnet.errors import CheckpointError, ConfigError
 
 
 def test_train_64_steps_then_drive_it_in_the_harness(tmp_path):
@@ -64,8 +64,48 @@ def test_train_64_steps_then_drive_it_in_the_harness(tmp_path):
     assert rrd.rows["/policy/action/accel"] == 5 and rrd.rows["/latency/predictor_ms"] == 5
     assert "/world/scene/ego" in rrd.components and rrd.views["drivable"] == "/policy/observation/drivable"
     assert "/policy/observation/predicted/pedestrian/t=3.0s" in channels  # named like the occupancy entities
+    # ... and the predicted occupancy it saw in the scene frame, where the ego view shows a predictor's.
+    assert (
+        rrd.rows["/world/scene/occupancy/vehicle/t=0.6s"] == 5
+        and rrd.rows["/world/scene/occupancy/pedestrian/t=6.0s"] == 5
+    )
     with pytest.raises(CheckpointError, match=r"policy\.safetensors does not exist; train one"):
         SB3Policy.load(tmp_path)
+
+
+@pytest.mark.parametrize(
+    ("algo", "action", "names"), [("dqn", "meta", ["meta"]), ("ppo", "residual", ["residual_accel", "residual_steer"])]
+)
+def test_other_action_modes_train_and_drive(tmp_path, algo, action, names):
+    """DQN on the discrete meta-actions, PPO on the residual: 16 steps each, then 3 harness steps, recorded."""
+    run = tmp_path / "sb3"
+    args = ["--algo", algo, "--action", action, "--agents", "5", "--timesteps", "16", "--n-steps", "8"]
+    args += ["--batch-size", "4", "--n-epochs", "1", "--cnn-channels", "8,8,8,8", "--features-dim", "16"]
+    assert train_sb3.main(args + ["--out", str(run), "--no-progress"]) == 0
+    policy = SB3Policy.load(run)
+    assert policy.action == action and policy.config["timesteps_done"] >= 16
+    a = policy.predict(np.zeros((23, 100, 100), np.uint8))
+    assert a.shape == (() if action == "meta" else (2,))
+    rrd_path = tmp_path / "run.rrd"
+    cl = ["--suite", "none", "--agents", "5", "--episodes", "1", "--max-steps", "3", "--no-benchmark"]
+    cl += ["--workers", "1", "--configs", f"sb3:{run}", "--out", str(tmp_path / "cl"), "--rerun", str(rrd_path)]
+    closed_loop.main(cl)
+    (r,) = json.loads((tmp_path / "cl" / "results.json").read_text())["runs"]
+    assert r["episodes"] == 1 and not json.loads((tmp_path / "cl" / "results.json").read_text())["errors"]
+    from rrd_contents import read_rrd
+
+    rrd = read_rrd(rrd_path)
+    assert [
+        p.removeprefix("/policy/action/") for p in sorted(rrd.components) if p.startswith("/policy/action/")
+    ] == names
+    assert all(rrd.rows[f"/policy/action/{n}"] == 3 for n in names)
+
+
+def test_action_modes_refuse_algorithms_that_cannot_act_in_them(tmp_path):
+    for algo, action in (("dqn", "continuous"), ("dqn", "residual"), ("sac", "meta"), ("td3", "meta")):
+        with pytest.raises(ConfigError, match=f"--algo {algo} with --action {action}"):
+            train_sb3.main([*SMALL, "--algo", algo, "--action", action, "--out", str(tmp_path / "x")])
+    assert not (tmp_path / "x").exists()
 
 
 # A run that finishes in seconds if a bad value slips through.
