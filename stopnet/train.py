@@ -4,8 +4,9 @@
     torchrun --nproc_per_node 2 -m stopnet.train ...      # data-parallel (DDP, gloo on CPU)
 
 Adam (lr 4e-4), global batch 8, gradient-norm clip 0.1 (the paper's settings); ``--lr-schedule cosine``
-decays the rate to ``COSINE_FLOOR`` of it over ``--steps`` after ``--warmup-steps`` of linear warm-up
-(the rate is a function of the step, so a resume continues it exactly). ``--precision auto`` (the
+decays the rate to ``COSINE_FLOOR`` of it over ``--schedule-steps`` (default ``--steps``) after
+``--warmup-steps`` of linear warm-up (the rate is a function of the step, so a resume continues it
+exactly, and a run stopped early with a smaller ``--steps`` continues on the same schedule). ``--precision auto`` (the
 default) trains under bf16 autocast only where this CPU's bf16 is native and measured fast
 (``stopnet.fast.hardware.bf16_is_fast``: AMX / AVX512-BF16), in float32 elsewhere (AVX2 CPUs emulate
 bf16 hundreds of times slower); the losses are float32 either way. Every
@@ -250,7 +251,7 @@ def _defining_options(meta: dict) -> dict[str, object]:
         "clip": "--clip",
         "eval_fraction": "--eval-fraction",
         "eval_k": "--eval-k",
-        "lr_schedule": "--lr-schedule / --warmup-steps (/ --steps for cosine)",
+        "lr_schedule": "--lr-schedule / --warmup-steps / --schedule-steps",
     }
     out: dict[str, object] = {flag: meta[key] for key, flag in flags.items() if key in meta}
     if "world_size" in meta and "grad_accum" in meta:  # BatchNorm pieces per step: P processes x G
@@ -310,7 +311,7 @@ def train(args: argparse.Namespace) -> dict:
         "lr_schedule": {"name": args.lr_schedule, "warmup_steps": args.warmup_steps},
     }
     if args.lr_schedule == "cosine":  # the cosine's length is part of the run
-        meta["lr_schedule"]["total_steps"] = args.steps
+        meta["lr_schedule"]["total_steps"] = args.schedule_steps or args.steps
     dtype = training_dtype(args.precision)
     meta["precision"] = "bf16" if dtype is not None else "fp32"
     stored = (read_header(last).get("meta") or {}) if resuming else None
@@ -390,7 +391,7 @@ def train(args: argparse.Namespace) -> dict:
     t0 = time.time()
     while step < args.steps:
         net.train()
-        lr = learning_rate(step, args.lr, args.lr_schedule, args.steps, args.warmup_steps)
+        lr = learning_rate(step, args.lr, args.lr_schedule, args.schedule_steps or args.steps, args.warmup_steps)
         for group in optimizer.param_groups:
             group["lr"] = lr
         optimizer.zero_grad(set_to_none=True)
@@ -486,6 +487,13 @@ def build_parser() -> argparse.ArgumentParser:
         default="constant",
         choices=LR_SCHEDULES,
         help=f"constant, or cosine from --lr to {COSINE_FLOOR} x --lr over --steps (default: constant)",
+    )
+    p.add_argument(
+        "--schedule-steps",
+        type=non_negative_int,
+        default=0,
+        metavar="N",
+        help="length of the cosine schedule in steps (default 0: --steps); a run may stop before it and resume",
     )
     p.add_argument(
         "--warmup-steps", type=non_negative_int, default=0, help="linear learning-rate warm-up steps (default: 0)"

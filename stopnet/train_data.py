@@ -94,9 +94,14 @@ def _load_sim(directory: str, cfg: DataConfig) -> tuple[list[Scene], dict]:
         scenes.extend(load_scenes(path))
     if not scenes:
         raise DataFormatError(f"{mpath}: lists no scenes")
-    digest = hashlib.sha256(mpath.read_bytes()).hexdigest()[:16]
+    # The dataset's identity is what generated it (config, seeds, shard list), not the shards' bytes:
+    # ``envs.generate`` re-run on another machine writes the same scenes in differently stamped zips,
+    # and a run resumed there must accept them. The bytes are checked against the manifest above.
+    recipe = {k: manifest.get(k) for k in ("generator", "config", "data_config")}
+    recipe["shards"] = [(sh.get("file"), sh.get("scenes"), sh.get("seed")) for sh in manifest.get("shards", [])]
+    digest = hashlib.sha256(json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:16]
     return scenes, {
-        "manifest_sha256_16": digest,
+        "generator_sha256_16": digest,
         "generator": manifest.get("generator"),
         "config": manifest.get("config"),
     }

@@ -308,7 +308,13 @@ def test_cosine_run_resumes_exactly_and_records_its_schedule(setup, tmp_path):
     meta = read_header(full / "last.safetensors")["meta"]
     assert meta["lr_schedule"] == {"name": "cosine", "warmup_steps": 2, "total_steps": 6}
     assert meta["precision"] in ("fp32", "bf16")
-    # The cosine's length defines the run: resuming it with another --steps is refused.
+    # The cosine's length defines the run: resuming it on another schedule length is refused ...
     other = ["--steps", "8", "--ckpt-every", "2", "--lr-schedule", "cosine", "--warmup-steps", "2"]
     with pytest.raises(ConfigError, match="--lr-schedule"):
         train.train(train.build_parser().parse_args(_args(data, cfg, cut, *other, "--resume", "--command", "x")))
+    # ... while a run stopped early (--steps 4 of a 6-step schedule) continues on the same one.
+    early = tmp_path / "early"
+    assert train.main(_args(data, cfg, early, *sched[2:], "--steps", "4", "--schedule-steps", "6", "--no-eval")) == 0
+    more = [*sched[2:], "--steps", "6", "--schedule-steps", "6", "--resume", "--no-eval"]
+    assert train.main(_args(data, cfg, early, *more)) == 0
+    _assert_same_state(full / "last.safetensors", early / "last.safetensors")

@@ -83,7 +83,7 @@ def test_mix_files_and_named_mixes(tmp_path, monkeypatch):
         read_mix("no-such-mix")
     crowd = read_mix("crowd")
     assert {s.kind for s in crowd.sources} == {"sim", "dut", "eth_ucy10", "av2"}
-    assert abs(sum(s.weight for s in crowd.sources if s.kind == "sim") - 0.6) < 1e-9
+    assert abs(sum(s.weight for s in crowd.sources if s.kind == "sim") - 0.8) < 1e-9
     monkeypatch.delenv("STOPNET_NOT_SET", raising=False)
     p = _mix_file(tmp_path, [{"spec": "sim:${STOPNET_NOT_SET}", "weight": 1}])
     with pytest.raises(ConfigError, match="STOPNET_NOT_SET is not set"):

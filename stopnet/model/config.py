@@ -163,6 +163,18 @@ class ModelConfig:
         return cls(**d)
 
 
+_TINY = ModelConfig(
+    data=data_preset("small"),
+    points_per_side=4,
+    pillar_channels=32,
+    backbone_channels=(32, 48, 64),
+    backbone_blocks=(1, 1, 1),
+    decoder_channels=24,
+    occupancy_hidden=16,
+    patch_spacing_m=1.6,
+    traj_hidden=96,
+)
+
 MODEL_PRESETS: dict[str, ModelConfig] = {
     # The paper: 160 m FOV, 80 x 80 pillars, 400 x 400 x 10 occupancy, 8 x 8 points per box.
     "paper": ModelConfig(data=data_preset("paper")),
@@ -178,17 +190,10 @@ MODEL_PRESETS: dict[str, ModelConfig] = {
         traj_hidden=128,
     ),
     # Smaller still, for training on a shared 2-core CPU in ~20 minutes (small data preset, 4 x 4 points).
-    "tiny": ModelConfig(
-        data=data_preset("small"),
-        points_per_side=4,
-        pillar_channels=32,
-        backbone_channels=(32, 48, 64),
-        backbone_blocks=(1, 1, 1),
-        decoder_channels=24,
-        occupancy_hidden=16,
-        patch_spacing_m=1.6,
-        traj_hidden=96,
-    ),
+    "tiny": _TINY,
+    # The bundled `crowd` model: `tiny` with the pedestrian channel's cross entropy weighted x5
+    # (docs/training.md: held-out pedestrian AUC at 3 s 0.27 -> 0.48 after 1,500 steps).
+    "crowd": _TINY.replace(occupancy_class_weights=(1.0, 5.0)),
     # ETH/UCY: 8 observed / 12 predicted at 2.5 Hz, 40 m FOV, pedestrians only, K = 20.
     "eth_ucy": ModelConfig(
         data=data_preset("eth_ucy"),
