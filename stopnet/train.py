@@ -268,6 +268,13 @@ def _check_resume_options(path: Path, stored: dict, given: dict) -> None:
     """ConfigError listing every run-defining option whose value differs from the checkpoint's."""
     recorded = _defining_options(stored)
     now = _defining_options(json.loads(json.dumps(given)))
+    key = "--data (its scenes)"
+    if isinstance(recorded.get(key), dict) and isinstance(now.get(key), dict):
+        # Only what both versions record: a run from before a new identity field (e.g. the sim
+        # generator digest, which replaced the manifest's byte digest) still resumes.
+        shared = recorded[key].keys() & now[key].keys()
+        recorded[key] = {k: recorded[key][k] for k in shared}
+        now[key] = {k: now[key][k] for k in shared}
     diffs = [
         f"{flag} {recorded[flag]!r} (checkpoint) vs {now[flag]!r} (given)"
         for flag in recorded
