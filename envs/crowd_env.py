@@ -32,7 +32,14 @@ from highway_env.vehicle.kinematics import Vehicle
 
 from envs.background import EGO_LENGTH, EGO_WIDTH, Background, EgoObstacle, EgoStart, WarmUp
 from envs.env_config import REWARD_WEIGHTS, check_config, default_config
-from envs.observations import DrivableRaster, kinematics, observation_space, occupancy_image
+from envs.observations import (
+    DrivableRaster,
+    kinematics,
+    observation_space,
+    observed_occupancy,
+    occupancy_image,
+    predictor_name,
+)
 from envs.rendering import CrowdRenderer
 from envs.replay import LogReplay
 from envs.route import arc_length
@@ -42,7 +49,6 @@ from envs.world import CrowdWorld
 from stopnet.config import DataConfig, data_preset
 from stopnet.errors import ConfigError, StopNetError
 from stopnet.geometry import boxes_overlap
-from stopnet.occupancy import trajectories_to_occupancy
 from stopnet.prediction import Predictor, make_predictor, needs_future, warm_up
 from stopnet.scene import Scene
 from stopnet.types import AGENT_TYPE_NAMES, LightState
@@ -150,6 +156,8 @@ class StopNetCrowdEnv(gym.Env):
         self.timing_in_info = bool(c["timing_in_info"])
         self.crowd_reaction = c["crowd_reaction"]
         self.observation_mode = c["observation"]
+        self.defer_prediction = bool(c["defer_prediction"])
+        self._deferred_scene: Scene | None = None
         self.kinematics_agents = int(c["kinematics_agents"])
         self.goal_distance = float(c["goal_distance"])
         self.render_size = tuple(int(v) for v in c["render_size"])
@@ -470,6 +478,9 @@ class StopNetCrowdEnv(gym.Env):
             self._drivable = DrivableRaster(self.background.drivable_boxes())
         road = self._drivable.sample(self.ego.position, float(self.ego.heading), self.data_config.occupancy_grid)
         predicted = None
+        if self.observation_mode == "predicted_occupancy" and self.defer_prediction:
+            self._deferred_scene = scene if self.predictor is None else self.scene_for(self.predictor, scene)
+            return occupancy_image(scene, self.data_config, road, None, deferred=True)
         if self.observation_mode == "predicted_occupancy":
             predicted = self._predict(scene)
         return occupancy_image(scene, self.data_config, road, predicted)
@@ -494,6 +505,8 @@ class StopNetCrowdEnv(gym.Env):
             info["predictor_latency_ms"] = float(self.predictor_latency_ms)
         if self.steps:
             info["off_route"] = bool(self.off_route)
+        if self.defer_prediction:
+            info["scene"] = self._deferred_scene
         return info
 
     # ------------------------------------------------------------------ collisions, lights, route progress
@@ -586,16 +599,12 @@ class StopNetCrowdEnv(gym.Env):
     def _predict(self, scene: Scene) -> np.ndarray:
         """float [C, T, H, W] predicted occupancy for the observation (rendered from trajectories if need be)."""
         cfg = self.data_config
-        name = getattr(self.predictor, "name", type(self.predictor).__name__)
+        name = predictor_name(self.predictor)
         inp = self.scene_for(self.predictor, scene)
         warm_up(self.predictor, inp)  # one-off costs stay out of the timing
         t0 = time.perf_counter()
         pred = self.predictor.predict(inp)
         self.predictor_latency_ms = (time.perf_counter() - t0) * 1e3
-        shape = (cfg.num_occupancy_classes, cfg.future_steps, cfg.occupancy_size, cfg.occupancy_size)
-        pred.validate(inp, occupancy_shape=shape if pred.occupancy is not None else None, name=name)
-        occ = pred.occupancy
-        if occ is None:
-            occ = trajectories_to_occupancy(inp, pred.trajectories, pred.probabilities, cfg, stddevs=pred.stddevs)
+        occ = observed_occupancy(pred, inp, cfg, name)
         self._overlay = occ.max(axis=1)
         return occ

@@ -45,6 +45,11 @@ def default_config() -> dict:
     map_grid: intersections per side (default from ``agents``, see ``envs.urban_map.auto_grid``).
     warmup: simulated seconds before the episode starts (>= the history span) [s].
     reward_weights: weights of the reward terms; a partial dict overrides those terms only.
+    defer_prediction: with "predicted_occupancy", leave the predicted block of the observation 0
+        and put the Scene the predictor reads into ``info["scene"]`` (at reset and every step), for
+        a caller that predicts many envs' scenes in one batch and writes the block itself
+        (``envs.vector``; ``envs.observations.write_predicted``). ``predictor`` may then be None
+        (the current scene); one that reads the future (the oracle) gets ``oracle_scene()``.
     timing_in_info: put the predictor's wall time "predictor_latency_ms" into info (off by
         default: wall time differs between two runs, which gymnasium's check_env determinism
         test rejects; ``env.unwrapped.predictor_latency_ms`` always has it).
@@ -80,6 +85,7 @@ def default_config() -> dict:
         "warmup": 3.0,  # [s]
         "reward_weights": dict(REWARD_WEIGHTS),
         "timing_in_info": False,
+        "defer_prediction": False,
         "crowd_reaction": "all",
     }
 
@@ -131,7 +137,11 @@ def check_config(c: dict) -> WorldConfig:
     unknown = set(c["reward_weights"] or {}) - set(REWARD_WEIGHTS)
     if unknown:
         raise ConfigError(f"unknown reward_weights {sorted(unknown)}; choose from {sorted(REWARD_WEIGHTS)}")
-    if c["predictor"] is None and observation == "predicted_occupancy":
+    if not isinstance(c["defer_prediction"], bool):
+        raise ConfigError(f"defer_prediction must be True or False, got {c['defer_prediction']!r}")
+    if c["defer_prediction"] and observation != "predicted_occupancy":
+        raise ConfigError(f"defer_prediction needs observation='predicted_occupancy', got observation={observation!r}")
+    if c["predictor"] is None and observation == "predicted_occupancy" and not c["defer_prediction"]:
         raise ConfigError("observation='predicted_occupancy' needs a predictor (a Predictor or a registered name)")
     if c["predictor"] is not None and observation != "predicted_occupancy":
         raise ConfigError(

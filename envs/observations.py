@@ -19,7 +19,8 @@ from gymnasium import spaces
 from stopnet.config import DataConfig
 from stopnet.errors import ConfigError
 from stopnet.grid import Grid
-from stopnet.occupancy import current_occupancy, rasterize_boxes
+from stopnet.occupancy import current_occupancy, rasterize_boxes, trajectories_to_occupancy
+from stopnet.prediction import Prediction
 from stopnet.scene import HEADING, LENGTH, VX, VY, WIDTH, Scene, X, Y
 from stopnet.types import AgentType
 
@@ -125,12 +126,50 @@ def _time_label(t: float) -> str:
     return f"{t:.1f}" if round(t, 1) == t else f"{t:g}"
 
 
-def occupancy_image(scene: Scene, config: DataConfig, road: np.ndarray, predicted: np.ndarray | None) -> np.ndarray:
-    """uint8 [(C * T) + C + 1, H, W] (the predicted block only when ``predicted`` [C, T, H, W] is given)."""
-    cur = current_occupancy(scene, config)
-    parts = []
+def occupancy_image(
+    scene: Scene, config: DataConfig, road: np.ndarray, predicted: np.ndarray | None, deferred: bool = False
+) -> np.ndarray:
+    """uint8 [(C * T) + C + 1, H, W] (the predicted block only when ``predicted`` [C, T, H, W] is given,
+    or, with ``deferred``, left 0 for the caller to fill with ``write_predicted``)."""
+    cur = current_occupancy(scene, config)  # [C, H, W]
+    C, H, W = cur.shape
+    CT = C * config.future_steps if (predicted is not None or deferred) else 0
+    out = np.empty((CT + C + 1, H, W), np.uint8)
     if predicted is not None:
-        C, T, H, W = predicted.shape
-        parts.append(predicted.reshape(C * T, H, W))
-    parts += [cur.astype(np.float32), road[None].astype(np.float32)]
-    return np.round(np.concatenate(parts, 0) * 255).astype(np.uint8)
+        write_predicted(out, predicted)
+    elif deferred:
+        out[:CT] = 0
+    out[CT : CT + C] = np.rint(cur.astype(np.float32) * 255)
+    out[CT + C] = np.rint(road.astype(np.float32) * 255)
+    return out
+
+
+def predictor_name(predictor: object) -> str:
+    """The name errors give a predictor: its ``name``, else its class name."""
+    return getattr(predictor, "name", type(predictor).__name__)
+
+
+def observed_occupancy(prediction: Prediction, scene: Scene, config: DataConfig, name: str) -> np.ndarray:
+    """float [C, T, H, W]: the occupancy a predicted-occupancy observation shows for ``prediction`` on ``scene``.
+
+    The prediction is validated first (PredictionError naming ``name``); a trajectory-only one is
+    rendered (``stopnet.occupancy.trajectories_to_occupancy``, with its standard deviations).
+    """
+    shape = (config.num_occupancy_classes, config.future_steps, config.occupancy_size, config.occupancy_size)
+    prediction.validate(scene, occupancy_shape=shape if prediction.occupancy is not None else None, name=name)
+    if prediction.occupancy is not None:
+        return prediction.occupancy
+    return trajectories_to_occupancy(
+        scene, prediction.trajectories, prediction.probabilities, config, stddevs=prediction.stddevs
+    )
+
+
+def write_predicted(image: np.ndarray, predicted: np.ndarray) -> None:
+    """Write ``round(255 * predicted)`` into the predicted block of a predicted-occupancy image, in place.
+
+    Args:
+        image: uint8 [C * T + C + 1, H, W] (or [C * T + ..., H, W]: only the first C * T channels are written).
+        predicted: float [C, T, H, W] occupancy probabilities in [0, 1] (class-major, as the channels).
+    """
+    C, T, H, W = predicted.shape
+    image[: C * T] = np.rint(predicted.reshape(C * T, H, W) * 255)

@@ -8,7 +8,9 @@ wraps the env); PPO and A2C train any of them, DQN the meta-actions, SAC and TD3
 ones. The env observes ``observation="predicted_occupancy"`` (uint8 [C, H, W]: predicted occupancy per
 class and future step, current occupancy, drivable area) from ``--predictor`` (constant_velocity
 by default; ``stopnet`` uses the bundled model). The policy is SB3's CnnPolicy with
-``planners.features.OccupancyExtractor``. Writes the policy network as DIR/policy.safetensors +
+``planners.features.OccupancyExtractor`` (``--obs-pool P``: on the image max-pooled P x P).
+``--n-envs N`` steps N envs (``--vec subproc``: each in its own process) and predicts their N
+scenes in one batch per step (``envs.vector``: one StopNet forward of batch size N). Writes the policy network as DIR/policy.safetensors +
 DIR/policy.json (its SB3 class, spaces and how it was trained, which the harness reads; loading it
 unpickles nothing: ``planners.sb3_policy``), TensorBoard logs under DIR/tb and a progress bar.
 SB3's pickle format (model.zip) is not written. Evaluate it with
@@ -24,9 +26,13 @@ import sys
 import time
 from pathlib import Path
 
+from gymnasium import spaces
+from stable_baselines3.common.vec_env import VecEnvWrapper
+
+from envs.vector import VEC_KINDS
 from eval.sb3_actions import wrap_actions
 from planners.action_modes import ACTION_MODES
-from planners.features import OccupancyExtractor
+from planners.features import OccupancyExtractor, pool_image, pooled_shape
 from planners.sb3_policy import algorithms, save_policy
 from stopnet.cli import int_in, int_list, positive_float, positive_int, run_main, seed_int
 from stopnet.config import DataConfig, data_preset
@@ -70,7 +76,25 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--model", default="crowd", help="StopNet model with --predictor stopnet (default crowd)")
     p.add_argument("--seed", type=seed_int, default=0, help="seed of the policy and the env (default 0)")
-    p.add_argument("--n-steps", type=int_in(2), default=256, help="rollout length per update for ppo/a2c (default 256)")
+    p.add_argument(
+        "--n-envs",
+        type=positive_int,
+        default=1,
+        help="envs stepped together (default 1); their scenes are predicted in one batch per step "
+        "(envs.vector; --action residual: 1 only)",
+    )
+    p.add_argument(
+        "--vec",
+        choices=VEC_KINDS,
+        default="subproc",
+        help="with --n-envs > 1: subproc (each env in its own process; default) or dummy (all in this process)",
+    )
+    p.add_argument(
+        "--n-steps",
+        type=int_in(2),
+        default=256,
+        help="rollout length per env per update for ppo/a2c (default 256; an update sees n-steps x n-envs steps)",
+    )
     p.add_argument("--batch-size", type=int_in(2), default=64, help="minibatch size for ppo (default 64)")
     p.add_argument("--n-epochs", type=positive_int, default=10, help="ppo epochs per update (default 10)")
     p.add_argument(
@@ -80,6 +104,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="channels of the extractor's strided conv stages (default 32,64,64,64)",
     )
     p.add_argument("--features-dim", type=positive_int, default=256, help="extractor output size (default 256)")
+    p.add_argument(
+        "--obs-pool",
+        type=positive_int,
+        default=1,
+        help="the policy observes the occupancy image max-pooled P x P (planners.features.pool_image; default 1: "
+        "the full 100 x 100 cells; 4: 25 x 25, which trains several times faster, eval/README.md 'SB3 throughput'); "
+        "the harness pools the same way for this policy",
+    )
     p.add_argument("--learning-rate", type=positive_float, default=3e-4, help="learning rate (default 3e-4)")
     p.add_argument("--policy-frequency", type=positive_int, default=5, help="actions per second [Hz] (default 5)")
     p.add_argument("--duration", type=positive_float, default=30.0, help="episode length [s] (default 30)")
@@ -93,37 +125,84 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def make_env(args: argparse.Namespace, data_config: DataConfig):
-    """The training env (predicted-occupancy observations), wrapped in a Monitor for episode stats."""
+    """The training envs (predicted-occupancy observations, each in a Monitor for episode stats).
+
+    ``--n-envs`` envs whose scenes are predicted in one batch per step (``envs.vector.make_vec_env``;
+    a VecEnv), or for ``--action residual``, which plans on the predicted channels inside the env,
+    one env that predicts for itself (a gymnasium env; SB3 wraps it in its DummyVecEnv).
+    """
     import gymnasium as gym
     from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
 
     from envs.registration import register_envs
+    from envs.vector import make_vec_env
 
     register_envs()
+    if args.action == "residual" and args.n_envs > 1:
+        raise ConfigError(
+            "--action residual plans on the predicted occupancy inside each env, which the batched VecEnv "
+            "fills in only after the step; train it with --n-envs 1"
+        )
     if args.predictor == "stopnet":
         predictor = make_predictor("stopnet", model=args.model, device=args.device)
     else:
         predictor = make_predictor(args.predictor, data_config=data_config)
-    env = gym.make(
-        "StopNetCrowd-v0",
+    data_config = getattr(predictor, "data_config", data_config)
+    env_kwargs = dict(
         agents=args.agents,
-        observation="predicted_occupancy",
-        predictor=predictor,
-        data_config=getattr(predictor, "data_config", data_config),
+        data_config=data_config,
         policy_frequency=args.policy_frequency,
         duration=args.duration,
         goal_distance=args.goal_m,
         map_grid=(args.map_grid, args.map_grid),
     )
-    return Monitor(wrap_actions(env, args.action, env.unwrapped.data_config))
+    if args.action == "residual":
+        env = gym.make("StopNetCrowd-v0", observation="predicted_occupancy", predictor=predictor, **env_kwargs)
+        venv = DummyVecEnv([lambda: Monitor(wrap_actions(env, args.action, data_config))])
+    else:
+        vec = args.vec if args.n_envs > 1 else "dummy"
+        venv = make_vec_env(args.n_envs, vec, predictor, env_kwargs, wrap=_ActionMode(args.action, data_config))
+    return PooledObservation(venv, args.obs_pool) if args.obs_pool > 1 else venv
+
+
+class PooledObservation(VecEnvWrapper):
+    """The VecEnv's uint8 [N, C, H, W] observations max-pooled P x P (``planners.features.pool_image``),
+    terminal observations too."""
+
+    def __init__(self, venv, pool: int) -> None:
+        space = venv.observation_space
+        shape = pooled_shape(space.shape, pool)
+        super().__init__(venv, observation_space=spaces.Box(0, 255, shape, space.dtype))
+        self.pool = pool
+
+    def reset(self):
+        return pool_image(self.venv.reset(), self.pool)
+
+    def step_wait(self):
+        obs, rewards, dones, infos = self.venv.step_wait()
+        for info in infos:
+            if "terminal_observation" in info:
+                info["terminal_observation"] = pool_image(info["terminal_observation"], self.pool)
+        return pool_image(obs, self.pool), rewards, dones, infos
+
+
+class _ActionMode:
+    """``wrap_actions(env, mode, data_config)`` as a picklable callable (it crosses into env subprocesses)."""
+
+    def __init__(self, mode: str, data_config: DataConfig) -> None:
+        self.mode, self.data_config = mode, data_config
+
+    def __call__(self, env):
+        return wrap_actions(env, self.mode, self.data_config)
 
 
 def _raise_interrupt(signum, frame) -> None:
     raise KeyboardInterrupt
 
 
-def train(args: argparse.Namespace) -> Path:
-    """Train and save; returns DIR/policy.safetensors."""
+def build_model(args: argparse.Namespace):
+    """(SB3 algorithm on its envs, the envs, their DataConfig) as ``args`` (``build_parser``) describe them."""
     import torch
 
     discrete_only, continuous_only = args.algo == "dqn", args.algo in ("sac", "td3")
@@ -135,7 +214,7 @@ def train(args: argparse.Namespace) -> Path:
     algo = algorithms()[args.algo]
     data_config = data_preset("small")
     env = make_env(args, data_config)
-    data_config = env.unwrapped.data_config
+    data_config = env.get_attr("data_config", 0)[0]
     channels = tuple(args.cnn_channels)
     policy_kwargs = dict(
         features_extractor_class=OccupancyExtractor,
@@ -158,7 +237,13 @@ def train(args: argparse.Namespace) -> Path:
     if args.algo == "dqn":
         kwargs.update(learning_starts=min(1_000, args.timesteps // 4), batch_size=args.batch_size)
     torch.manual_seed(args.seed)
-    model = algo("CnnPolicy", env, **kwargs)
+    return algo("CnnPolicy", env, **kwargs), env, data_config
+
+
+def train(args: argparse.Namespace) -> Path:
+    """Train and save; returns DIR/policy.safetensors."""
+    model, env, data_config = build_model(args)
+    channels = tuple(args.cnn_channels)
     t0 = time.perf_counter()
     # SIGTERM (e.g. `timeout`) and Ctrl-C stop training early; the model trained so far is saved.
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
@@ -187,6 +272,12 @@ def train(args: argparse.Namespace) -> Path:
         "map_grid": args.map_grid,
         "cnn_channels": list(channels),
         "features_dim": args.features_dim,
+        "obs_pool": args.obs_pool,
+        "n_envs": args.n_envs,
+        "vec": args.vec if args.n_envs > 1 else "dummy",
+        "n_steps": args.n_steps,
+        "n_epochs": args.n_epochs,
+        "env_steps_per_s": int(model.num_timesteps) / max(time.perf_counter() - t0, 1e-9),
         "data_config": data_config.to_dict(),
         "train_seconds": time.perf_counter() - t0,
         "command": "python -m eval.train_sb3 " + " ".join(sys.argv[1:]),

@@ -9,6 +9,7 @@ preset) keep the geometry in front of the ego, then one linear layer gives ``fea
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
@@ -48,3 +49,29 @@ class OccupancyExtractor(BaseFeaturesExtractor):
 
     def forward(self, observations: torch.Tensor) -> torch.Tensor:
         return self.linear(self.cnn(observations.float()))
+
+
+def pooled_shape(shape: tuple[int, ...], pool: int) -> tuple[int, ...]:
+    """The shape ``pool_image`` gives an image of ``shape`` [..., C, H, W]: [..., C, ceil(H / pool), ceil(W / pool)]."""
+    return (*shape[:-2], -(-shape[-2] // pool), -(-shape[-1] // pool))
+
+
+def pool_image(image: np.ndarray, pool: int) -> np.ndarray:
+    """Max-pool the cells of occupancy images pool x pool: uint8 [..., C, H, W] -> [..., C, ceil(H/p), ceil(W/p)].
+
+    A pooled cell is occupied as much as its most occupied cell (no agent disappears); edges that
+    do not fill a block are padded with 0. ``pool == 1`` returns ``image`` itself. The policy's
+    observation when it was trained with ``python -m eval.train_sb3 --obs-pool P`` (its
+    ``SB3Policy`` pools the env's observation the same way).
+    """
+    if not isinstance(pool, int | np.integer) or pool < 1:
+        raise ConfigError(f"pool must be a positive integer, got {pool!r}")
+    if pool == 1:
+        return image
+    *lead, H, W = image.shape
+    h, w = pooled_shape(image.shape, pool)[-2:]
+    if (h * pool, w * pool) != (H, W):
+        padded = np.zeros((*lead, h * pool, w * pool), image.dtype)
+        padded[..., :H, :W] = image
+        image = padded
+    return image.reshape(*lead, h, pool, w, pool).max(axis=(-3, -1))

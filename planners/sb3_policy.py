@@ -322,8 +322,20 @@ class SB3Policy:
         model.policy.set_training_mode(False)
         return cls(model.policy, config)
 
+    @property
+    def obs_pool(self) -> int:
+        """The P x P max-pooling of the env's image observation the policy was trained on (1: none)."""
+        return int(self.config.get("obs_pool", 1))
+
     def predict(self, observation: np.ndarray, deterministic: bool = True) -> np.ndarray:
-        """The env action for one observation: float32 [2] (continuous) or an int64 scalar (discrete)."""
+        """The env action for one observation: float32 [2] (continuous) or an int64 scalar (discrete).
+
+        The env's observation as it is; pooled first when the policy was trained with ``--obs-pool``.
+        """
+        if self.obs_pool > 1:
+            from planners.features import pool_image
+
+            observation = pool_image(np.asarray(observation), self.obs_pool)
         action, _ = self.policy.predict(observation, deterministic=deterministic)
         if isinstance(self.policy.action_space, spaces.Discrete):
             return np.asarray(action, np.int64)

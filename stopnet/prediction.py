@@ -124,7 +124,9 @@ class Predictor(Protocol):
         ``data_config`` says which grid, history and future the predictor works on. A predictor that
         reads the ground-truth future (the oracle) says so with a class attribute ``needs_future = True``;
         its callers hand it scenes whose ``agent_future`` holds the truth (``needs_future``). One with
-    one-off costs offers ``warm_up(scene)``, which timing callers run first (``warm_up``).
+    one-off costs offers ``warm_up(scene)``, which timing callers run first (``warm_up``). One that
+    predicts many scenes at once faster than one by one offers ``predict_batch(scenes)``
+    (``predict_batch`` below calls it, or loops over ``predict``).
     """
 
     name: str
@@ -165,6 +167,15 @@ def warm_up(predictor: object, scene: Scene) -> None:
     method = getattr(predictor, "warm_up", None)
     if method is not None:
         method(scene)
+
+
+def predict_batch(predictor: Predictor, scenes: list[Scene]) -> list[Prediction]:
+    """``[predictor.predict(s) for s in scenes]``, through ``predictor.predict_batch(scenes)`` where it has one
+    (the StopNet predictor: one collate and one network forward of batch size B = len(scenes))."""
+    method = getattr(predictor, "predict_batch", None)
+    if method is not None:
+        return list(method(scenes))
+    return [predictor.predict(s) for s in scenes]
 
 
 PREDICTORS: dict[str, Callable[..., Predictor]] = {}

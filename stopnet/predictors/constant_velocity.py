@@ -67,6 +67,10 @@ class ConstantVelocityPredictor:
     def __post_init__(self) -> None:
         self.data_config = resolve_data_config(self.data_config)
 
+    def predict_batch(self, scenes: list[Scene]) -> list[Prediction]:
+        """``predict`` of each scene (the work is per agent: batching would save nothing)."""
+        return [self.predict(s) for s in scenes]
+
     def predict(self, scene: Scene) -> Prediction:
         """Scene (scene frame) -> Prediction with occupancy [C, T, H, W] and trajectories [A, 1, T, 2]."""
         check_input_scene(scene, self.name)

@@ -39,6 +39,10 @@ class OraclePredictor:
     def __post_init__(self) -> None:
         self.data_config = resolve_data_config(self.data_config)
 
+    def predict_batch(self, scenes: list[Scene]) -> list[Prediction]:
+        """``predict`` of each scene (the work is per agent: batching would save nothing)."""
+        return [self.predict(s) for s in scenes]
+
     def predict(self, scene: Scene) -> Prediction:
         """Scene (scene frame, future filled) -> Prediction [A, 1, T, 2] + occupancy [C, T, H, W]."""
         check_input_scene(scene, self.name)

@@ -5,7 +5,8 @@
 ``model`` names a bundled checkpoint in ``stopnet/models/`` or a ``.safetensors`` path (or a run
 directory holding ``model.safetensors``). ``predict(scene)`` runs the network (by default its
 ``stopnet.fast`` copy, dtype chosen from this CPU; ``fast=False``: the reference model; ``path`` says
-which) through ``forward(batch, timing)`` and turns its
+which) through ``forward(batch, timing)``; ``predict_batch(scenes)`` runs B scenes as one batch of
+size B (one collate, one forward) and splits the outputs back per scene. Either turns its
 output into a Prediction: occupancy probabilities (sigmoid), the top-K modes sorted by probability
 (renormalised), waypoint standard deviations exp(log_std), and wall times under the
 ``stopnet.prediction`` keys (the network's stages, RENDER, POSTPROCESS, TOTAL). Trajectory-only
@@ -143,47 +144,68 @@ class StopNetPredictor:
             self.predict(scene)
         self._warm = True
 
-    @torch.inference_mode()
     def predict(self, scene: Scene) -> Prediction:
-        self._check(scene)
+        """One scene -> its Prediction (``predict_batch`` of one scene)."""
+        return self.predict_batch([scene])[0]
+
+    @torch.inference_mode()
+    def predict_batch(self, scenes: list[Scene]) -> list[Prediction]:
+        """B scenes -> B Predictions from one collate and one forward of the network with batch size B.
+
+        Scene b's prediction equals ``predict(scenes[b])`` within the fast path's stated tolerances
+        (``stopnet.fast``; padding to the largest scene changes no output, ``stopnet.batch``). Each
+        Prediction's ``timing`` is its share of the batch: every stage's wall time divided by B.
+        """
+        if not scenes:
+            return []
+        for scene in scenes:
+            self._check(scene)
         t_start = time.perf_counter()
         timing: dict[str, float] = {}
-        batch = collate_scenes([scene]).to(self.device)
+        batch = collate_scenes(list(scenes)).to(self.device)
         out = self.network(batch, timing=timing)
         clock = StageClock(timing, cuda=self.device.type == "cuda")  # after the network's stages
-        A = scene.num_agents
         traj = prob = std = None
         if out.trajectories is not None:
-            p = torch.softmax(out.anchor_logits[0, :A].float(), -1)  # [A, K]
+            p = torch.softmax(out.anchor_logits.float(), -1)  # [B, A, K]
             k = p.shape[-1] if self.k is None else min(self.k, p.shape[-1])
             prob_k, order = p.topk(k, dim=-1)  # sorted, most likely first
-            idx = order[..., None, None].expand(-1, -1, *out.trajectories.shape[-2:])
-            traj = torch.gather(out.trajectories[0, :A].float(), 1, idx).cpu().numpy()  # [A, k, T, 2]
-            std = torch.gather(out.log_std[0, :A].float(), 1, idx).exp().cpu().numpy()
-            prob = (prob_k / prob_k.sum(-1, keepdim=True).clamp(min=1e-12)).cpu().numpy()
+            idx = order[..., None, None].expand(-1, -1, -1, *out.trajectories.shape[-2:])
+            traj = torch.gather(out.trajectories.float(), 2, idx).cpu().numpy()  # [B, A, k, T, 2]
+            std = torch.gather(out.log_std.float(), 2, idx).exp().cpu().numpy()
+            prob = (prob_k / prob_k.sum(-1, keepdim=True).clamp(min=1e-12)).cpu().numpy()  # [B, A, k]
+        occ_all = None
         if out.occupancy_logits is not None:
-            logits = out.occupancy_logits[0].float().cpu()  # a strided view (ModelOutput)
-            occ = torch.sigmoid(logits, out=torch.empty(logits.shape)).numpy()  # [C, T, H, W], C-contiguous
-            if traj is not None and self.trajectory_type_ids.size:
-                clock(POSTPROCESS)
-                occ = self._render_classes(scene, occ, traj, prob, std)
-                clock(RENDER)
-        else:
-            clock(POSTPROCESS)
-            occ = trajectories_to_occupancy(
-                scene, traj, prob, self.cfg.data, stddevs=std if self.convolve_stddev else None
-            )
-            clock(RENDER)
-        prediction = Prediction(
-            occupancy=occ.astype(np.float32),
-            trajectories=None if traj is None else traj.astype(np.float32),
-            probabilities=None if prob is None else prob.astype(np.float32),
-            stddevs=None if std is None else std.astype(np.float32),
-            timing=timing,
-        )
+            logits = out.occupancy_logits.float().cpu()  # a strided view (ModelOutput)
+            occ_all = torch.sigmoid(logits, out=torch.empty(logits.shape)).numpy()  # [B, C, T, H, W], C-contiguous
         clock(POSTPROCESS)
+        results = []
+        for b, scene in enumerate(scenes):
+            A = scene.num_agents
+            tr, pr, sd = (None, None, None) if traj is None else (traj[b, :A], prob[b, :A], std[b, :A])
+            if occ_all is not None:
+                occ = occ_all[b]
+                if tr is not None and self.trajectory_type_ids.size:
+                    occ = self._render_classes(scene, occ, tr, pr, sd)
+            else:
+                occ = trajectories_to_occupancy(
+                    scene, tr, pr, self.cfg.data, stddevs=sd if self.convolve_stddev else None
+                )
+            results.append(
+                Prediction(
+                    occupancy=occ.astype(np.float32, copy=False),
+                    trajectories=None if tr is None else tr.astype(np.float32, copy=False),
+                    probabilities=None if pr is None else pr.astype(np.float32, copy=False),
+                    stddevs=None if sd is None else sd.astype(np.float32, copy=False),
+                    timing={},
+                )
+            )
+        rendered = occ_all is None or (traj is not None and self.trajectory_type_ids.size > 0)
+        clock(RENDER if rendered else POSTPROCESS)
         timing[TOTAL] = time.perf_counter() - t_start
-        return prediction
+        for prediction in results:
+            prediction.timing.update({key: v / len(scenes) for key, v in timing.items()})
+        return results
 
     def _render_classes(
         self, scene: Scene, occ: np.ndarray, traj: np.ndarray, prob: np.ndarray, std: np.ndarray

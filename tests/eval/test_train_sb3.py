@@ -140,3 +140,28 @@ def test_bad_arguments_are_refused_naming_the_option(tmp_path, capsys, flag, val
     assert e.value.code == 2
     assert f"argument {flag}: " in capsys.readouterr().err
     assert not (tmp_path / "sb3").exists()
+
+
+def test_batched_vec_envs_and_pooled_observations_train_and_drive(tmp_path):
+    """--n-envs 2 --vec dummy --obs-pool 4: the policy sees 23 x 25 x 25; SB3Policy pools the env's full image."""
+    run = tmp_path / "sb3"
+    args = [*SMALL, "--n-envs", "2", "--vec", "dummy", "--obs-pool", "4", "--timesteps", "16"]
+    assert train_sb3.main([*args, "--out", str(run)]) == 0
+    policy = SB3Policy.load(run)
+    cfg = policy.config
+    assert cfg["n_envs"] == 2 and cfg["vec"] == "dummy" and cfg["obs_pool"] == 4 and cfg["timesteps_done"] >= 16
+    assert cfg["env_steps_per_s"] > 0
+    assert policy.policy.observation_space.shape == (23, 25, 25)
+    assert policy.predict(np.zeros((23, 100, 100), np.uint8)).shape == (2,)
+
+
+def test_residual_refuses_batched_envs(tmp_path):
+    with pytest.raises(ConfigError, match="--action residual .* --n-envs 1"):
+        train_sb3.main([*SMALL, "--action", "residual", "--n-envs", "2", "--out", str(tmp_path / "x")])
+
+
+def test_vec_and_pool_options_are_checked(tmp_path, capsys):
+    for flag, value in (("--n-envs", "0"), ("--vec", "ray"), ("--obs-pool", "0")):
+        with pytest.raises(SystemExit):
+            train_sb3.main([*SMALL, "--out", str(tmp_path / "x"), f"{flag}={value}"])
+        assert f"argument {flag}: " in capsys.readouterr().err

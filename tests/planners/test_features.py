@@ -16,3 +16,17 @@ def test_extractor_shapes_and_bad_space():
     assert out.shape == (3, 64) and (out >= 0).all()
     with pytest.raises(ConfigError, match="C, H, W"):
         OccupancyExtractor(spaces.Box(0, 1, (10,), np.float32))
+
+
+def test_pool_image_keeps_every_occupied_cell():
+    from planners.features import pool_image, pooled_shape
+
+    img = np.zeros((2, 3, 10, 10), np.uint8)
+    img[0, 1, 9, 9] = 200
+    img[1, 2, 0, 4] = 7
+    got = pool_image(img, 4)
+    assert got.shape == pooled_shape(img.shape, 4) == (2, 3, 3, 3)
+    assert got[0, 1, 2, 2] == 200 and got[1, 2, 0, 1] == 7 and got.sum() == 207
+    assert pool_image(img, 1) is img
+    with pytest.raises(ConfigError, match="pool must be a positive integer"):
+        pool_image(img, 0)

@@ -127,3 +127,30 @@ def test_warm_up_runs_the_speed_check_once(runs):
     pred.warm_up(s)  # already warm: nothing runs
     assert pred.network._calls == calls
     make_predictor("stopnet", model=str(runs["TO"]), fast=False).warm_up(s)  # the reference warms up too
+
+
+@pytest.mark.parametrize(
+    ("variant", "options"), [("TO", {"k": 3}), ("TO", {"trajectory_classes": ("pedestrian",)}), ("T", {})]
+)
+def test_predict_batch_equals_predict_scene_by_scene(runs, variant, options):
+    """One forward of B = 3 scenes of different sizes gives each scene's own prediction (fast path's tolerances)."""
+    from stopnet.fast import OCCUPANCY_TOLERANCE, PROBABILITY_TOLERANCE, TRAJECTORY_TOLERANCE_M
+    from stopnet.prediction import predict_batch
+
+    pred = make_predictor("stopnet", model=str(runs[variant]), **options)
+    scenes = [make_scene(21, num_agents=4), make_scene(22, num_agents=11), make_scene(23, num_agents=7)]
+    pred.warm_up(scenes[0])
+    batched = predict_batch(pred, scenes)
+    assert len(batched) == 3 and pred.predict_batch([]) == []
+    for scene, b in zip(scenes, batched):
+        one = pred.predict(scene)
+        b.validate(scene, name="stopnet")
+        assert b.trajectories.shape == one.trajectories.shape == (scene.num_agents, *one.trajectories.shape[1:])
+        np.testing.assert_allclose(b.occupancy, one.occupancy, atol=OCCUPANCY_TOLERANCE)
+        np.testing.assert_allclose(b.trajectories, one.trajectories, atol=TRAJECTORY_TOLERANCE_M)
+        np.testing.assert_allclose(b.probabilities, one.probabilities, atol=PROBABILITY_TOLERANCE)
+        assert set(b.timing) == set(one.timing) and b.timing[TOTAL] > 0
+    # A scene's prediction does not depend on the others in its batch (padding changes nothing).
+    again = pred.predict_batch([scenes[2], scenes[0]])
+    np.testing.assert_allclose(again[1].occupancy, batched[0].occupancy, atol=1e-5)
+    np.testing.assert_allclose(again[0].trajectories, batched[2].trajectories, atol=1e-4)
