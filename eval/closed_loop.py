@@ -52,7 +52,7 @@ from eval.closed_loop_report import (
 )
 from eval.sweep_runner import import_ray, run_sweep, set_threads
 from planners.sb3_policy import TRUST_PICKLE_HELP
-from stopnet.cli import run_main
+from stopnet.cli import name_list, run_main
 from stopnet.config import DataConfig, data_preset
 from stopnet.errors import CheckpointError, ConfigError
 from stopnet.fast import hardware_record
@@ -128,7 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--trajectory-classes",
-        type=lambda t: tuple(v.strip() for v in t.split(",") if v.strip()),
+        type=name_list,
         default=("pedestrian", "cyclist"),
         help="comma list of occupancy classes or agent types the stopnet predictor also renders from its own "
         "trajectory head (default pedestrian,cyclist: the bundled crowd model's occupancy head barely learns "

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from stopnet.cli import run_main
+from stopnet.cli import name_list, run_main
 from stopnet.config import DataConfig, data_preset
 from stopnet.errors import ConfigError, StopNetError
 from stopnet.metrics import (
@@ -209,6 +209,10 @@ def build_predictor(args: argparse.Namespace) -> tuple[Predictor, DataConfig]:
         if factory is not None and "model" not in params:
             raise ConfigError(f"--model: predictor {args.predictor!r} takes no model")
         kwargs["model"] = args.model
+    if args.trajectory_classes:
+        if factory is not None and "trajectory_classes" not in params:
+            raise ConfigError(f"--trajectory-classes: predictor {args.predictor!r} has no trajectory-mode rendering")
+        kwargs["trajectory_classes"] = args.trajectory_classes
     # A model-backed predictor brings its own config: pass ours only when the user asked for one.
     if "data_config" in params and ("model" not in params or args.config is not None):
         kwargs["data_config"] = config
@@ -292,6 +296,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--predictor", default="constant_velocity", help="registered predictor name (default: constant_velocity)"
     )
     p.add_argument("--model", help="model name or checkpoint path, passed to the predictor (e.g. for stopnet)")
+    p.add_argument(
+        "--trajectory-classes",
+        type=name_list,
+        default=(),
+        metavar="NAMES",
+        help="stopnet: comma list of occupancy classes or agent types whose grids also get the model's own "
+        "trajectory modes rendered in (as in the closed loop's default); default '': the occupancy head alone",
+    )
     p.add_argument("--k", type=int, help="modes scored (default: 20 for eth_ucy, 6 otherwise)")
     p.add_argument(
         "--config", help="data preset (default: eth_ucy for eth_ucy, small otherwise, or the predictor's own)"
@@ -342,6 +354,7 @@ def main(argv: list[str] | None = None) -> int:
         "split": args.split if args.dataset == "eth_ucy" else None,
         "predictor": args.predictor,
         "model": args.model,
+        "trajectory_classes": list(args.trajectory_classes),
         "k": k,
         "config": config.to_dict(),
         **result,

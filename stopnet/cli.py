@@ -109,6 +109,11 @@ def int_list(item: Callable[[str], int] = positive_int) -> Callable[[str], tuple
     return parse
 
 
+def name_list(text: str) -> tuple[str, ...]:
+    """An argparse type: comma-separated names, blanks dropped (``''`` is the empty tuple)."""
+    return tuple(v.strip() for v in text.split(",") if v.strip())
+
+
 _PLAIN_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_-]*")
 
 

@@ -65,10 +65,13 @@ def test_main_on_sim_shards_writes_json(scene_factory, tmp_path, capsys):
     assert r["minADE"] == pytest.approx(0.25) and r["k"] == 6 and r["predictor"] == "constant_velocity"
     assert {"minFDE", "MR@1m", "MR@2m", "num_agents", "dataset", "scene", "split", "model", "occupancy"} <= set(r)
     assert "minADE" in capsys.readouterr().out
+    assert r["trajectory_classes"] == []  # the occupancy head alone unless asked
 
 
 def test_main_reports_bad_input_with_exit_code(tmp_path):
     assert main(["--dataset", "sim", "--data-dir", str(tmp_path), "--quiet"]) == 2  # no shards
+    # Trajectory-mode rendering is a learned model's option; constant velocity has none.
+    assert main(["--dataset", "sim", "--trajectory-classes", "pedestrian", "--scenes", "1", "--quiet"]) == 2
     assert main(["--dataset", "eth_ucy", "--predictor", "no_such_predictor", "--data-dir", str(tmp_path)]) == 2
 
 
@@ -141,7 +144,7 @@ def test_build_predictor_uses_a_model_backed_predictors_own_config():
     try:
 
         def ns(**kw):
-            base = dict(dataset="sim", predictor="fake_model_for_test", model=None, config=None)
+            base = dict(dataset="sim", predictor="fake_model_for_test", model=None, config=None, trajectory_classes=())
             return argparse.Namespace(**{**base, **kw})
 
         _, config = build_predictor(ns(model="ckpt"))
