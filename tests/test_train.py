@@ -318,3 +318,12 @@ def test_cosine_run_resumes_exactly_and_records_its_schedule(setup, tmp_path):
     more = [*sched[2:], "--steps", "6", "--schedule-steps", "6", "--resume", "--no-eval"]
     assert train.main(_args(data, cfg, early, *more)) == 0
     _assert_same_state(full / "last.safetensors", early / "last.safetensors")
+
+
+def test_resume_check_compares_only_the_data_fields_both_versions_record(tmp_path):
+    old = {"seed": 0, "data": {"train_scenes": 10, "manifest_sha256_16": "aa", "config": {"seed": 1}}}
+    new = {"seed": 0, "data": {"train_scenes": 10, "generator_sha256_16": "bb", "config": {"seed": 1}}}
+    train._check_resume_options(tmp_path / "last.safetensors", old, new)  # an older run still resumes
+    changed = {"seed": 0, "data": {"train_scenes": 11, "generator_sha256_16": "bb", "config": {"seed": 1}}}
+    with pytest.raises(ConfigError, match="--data"):
+        train._check_resume_options(tmp_path / "last.safetensors", old, changed)
