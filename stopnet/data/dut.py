@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stopnet.data.log import Log, build_states, heading_from_motion
+from stopnet.data.log import Log, build_states, heading_from_motion, no_map_fields
 from stopnet.data.resample import resample_tracks, time_grid
 from stopnet.errors import DataFormatError
 from stopnet.types import AgentType
@@ -119,12 +119,7 @@ def load_dut_clip(ped_csv: str | Path, dt: float = 0.1) -> Log:
         agent_type=agent_type,
         agent_id=np.concatenate([ped_ids, VEHICLE_ID_OFFSET + veh_ids]).astype(np.int64),
         ego_index=None,
-        road_points=np.zeros((0, 2), np.float32),
-        road_type=np.zeros(0, np.int8),
-        road_polyline_id=np.zeros(0, np.int32),
-        light_points=np.zeros((0, 2), np.float32),
-        light_state=np.zeros((0, S), np.int8),
-        light_valid=np.zeros((0, S), bool),
+        **no_map_fields(S),
         source="dut",
         scene_id=clip,
         current_index=min(10, S - 1),

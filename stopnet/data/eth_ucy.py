@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from stopnet.config import DataConfig, data_preset
-from stopnet.data.log import Log, build_states
+from stopnet.data.log import Log, build_states, no_map_fields
 from stopnet.data.resample import resample_tracks, time_grid
 from stopnet.errors import ConfigError, DataFormatError
 from stopnet.scene import Scene
@@ -93,12 +93,7 @@ def load_4col(path: str | Path) -> Log:
         agent_type=agent_type,
         agent_id=peds.astype(np.int64),
         ego_index=None,
-        road_points=np.zeros((0, 2), np.float32),
-        road_type=np.zeros(0, np.int8),
-        road_polyline_id=np.zeros(0, np.int32),
-        light_points=np.zeros((0, 2), np.float32),
-        light_state=np.zeros((0, S), np.int8),
-        light_valid=np.zeros((0, S), bool),
+        **no_map_fields(S),
         source="eth_ucy",
         scene_id=path.stem,
         current_index=min(7, S - 1),
@@ -142,12 +137,7 @@ def load_4col_resampled(path: str | Path, dt: float = 0.1) -> Log:
         agent_type=agent_type,
         agent_id=peds.astype(np.int64),
         ego_index=None,
-        road_points=np.zeros((0, 2), np.float32),
-        road_type=np.zeros(0, np.int8),
-        road_polyline_id=np.zeros(0, np.int32),
-        light_points=np.zeros((0, 2), np.float32),
-        light_state=np.zeros((0, S), np.int8),
-        light_valid=np.zeros((0, S), bool),
+        **no_map_fields(S),
         source="eth_ucy",
         scene_id=path.stem,
         current_index=min(10, S - 1),

@@ -244,6 +244,18 @@ class Log:
         ).validate()
 
 
+def no_map_fields(steps: int) -> dict[str, np.ndarray]:
+    """The road and light fields of a ``Log`` of tracks alone (no map, no lights: ETH/UCY, DUT)."""
+    return {
+        "road_points": np.zeros((0, 2), np.float32),
+        "road_type": np.zeros(0, np.int8),
+        "road_polyline_id": np.zeros(0, np.int32),
+        "light_points": np.zeros((0, 2), np.float32),
+        "light_state": np.zeros((0, steps), np.int8),
+        "light_valid": np.zeros((0, steps), bool),
+    }
+
+
 def build_states(
     xy: np.ndarray,
     valid: np.ndarray,
