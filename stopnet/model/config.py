@@ -191,7 +191,7 @@ MODEL_PRESETS: dict[str, ModelConfig] = {
     ),
     # Smaller still, for training on a shared 2-core CPU in ~20 minutes (small data preset, 4 x 4 points).
     "tiny": _TINY,
-    # The bundled `crowd` model: `tiny` with the pedestrian channel's cross entropy weighted x5
+    # The next `crowd` model (bench/crowd_train.sh): `tiny` with the pedestrian cross entropy weighted x5
     # (docs/training.md: held-out pedestrian AUC at 3 s 0.27 -> 0.48 after 1,500 steps).
     "crowd": _TINY.replace(occupancy_class_weights=(1.0, 5.0)),
     # ETH/UCY: 8 observed / 12 predicted at 2.5 Hz, 40 m FOV, pedestrians only, K = 20.
