@@ -85,10 +85,27 @@ def load_4col(path: str | Path) -> Log:
     xy[track, step] = np.round(rows[:, 2:4], 4)
     valid = np.zeros((A, S), bool)
     valid[track, step] = True
-    agent_type = np.full(A, AgentType.PEDESTRIAN, np.int8)
+    times = np.arange(S, dtype=np.float64) * ETH_UCY_DT
+    extra = {"path": str(path), "first_frame": float(frames[0])}
+    return _pedestrian_log(path, times, xy, valid, peds, ETH_UCY_DT, current_index=7, extra=extra)
+
+
+def _pedestrian_log(
+    path: Path,
+    times: np.ndarray,
+    xy: np.ndarray,
+    valid: np.ndarray,
+    peds: np.ndarray,
+    dt: float,
+    current_index: int,
+    extra: dict,
+) -> Log:
+    """A Log of pedestrian tracks alone: ``xy`` [A, S, 2] where ``valid`` [A, S], ids ``peds`` [A]."""
+    agent_type = np.full(len(peds), AgentType.PEDESTRIAN, np.int8)
+    S = len(times)
     return Log(
-        times=np.arange(S, dtype=np.float64) * ETH_UCY_DT,
-        states=build_states(xy, valid, agent_type, ETH_UCY_DT),
+        times=times,
+        states=build_states(xy, valid, agent_type, dt),
         valid=valid,
         agent_type=agent_type,
         agent_id=peds.astype(np.int64),
@@ -96,9 +113,9 @@ def load_4col(path: str | Path) -> Log:
         **no_map_fields(S),
         source="eth_ucy",
         scene_id=path.stem,
-        current_index=min(7, S - 1),
-        dt=ETH_UCY_DT,
-        extra={"path": str(path), "first_frame": float(frames[0])},
+        current_index=min(current_index, S - 1),
+        dt=float(dt),
+        extra=extra,
     ).validate()
 
 
@@ -128,22 +145,8 @@ def load_4col_resampled(path: str | Path, dt: float = 0.1) -> Log:
     interval = float(steps[np.argmax(counts)]) * sec if steps.size else dt  # [s] between annotations
     grid = time_grid(0.0, float(t.max()), dt)
     xy, valid = resample_tracks(t, track, np.round(rows[:, 2:4], 4), grid, max_gap=1.5 * interval, where=str(path))
-    agent_type = np.full(len(peds), AgentType.PEDESTRIAN, np.int8)
-    S = len(grid)
-    return Log(
-        times=grid,
-        states=build_states(xy, valid, agent_type, dt),
-        valid=valid,
-        agent_type=agent_type,
-        agent_id=peds.astype(np.int64),
-        ego_index=None,
-        **no_map_fields(S),
-        source="eth_ucy",
-        scene_id=path.stem,
-        current_index=min(10, S - 1),
-        dt=float(dt),
-        extra={"path": str(path), "first_frame": float(frames[0]), "annotation_interval_s": interval},
-    ).validate()
+    extra = {"path": str(path), "first_frame": float(frames[0]), "annotation_interval_s": interval}
+    return _pedestrian_log(path, grid, xy, valid, peds, dt, current_index=10, extra=extra)
 
 
 def benchmark_test_files(data_dir: str | Path) -> list[str]:
