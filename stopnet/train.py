@@ -15,8 +15,8 @@ the optimizer state, the step and the RNG state; ``--resume`` continues from it 
 a pure function of seed and step). A run directory that already holds a run is refused
 without ``--resume`` (continue it) or ``--overwrite`` (replace it); a resume must repeat the options
 that define the run (``--help`` of ``--resume`` lists them; a larger ``--steps`` continues a run) and
-the checkpoint's meta records what was used: the first command line, each resume, the optimizer's
-learning rate. At the end the model is evaluated on the held-out split
+the checkpoint's meta records what was used: the first command line, each resume, the base
+learning rate and its schedule. At the end the model is evaluated on the held-out split
 (minADE/minFDE@6 next to constant velocity, occupancy CE) and ``RUN_DIR/model.safetensors`` (+ .json,
 without optimizer state) records the metrics and how it was trained. ``--export NAME`` copies that
 into ``stopnet/models/NAME.*`` so ``make_predictor("stopnet", model=NAME)`` loads it (NAME is a plain
@@ -347,8 +347,6 @@ def train(args: argparse.Namespace) -> dict:
         optimizer.load_state_dict(ckpt.optimizer_state)
         if ckpt.rng_state is not None:
             torch.set_rng_state(ckpt.rng_state)
-        if args.lr_schedule == "constant" and not args.warmup_steps:
-            meta["lr"] = optimizer.param_groups[0]["lr"]  # what the restored optimizer uses
         log.info("resumed %s at step %d", last, step)
     net: nn.Module = nn.parallel.DistributedDataParallel(model) if world > 1 else model
     anchors = model.anchors
