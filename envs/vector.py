@@ -20,6 +20,7 @@ processes; nothing is read from disk).
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable
 
@@ -29,12 +30,14 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecEnvWrapper
 
 from envs.observations import observed_occupancy, predictor_name, write_predicted
+from envs.scenarios.schedule import EpisodeSchedule, ScheduledEpisodes
 from stopnet.config import DataConfig
 from stopnet.errors import ConfigError
 from stopnet.prediction import Predictor, needs_future, predict_batch, warm_up
 from stopnet.scene import Scene
 
 VEC_KINDS = ("subproc", "dummy")
+MONITOR_KEYS = ("collision", "progress_m")  # the last step's info values the Monitor adds to info["episode"]
 
 
 class BatchedPrediction(VecEnvWrapper):
@@ -111,6 +114,7 @@ def make_vec_env(
     wrap: Callable[[gym.Env], gym.Env] | None = None,
     seed: int | None = None,
     monitor: bool = True,
+    schedule: EpisodeSchedule | None = None,
 ) -> BatchedPrediction:
     """N StopNetCrowd-v0 envs on predicted occupancy, predicted in one batch per step (module docstring).
 
@@ -122,7 +126,10 @@ def make_vec_env(
         wrap: applied to each env inside its process before the Monitor (e.g. an action mode,
             ``eval.sb3_actions.wrap_actions``); it must not read the predicted channels.
         seed: env i's first reset is seeded ``seed + i`` (SB3's ``VecEnv.seed``); None: unseeded.
-        monitor: wrap each env in SB3's Monitor (episode returns and lengths in ``info["episode"]``).
+        monitor: wrap each env in SB3's Monitor (episode return, length and ``MONITOR_KEYS`` in
+            ``info["episode"]``).
+        schedule: env i runs the schedule's episodes of env i (family and seed per reset,
+            ``envs.scenarios.schedule``; its ``n_envs`` must be ``n_envs``); None: as ``seed`` says.
     """
     if vec not in VEC_KINDS:
         raise ConfigError(f"vec must be one of {list(VEC_KINDS)}, got {vec!r}")
@@ -143,16 +150,21 @@ def make_vec_env(
         "predictor": predictor if needs_future(predictor) else None,
     }
 
-    def env_fn() -> gym.Env:
+    if schedule is not None and schedule.n_envs != n_envs:
+        raise ConfigError(f"the episode schedule is for {schedule.n_envs} envs, not n_envs={n_envs}")
+
+    def env_fn(i: int) -> gym.Env:
         from envs.registration import register_envs
 
         register_envs()
         env = gym.make("StopNetCrowd-v0", **kwargs)
+        if schedule is not None:
+            env = ScheduledEpisodes(env, schedule, i)
         if wrap is not None:
             env = wrap(env)
-        return Monitor(env) if monitor else env
+        return Monitor(env, info_keywords=MONITOR_KEYS) if monitor else env
 
-    fns = [env_fn] * n_envs
+    fns = [functools.partial(env_fn, i) for i in range(n_envs)]
     venv: VecEnv = SubprocVecEnv(fns, start_method="spawn") if vec == "subproc" else DummyVecEnv(fns)
     if seed is not None:
         venv.seed(seed)

@@ -38,7 +38,14 @@ from pathlib import Path
 from envs.background import CROWD_REACTIONS
 from envs.scenarios import FAMILIES, SUITES, check_family, suite_families
 from eval.closed_loop_bench import benchmark_summary, latency_benchmark
-from eval.closed_loop_episode import PLANNER_FACTORIES, EpisodeSpec, build_predictor, episode_key
+from eval.closed_loop_episode import (
+    CROWD_DEFAULTS,
+    PLANNER_FACTORIES,
+    STOPNET_TRAJECTORY_CLASSES,
+    EpisodeSpec,
+    build_predictor,
+    episode_key,
+)
 from eval.closed_loop_report import (
     benchmark_table,
     family_table,
@@ -129,7 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--trajectory-classes",
         type=name_list,
-        default=("pedestrian", "cyclist"),
+        default=STOPNET_TRAJECTORY_CLASSES,
         help="comma list of occupancy classes or agent types the stopnet predictor also renders from its own "
         "trajectory head (default pedestrian,cyclist: the bundled crowd model's occupancy head barely learns "
         "pedestrians and loses cyclists, inside the vehicle class, after about a second; "
@@ -208,11 +215,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--jaywalker-share",
         type=float,
-        default=0.3,
-        help="share of pedestrians who cross mid-block now and then (default 0.3)",
+        default=CROWD_DEFAULTS["jaywalker_share"],
+        help=f"share of pedestrians who cross mid-block now and then (default {CROWD_DEFAULTS['jaywalker_share']})",
     )
     p.add_argument(
-        "--pedestrian-share", type=float, default=0.4, help="share of pedestrians among the agents (default 0.4)"
+        "--pedestrian-share",
+        type=float,
+        default=CROWD_DEFAULTS["pedestrian_share"],
+        help=f"share of pedestrians among the agents (default {CROWD_DEFAULTS['pedestrian_share']})",
     )
     p.add_argument(
         "--benchmark-agents",

@@ -47,6 +47,11 @@ TTC_HORIZON_S = 3.0  # [s]
 TTC_DT_S = 0.1  # [s]
 TTC_REACH_M = 40.0  # [m] agents farther than this cannot collide within the TTC horizon
 
+# The crowd the harness drives in unless told otherwise (its --jaywalker-share, --pedestrian-share).
+CROWD_DEFAULTS = {"jaywalker_share": 0.3, "pedestrian_share": 0.4}
+# Classes the stopnet predictor also renders from its trajectory head (the harness's --trajectory-classes).
+STOPNET_TRAJECTORY_CLASSES = ("pedestrian", "cyclist")
+
 # Planner factories by name: f(data_config) -> Planner. "sb3:PATH" is handled separately.
 PLANNER_FACTORIES = {
     "occupancy": lambda cfg: OccupancyPlanner(cfg),
@@ -154,16 +159,9 @@ def build_planner(name: str, data_config: DataConfig) -> Planner:
     return PLANNER_FACTORIES[name](data_config)
 
 
-def make_env(
-    spec: EpisodeSpec, data_config: DataConfig, observation: str = "kinematics", predictor: Predictor | None = None
-):
-    """A StopNetCrowd-v0 env for this spec (duration = max_steps / policy_frequency)."""
-    import gymnasium as gym
-
-    from envs.registration import register_envs
-
-    register_envs()  # what `import envs` does (explicit: works however envs is found on the path)
-
+def env_options(spec: EpisodeSpec, data_config: DataConfig) -> dict:
+    """The StopNetCrowd-v0 options of this spec's episodes (duration = max_steps / policy_frequency), less
+    the observation and predictor; ``eval.train_sb3`` trains in the same env."""
     kwargs = dict(
         agents=spec.agents,
         simulation_frequency=max(10, spec.policy_frequency),
@@ -172,14 +170,24 @@ def make_env(
         goal_distance=spec.goal_m,
         data_config=data_config,
         map_grid=(spec.map_grid, spec.map_grid),
-        observation=observation,
-        predictor=predictor,
         crowd_reaction=spec.crowd_reaction,
         scenario_family=spec.family,
         difficulty=spec.difficulty,
     )
     kwargs.update(spec.env_kwargs)
-    return gym.make("StopNetCrowd-v0", **kwargs)
+    return kwargs
+
+
+def make_env(
+    spec: EpisodeSpec, data_config: DataConfig, observation: str = "kinematics", predictor: Predictor | None = None
+):
+    """A StopNetCrowd-v0 env for this spec (``env_options``)."""
+    import gymnasium as gym
+
+    from envs.registration import register_envs
+
+    register_envs()  # what `import envs` does (explicit: works however envs is found on the path)
+    return gym.make("StopNetCrowd-v0", observation=observation, predictor=predictor, **env_options(spec, data_config))
 
 
 # ---------------------------------------------------------------------- per-step metrics

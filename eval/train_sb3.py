@@ -7,7 +7,11 @@ highway-env's discrete meta-actions, or a residual on the occupancy planner; ``e
 wraps the env); PPO and A2C train any of them, DQN the meta-actions, SAC and TD3 the continuous
 ones. The env observes ``observation="predicted_occupancy"`` (uint8 [C, H, W]: predicted occupancy per
 class and future step, current occupancy, drivable area) from ``--predictor`` (constant_velocity
-by default; ``stopnet`` uses the bundled model). The policy is SB3's CnnPolicy with
+by default; ``stopnet`` uses the bundled model, with the harness's ``--trajectory-classes``). Episodes
+are the harness's (``eval.closed_loop_episode.env_options``: its crowd, time budget and families):
+``--suite`` (default hard, as the harness) cycles them through the suite's scenario families, on
+seeds from ``--env-seed-start`` (10**6) on, which the harness never evaluates (it runs seeds 0, 1,
+...; ``envs.scenarios.schedule``); policy.json records both. The policy is SB3's CnnPolicy with
 ``planners.features.OccupancyExtractor`` (``--obs-pool P``: on the image max-pooled P x P).
 ``--n-envs N`` steps N envs (``--vec subproc``: each in its own process) and predicts their N
 scenes in one batch per step (``envs.vector``: one StopNet forward of batch size N). Writes the policy network as DIR/policy.safetensors +
@@ -29,15 +33,23 @@ from pathlib import Path
 from gymnasium import spaces
 from stable_baselines3.common.vec_env import VecEnvWrapper
 
+from envs.scenarios import SUITES, suite_families
+from envs.scenarios.schedule import MIN_TRAIN_SEED, TRAIN_SEED_START, EpisodeSchedule
 from envs.vector import VEC_KINDS
+from eval.closed_loop_episode import (
+    CROWD_DEFAULTS,
+    STOPNET_TRAJECTORY_CLASSES,
+    EpisodeSpec,
+    build_predictor,
+    env_options,
+)
 from eval.sb3_actions import wrap_actions
 from planners.action_modes import ACTION_MODES
 from planners.features import OccupancyExtractor, pool_image, pooled_shape
 from planners.sb3_policy import algorithms, save_policy
-from stopnet.cli import int_in, int_list, positive_float, positive_int, run_main, seed_int
+from stopnet.cli import float_in, int_in, int_list, name_list, positive_float, positive_int, run_main, seed_int
 from stopnet.config import DataConfig, data_preset
 from stopnet.errors import ConfigError
-from stopnet.prediction import make_predictor
 
 log = logging.getLogger("eval.train_sb3")
 
@@ -75,7 +87,32 @@ def build_parser() -> argparse.ArgumentParser:
         "2 x 23 x 100 x 100 bytes at the small preset: about 4.6 GB at the default)",
     )
     p.add_argument("--model", default="crowd", help="StopNet model with --predictor stopnet (default crowd)")
-    p.add_argument("--seed", type=seed_int, default=0, help="seed of the policy and the env (default 0)")
+    p.add_argument(
+        "--trajectory-classes",
+        type=name_list,
+        default=STOPNET_TRAJECTORY_CLASSES,
+        help="with --predictor stopnet: classes also rendered from its trajectory head, as the harness's flag "
+        f"(default {','.join(STOPNET_TRAJECTORY_CLASSES)}, the harness's default: the policy observes what it will be "
+        "evaluated on)",
+    )
+    p.add_argument(
+        "--suite",
+        default="hard",
+        help=f"scenario suite the episodes cycle through, family by family, as in the harness's --suite "
+        f"({', '.join(sorted(SUITES))}; default hard), or 'none' for the plain crowd with a random route",
+    )
+    p.add_argument(
+        "--difficulty", type=float_in(0.0, 1.0), default=0.5, help="difficulty of the families in [0, 1] (default 0.5)"
+    )
+    p.add_argument(
+        "--env-seed-start",
+        type=int_in(MIN_TRAIN_SEED),
+        default=TRAIN_SEED_START,
+        help=f"seed of the first training episode; episode k (over all envs) has seed START + k (default "
+        f"{TRAIN_SEED_START}, at least {MIN_TRAIN_SEED}: the harness evaluates seeds 0, 1, ..., so no training "
+        "episode is an evaluation episode; recorded in policy.json)",
+    )
+    p.add_argument("--seed", type=seed_int, default=0, help="seed of the policy network and its sampling (default 0)")
     p.add_argument(
         "--n-envs",
         type=positive_int,
@@ -124,46 +161,57 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def make_env(args: argparse.Namespace, data_config: DataConfig):
-    """The training envs (predicted-occupancy observations, each in a Monitor for episode stats).
+def episode_template(args: argparse.Namespace, data_config: DataConfig) -> EpisodeSpec:
+    """The harness's EpisodeSpec of this run's episodes (each episode's family and seed: the schedule's)."""
+    return EpisodeSpec(
+        planner="sb3:" + str(args.out),
+        predictor=args.predictor,
+        agents=args.agents,
+        seed=0,
+        max_steps=max(1, round(args.duration * args.policy_frequency)),
+        data_config=data_config.to_dict(),
+        model=args.model,
+        trajectory_classes=tuple(args.trajectory_classes) if args.predictor == "stopnet" else (),
+        device=args.device,
+        policy_frequency=args.policy_frequency,
+        goal_m=args.goal_m,
+        map_grid=args.map_grid,
+        suite=None if args.suite == "none" else args.suite,
+        difficulty=args.difficulty,
+        env_kwargs=dict(CROWD_DEFAULTS),
+    )
 
-    ``--n-envs`` envs whose scenes are predicted in one batch per step (``envs.vector.make_vec_env``;
-    a VecEnv), or for ``--action residual``, which plans on the predicted channels inside the env,
-    one env that predicts for itself (a gymnasium env; SB3 wraps it in its DummyVecEnv).
+
+def schedule_of(args: argparse.Namespace) -> EpisodeSchedule:
+    """Which family and seed each training episode gets (``envs.scenarios.schedule``)."""
+    families = (None,) if args.suite == "none" else suite_families(args.suite)
+    return EpisodeSchedule(tuple(families), args.env_seed_start, args.n_envs)
+
+
+def make_env(args: argparse.Namespace):
+    """(The training VecEnv, its DataConfig, the episode template): the harness's env of ``episode_template``
+    on predicted occupancy, its episodes from ``schedule_of``, each env in a Monitor for episode stats.
+
+    ``--n-envs`` envs whose scenes are predicted in one batch per step (``envs.vector.make_vec_env``).
     """
-    import gymnasium as gym
-    from stable_baselines3.common.monitor import Monitor
-    from stable_baselines3.common.vec_env import DummyVecEnv
-
-    from envs.registration import register_envs
     from envs.vector import make_vec_env
 
-    register_envs()
-    if args.action == "residual" and args.n_envs > 1:
-        raise ConfigError(
-            "--action residual plans on the predicted occupancy inside each env, which the batched VecEnv "
-            "fills in only after the step; train it with --n-envs 1"
-        )
-    if args.predictor == "stopnet":
-        predictor = make_predictor("stopnet", model=args.model, device=args.device)
-    else:
-        predictor = make_predictor(args.predictor, data_config=data_config)
-    data_config = getattr(predictor, "data_config", data_config)
-    env_kwargs = dict(
-        agents=args.agents,
-        data_config=data_config,
-        policy_frequency=args.policy_frequency,
-        duration=args.duration,
-        goal_distance=args.goal_m,
-        map_grid=(args.map_grid, args.map_grid),
-    )
     if args.action == "residual":
-        env = gym.make("StopNetCrowd-v0", observation="predicted_occupancy", predictor=predictor, **env_kwargs)
-        venv = DummyVecEnv([lambda: Monitor(wrap_actions(env, args.action, data_config))])
-    else:
-        vec = args.vec if args.n_envs > 1 else "dummy"
-        venv = make_vec_env(args.n_envs, vec, predictor, env_kwargs, wrap=_ActionMode(args.action, data_config))
-    return PooledObservation(venv, args.obs_pool) if args.obs_pool > 1 else venv
+        raise ConfigError("--action residual: not on the batched VecEnv yet")
+    stopnet = args.predictor == "stopnet"
+    classes = tuple(args.trajectory_classes) if stopnet else ()
+    predictor = build_predictor(
+        args.predictor, None if stopnet else data_preset("small"), args.model, args.device, classes
+    )
+    data_config = predictor.data_config
+    template = episode_template(args, data_config)
+    env_kwargs = env_options(template, data_config)  # scenario_family: the schedule's, per reset
+    vec = args.vec if args.n_envs > 1 else "dummy"
+    venv = make_vec_env(
+        args.n_envs, vec, predictor, env_kwargs, wrap=_ActionMode(args.action, data_config), schedule=schedule_of(args)
+    )
+    env = PooledObservation(venv, args.obs_pool) if args.obs_pool > 1 else venv
+    return env, data_config, template
 
 
 class PooledObservation(VecEnvWrapper):
@@ -212,9 +260,7 @@ def build_model(args: argparse.Namespace):
             "sac and td3 a continuous action (continuous, residual); ppo and a2c take any"
         )
     algo = algorithms()[args.algo]
-    data_config = data_preset("small")
-    env = make_env(args, data_config)
-    data_config = env.get_attr("data_config", 0)[0]
+    env, data_config, _ = make_env(args)
     channels = tuple(args.cnn_channels)
     policy_kwargs = dict(
         features_extractor_class=OccupancyExtractor,
@@ -266,6 +312,11 @@ def train(args: argparse.Namespace) -> Path:
         "predictor": args.predictor,
         "model": args.model if args.predictor == "stopnet" else None,
         "seed": args.seed,
+        "suite": None if args.suite == "none" else args.suite,
+        "difficulty": args.difficulty,
+        "trajectory_classes": list(args.trajectory_classes) if args.predictor == "stopnet" else [],
+        "episodes": schedule_of(args).to_dict(),  # families and seeds of the training episodes
+        "crowd": dict(CROWD_DEFAULTS),
         "policy_frequency": args.policy_frequency,
         "duration": args.duration,
         "goal_m": args.goal_m,

@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+from envs.scenarios import SUITES
 from eval import closed_loop, train_sb3
 from planners.sb3_policy import ObservationPolicy, SB3Policy
 from stopnet.errors import CheckpointError, ConfigError
@@ -21,6 +22,9 @@ def test_train_64_steps_then_drive_it_in_the_harness(tmp_path):
     cfg = header["train"]
     assert header["format"] == "stopnet-sb3-policy-v1" and header["algo"] == "ppo"
     assert cfg["predictor"] == "constant_velocity" and cfg["observation"] == "predicted_occupancy"
+    # It trained on the harness's suite, on seeds the harness never evaluates (it runs 0, 1, ...).
+    assert cfg["suite"] == "hard" and cfg["episodes"]["seed_start"] == 10**6
+    assert cfg["episodes"]["families"] == list(SUITES["hard"]) and cfg["crowd"]["jaywalker_share"] == 0.3
     assert sorted(p.name for p in run.iterdir()) == ["policy.json", "policy.safetensors", "tb"]  # no pickle
     assert any((run / "tb").rglob("events.out.tfevents.*"))
     policy = SB3Policy.load(run)
@@ -132,6 +136,8 @@ SMALL += ["--cnn-channels", "8,8,8,8", "--features-dim", "8", "--no-progress"]
         ("--seed", "-1"),
         ("--cnn-channels", "8,0,8,8"),
         ("--cnn-channels", "8,x"),
+        ("--env-seed-start", "3"),
+        ("--difficulty", "1.5"),
     ],
 )
 def test_bad_arguments_are_refused_naming_the_option(tmp_path, capsys, flag, value):
