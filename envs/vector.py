@@ -49,7 +49,8 @@ class BatchedPrediction(VecEnvWrapper):
         data_config: the grid and classes of the observation (the envs').
 
     ``latency_ms`` is the wall time of the last batch's prediction [ms] (all N scenes together),
-    ``predict_seconds`` and ``predicted_scenes`` their totals since it was made.
+    ``predict_seconds`` and ``predicted_scenes`` their totals since it was made. ``scenes[i]`` is
+    the Scene env i's last returned observation was made from (after an auto-reset: the new episode's).
     """
 
     def __init__(self, venv: VecEnv, predictor: Predictor, data_config: DataConfig) -> None:
@@ -59,6 +60,7 @@ class BatchedPrediction(VecEnvWrapper):
         self.latency_ms = 0.0
         self.predict_seconds = 0.0
         self.predicted_scenes = 0
+        self.scenes: list[Scene] = []
 
     def _fill(self, targets: list[np.ndarray], scenes: list[Scene]) -> None:
         """Write the prediction for ``scenes[k]`` into the uint8 observation ``targets[k]`` [C*T + C + 1, H, W]."""
@@ -85,23 +87,27 @@ class BatchedPrediction(VecEnvWrapper):
     def reset(self) -> np.ndarray:
         obs = self.venv.reset()
         reset_infos = list(self.venv.reset_infos)
-        self._fill([obs[i] for i in range(self.num_envs)], [self._scene(info, i) for i, info in enumerate(reset_infos)])
+        self.scenes = [self._scene(info, i) for i, info in enumerate(reset_infos)]
+        self._fill([obs[i] for i in range(self.num_envs)], self.scenes)
         self.reset_infos = reset_infos
         return obs
 
     def step_wait(self):
         obs, rewards, dones, infos = self.venv.step_wait()
         reset_infos = list(self.venv.reset_infos)
-        targets, scenes = [], []
+        targets, scenes, current = [], [], []
         for i, info in enumerate(infos):
             scene = self._scene(info, i)
             if dones[i]:  # info's scene is the terminal observation's; the new episode's is in reset_infos
+                current.append(self._scene(reset_infos[i], i))
                 targets += [info["terminal_observation"], obs[i]]
-                scenes += [scene, self._scene(reset_infos[i], i)]
+                scenes += [scene, current[-1]]
             else:
+                current.append(scene)
                 targets.append(obs[i])
                 scenes.append(scene)
         self._fill(targets, scenes)
+        self.scenes = current
         self.reset_infos = reset_infos
         return obs, rewards, dones, infos
 

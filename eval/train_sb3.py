@@ -43,7 +43,7 @@ from eval.closed_loop_episode import (
     build_predictor,
     env_options,
 )
-from eval.sb3_actions import wrap_actions
+from eval.sb3_actions import vec_env_wrapper, wrap_vec_actions
 from planners.action_modes import ACTION_MODES
 from planners.features import OccupancyExtractor, pool_image, pooled_shape
 from planners.sb3_policy import algorithms, save_policy
@@ -117,8 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--n-envs",
         type=positive_int,
         default=1,
-        help="envs stepped together (default 1); their scenes are predicted in one batch per step "
-        "(envs.vector; --action residual: 1 only)",
+        help="envs stepped together (default 1); their scenes are predicted in one batch per step (envs.vector)",
     )
     p.add_argument(
         "--vec",
@@ -196,8 +195,6 @@ def make_env(args: argparse.Namespace):
     """
     from envs.vector import make_vec_env
 
-    if args.action == "residual":
-        raise ConfigError("--action residual: not on the batched VecEnv yet")
     stopnet = args.predictor == "stopnet"
     classes = tuple(args.trajectory_classes) if stopnet else ()
     predictor = build_predictor(
@@ -207,9 +204,9 @@ def make_env(args: argparse.Namespace):
     template = episode_template(args, data_config)
     env_kwargs = env_options(template, data_config)  # scenario_family: the schedule's, per reset
     vec = args.vec if args.n_envs > 1 else "dummy"
-    venv = make_vec_env(
-        args.n_envs, vec, predictor, env_kwargs, wrap=_ActionMode(args.action, data_config), schedule=schedule_of(args)
-    )
+    wrap = vec_env_wrapper(args.action, data_config)
+    venv = make_vec_env(args.n_envs, vec, predictor, env_kwargs, wrap=wrap, schedule=schedule_of(args))
+    venv = wrap_vec_actions(venv, args.action, data_config)
     env = PooledObservation(venv, args.obs_pool) if args.obs_pool > 1 else venv
     return env, data_config, template
 
@@ -233,16 +230,6 @@ class PooledObservation(VecEnvWrapper):
             if "terminal_observation" in info:
                 info["terminal_observation"] = pool_image(info["terminal_observation"], self.pool)
         return pool_image(obs, self.pool), rewards, dones, infos
-
-
-class _ActionMode:
-    """``wrap_actions(env, mode, data_config)`` as a picklable callable (it crosses into env subprocesses)."""
-
-    def __init__(self, mode: str, data_config: DataConfig) -> None:
-        self.mode, self.data_config = mode, data_config
-
-    def __call__(self, env):
-        return wrap_actions(env, self.mode, self.data_config)
 
 
 def _raise_interrupt(signum, frame) -> None:

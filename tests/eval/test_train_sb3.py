@@ -161,9 +161,12 @@ def test_batched_vec_envs_and_pooled_observations_train_and_drive(tmp_path):
     assert policy.predict(np.zeros((23, 100, 100), np.uint8)).shape == (2,)
 
 
-def test_residual_refuses_batched_envs(tmp_path):
-    with pytest.raises(ConfigError, match="--action residual .* --n-envs 1"):
-        train_sb3.main([*SMALL, "--action", "residual", "--n-envs", "2", "--out", str(tmp_path / "x")])
+def test_residual_trains_on_batched_envs(tmp_path):
+    """--action residual --n-envs 2: it plans on the batch observation (eval.sb3_actions.BatchedResidual)."""
+    run = tmp_path / "sb3"
+    assert train_sb3.main([*SMALL, "--action", "residual", "--n-envs", "2", "--vec", "dummy", "--out", str(run)]) == 0
+    cfg = SB3Policy.load(run).config
+    assert cfg["action"] == "residual" and cfg["n_envs"] == 2 and cfg["timesteps_done"] >= 8
 
 
 def test_vec_and_pool_options_are_checked(tmp_path, capsys):
