@@ -12,7 +12,7 @@ the observation its policy sees, one image per channel (``policy/observation/<ch
 (``world/scene/occupancy/<class>/t=<t>s``, as a predictor's occupancy, so the ego view shows what the
 policy saw), and its action as scalars named by its action mode
 (``planners.action_modes.action_names``: ``policy/action/accel``, ``.../steer`` normalised to
-[-1, 1]; ``policy/action/meta``, the meta-action's index; ``.../residual_accel``,
+[-1, 1]; ``policy/action/meta``, the meta-action's index; ``policy/action/pick``, the candidate's; ``.../residual_accel``,
 ``.../residual_steer``). Entity layout and frames: ``stopnet.rerun_log``.
 """
 

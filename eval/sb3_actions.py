@@ -26,24 +26,28 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 
 from envs.crowd_env import StopNetCrowdEnv
 from envs.vector import BatchedPrediction
-from planners.action_modes import ACTION_MODES, MetaActionDriver, ResidualDriver, action_space
+from planners.action_modes import ACTION_MODES, MetaActionDriver, PickDriver, ResidualDriver, action_space
 from stopnet.config import DataConfig
 from stopnet.errors import ConfigError
 
 
-class PolicyActionWrapper(gym.Wrapper):
-    """The env with the action space of ``mode`` ("meta" or "residual")."""
+class PolicyActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """The env with the action space of ``mode`` ("meta", "pick" or "residual"); recorded in ``env.spec``, so
+    ``gymnasium.make(env.spec)`` rebuilds it."""
 
     def __init__(self, env: gym.Env, mode: str, data_config: DataConfig) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, mode=mode, data_config=data_config)
         super().__init__(env)
         if mode == "meta":
-            self.driver: MetaActionDriver | ResidualDriver = MetaActionDriver()
+            self.driver: MetaActionDriver | PickDriver | ResidualDriver = MetaActionDriver()
+        elif mode == "pick":
+            self.driver = PickDriver()
         elif mode == "residual":
             if env.unwrapped.observation_mode != "predicted_occupancy":
                 raise ConfigError("the residual action mode needs observation='predicted_occupancy' (it plans on it)")
             self.driver = ResidualDriver(data_config)
         else:
-            raise ConfigError(f"PolicyActionWrapper: action mode {mode!r} is not meta or residual")
+            raise ConfigError(f"PolicyActionWrapper: action mode {mode!r} is not meta, pick or residual")
         self.mode = mode
         self.action_space = action_space(mode)
         self._obs: np.ndarray | None = None
@@ -58,10 +62,10 @@ class PolicyActionWrapper(gym.Wrapper):
     def step(self, action):
         u = self.env.unwrapped
         scene, route = u.current_scene(), u.ego_route()
-        if self.mode == "meta":
+        if self.mode in ("meta", "pick"):
             a = np.asarray(action).reshape(-1)
             if a.size != 1:
-                raise ConfigError(f"a meta-action is one index, got {action!r}")
+                raise ConfigError(f"a {self.mode} action is one index, got {action!r}")
             control = self.driver.control(int(a[0]), scene, route)
         else:
             control = self.driver.control(action, scene, route, self._obs)

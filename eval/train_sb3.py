@@ -44,7 +44,7 @@ from eval.closed_loop_episode import (
     env_options,
 )
 from eval.sb3_actions import vec_env_wrapper, wrap_vec_actions
-from planners.action_modes import ACTION_MODES
+from planners.action_modes import ACTION_MODES, action_space
 from planners.features import OccupancyExtractor, pool_image, pooled_shape
 from planners.sb3_policy import algorithms, save_policy
 from stopnet.cli import float_in, int_in, int_list, name_list, positive_float, positive_int, run_main, seed_int
@@ -77,7 +77,8 @@ def build_parser() -> argparse.ArgumentParser:
         default="continuous",
         help="what the policy's action means (planners.action_modes): continuous (normalised acceleration, "
         "steering; default), meta (highway-env's 5 discrete meta-actions, tracked by the controller), "
-        "residual (a correction to the occupancy planner's control)",
+        "pick (one of the occupancy planner's 49 candidates, tracked), residual (a correction to the occupancy "
+        "planner's control)",
     )
     p.add_argument(
         "--buffer-size",
@@ -240,11 +241,11 @@ def build_model(args: argparse.Namespace):
     """(SB3 algorithm on its envs, the envs, their DataConfig) as ``args`` (``build_parser``) describe them."""
     import torch
 
-    discrete_only, continuous_only = args.algo == "dqn", args.algo in ("sac", "td3")
-    if (discrete_only and args.action != "meta") or (continuous_only and args.action == "meta"):
+    discrete = isinstance(action_space(args.action), spaces.Discrete)
+    if (args.algo == "dqn" and not discrete) or (args.algo in ("sac", "td3") and discrete):
         raise ConfigError(
-            f"--algo {args.algo} with --action {args.action}: dqn needs the discrete meta-actions (--action meta), "
-            "sac and td3 a continuous action (continuous, residual); ppo and a2c take any"
+            f"--algo {args.algo} with --action {args.action}: dqn needs a discrete action (--action meta or pick), "
+            "sac and td3 a continuous one (continuous, residual); ppo and a2c take any"
         )
     algo = algorithms()[args.algo]
     env, data_config, _ = make_env(args)

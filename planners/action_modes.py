@@ -1,4 +1,4 @@
-"""What an RL policy's action means: raw controls, highway-env-style meta-actions, or a residual on a planner.
+"""What an RL policy's action means: raw controls, highway-env-style meta-actions, a planner candidate, or a residual.
 
 A policy trained on StopNetCrowd-v0 acts in one of ``ACTION_MODES``; each turns the policy's
 action, the Scene and the route into the physical control (acceleration [m/s^2], steering [rad])
@@ -12,6 +12,13 @@ the env applies (``eval.sb3_actions`` wraps the env with it, for training and th
   ends it stays). The targets become one candidate of ``planners.candidates`` (the S-curve to the
   offset, the jerk-limited speed profile), which ``planners.control.TrackingController`` tracks.
   The first step of an episode starts at the target speed nearest the ego's speed, offset 0.
+* ``pick``: Discrete(K), one of the occupancy planner's K candidates (``planners.candidates``
+  with its default ``CandidateConfig``: 7 lateral offsets x (6 speed fractions + the hard stop),
+  K = 49), index k = offset_index * 7 + speed_index in ``generate_candidates``' order, the hard
+  stop last in each offset's block; ``pick_candidate_names`` names them. The candidate is
+  generated from the ego's state now and tracked by ``planners.control.TrackingController``, like
+  the planner's own choice (an infeasible one too: the controller clips to its limits). The policy
+  does the planner's selection; nothing scores the candidates for it.
 * ``residual``: Box(-1, 1, (2,)), a correction to the occupancy planner's control: the planner
   plans on the occupancy the policy observes (its predicted channels, 8-bit), and the control is
   ``planner + action * (ResidualConfig.accel, ResidualConfig.steer)``, so action 0 drives exactly as
@@ -27,7 +34,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from gymnasium import spaces
 
-from planners.base import Plan, default_route, ego_state
+from planners.base import EgoState, Plan, default_route, ego_state
 from planners.candidates import CandidateConfig, RoutePath, generate_candidates, local_route
 from planners.control import ControllerConfig, TrackingController
 from planners.occupancy_planner import OccupancyPlanner
@@ -36,7 +43,7 @@ from stopnet.errors import ConfigError
 from stopnet.prediction import Prediction
 from stopnet.scene import Scene
 
-ACTION_MODES = ("continuous", "meta", "residual")
+ACTION_MODES = ("continuous", "meta", "pick", "residual")
 META_ACTIONS = ("lane_left", "keep", "lane_right", "faster", "slower")  # highway-env's DiscreteMetaAction order
 
 
@@ -44,6 +51,8 @@ def action_space(mode: str) -> spaces.Space:
     """The policy's action space in ``mode``; ConfigError for an unknown mode."""
     if mode == "meta":
         return spaces.Discrete(len(META_ACTIONS))
+    if mode == "pick":
+        return spaces.Discrete(PickConfig().num_candidates)
     if mode in ("continuous", "residual"):
         return spaces.Box(-1.0, 1.0, (2,), np.float32)
     raise ConfigError(f"unknown action mode {mode!r}; choose one of {ACTION_MODES}")
@@ -51,7 +60,12 @@ def action_space(mode: str) -> spaces.Space:
 
 def action_names(mode: str) -> tuple[str, ...]:
     """Names of the action's components, as the rerun recording logs them (``policy/action/<name>``)."""
-    return {"continuous": ("accel", "steer"), "meta": ("meta",), "residual": ("residual_accel", "residual_steer")}[mode]
+    return {
+        "continuous": ("accel", "steer"),
+        "meta": ("meta",),
+        "pick": ("pick",),
+        "residual": ("residual_accel", "residual_steer"),
+    }[mode]
 
 
 @dataclass(frozen=True)
@@ -122,9 +136,59 @@ class MetaActionDriver:
         v, d = self.targets
         cc = cfg.candidates
         one = replace(cc, lateral_offsets=(d,), speed_fractions=(v / cc.max_speed,))
-        path = RoutePath(default_route(state) if route is None else local_route(route, state.xy))
-        cands = generate_candidates(state, path, one)  # [the target profile, the hard stop]
-        return self.controller.control(state, cands.poses[0], cands.speeds[0], cands.times)
+        return track_candidate(self.controller, state, route, one, 0)  # of [the target profile, the hard stop]
+
+
+def track_candidate(
+    controller: TrackingController, state: EgoState, route: np.ndarray | None, config: CandidateConfig, k: int
+) -> tuple[float, float]:
+    """(acceleration, steering) tracking candidate ``k`` of ``generate_candidates`` (no stop line) along ``route``."""
+    path = RoutePath(default_route(state) if route is None else local_route(route, state.xy))
+    cands = generate_candidates(state, path, config)
+    return controller.control(state, cands.poses[k], cands.speeds[k], cands.times)
+
+
+@dataclass(frozen=True)
+class PickConfig:
+    """The candidates a ``pick`` action chooses among and how they are tracked.
+
+    Attributes:
+        candidates: the candidate set (default: the occupancy planner's).
+        controller: the tracking controller's gains and limits (default: the planner's).
+    """
+
+    candidates: CandidateConfig = field(default_factory=CandidateConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+
+    @property
+    def num_candidates(self) -> int:
+        """K = offsets x (speed fractions + the hard stop)."""
+        c = self.candidates
+        return len(c.lateral_offsets) * (len(c.speed_fractions) + 1)
+
+
+def pick_candidate_names(config: PickConfig | None = None) -> tuple[str, ...]:
+    """[K] "d=+0.75m,v=6.0m/s" (or "v=stop") for each pick action, in index order."""
+    c = (config or PickConfig()).candidates
+    speeds = [f"v={f * c.max_speed:.1f}m/s" for f in c.speed_fractions] + ["v=stop"]
+    return tuple(f"d={d:+.2f}m,{v}" for d in c.lateral_offsets for v in speeds)
+
+
+class PickDriver:
+    """Pick-action index -> (acceleration, steering) tracking that candidate (module docstring)."""
+
+    def __init__(self, config: PickConfig | None = None) -> None:
+        self.config = config or PickConfig()
+        self.controller = TrackingController(self.config.controller)
+
+    def reset(self) -> None:
+        """Nothing to forget: a pick depends only on the state now."""
+
+    def control(self, action: int, scene: Scene, route: np.ndarray | None) -> tuple[float, float]:
+        a, K = int(action), self.config.num_candidates
+        if not 0 <= a < K:
+            raise ConfigError(f"pick action {action!r} is not a candidate index in [0, {K})")
+        return track_candidate(self.controller, ego_state(scene), route, self.config.candidates, a)
 
 
 @dataclass(frozen=True)

@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import warnings
+
 import gymnasium as gym
 import numpy as np
 import pytest
+from gymnasium.utils.env_checker import check_env
 
 from envs.registration import register_envs
 from envs.vector import make_vec_env
 from eval.sb3_actions import BatchedResidual, vec_env_wrapper, wrap_actions, wrap_vec_actions
-from planners.action_modes import observed_occupancy
+from planners.action_modes import ACTION_MODES, action_space, observed_occupancy
 from planners.occupancy_planner import OccupancyPlanner
 from stopnet.errors import ConfigError
 from stopnet.prediction import Prediction, make_predictor
@@ -91,3 +94,16 @@ def test_batched_residual_needs_a_batched_vec_env_that_reports_routes():
         BatchedResidual(venv, pred.data_config).reset()
     with pytest.raises(ConfigError, match="unknown action mode"):
         vec_env_wrapper("teleport", pred.data_config)
+
+
+@pytest.mark.parametrize("mode", ACTION_MODES)
+def test_gymnasium_check_env_passes_in_every_action_mode(mode):
+    register_envs()
+    pred = make_predictor("constant_velocity")
+    env = gym.make("StopNetCrowd-v0", agents=8, observation="predicted_occupancy", predictor=pred)
+    env = wrap_actions(env, mode, pred.data_config)
+    assert env.action_space == action_space(mode)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env, skip_render_check=True)
+    assert [str(w.message) for w in caught if "wrapped" not in str(w.message)] == []

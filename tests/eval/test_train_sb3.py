@@ -78,10 +78,17 @@ def test_train_64_steps_then_drive_it_in_the_harness(tmp_path):
 
 
 @pytest.mark.parametrize(
-    ("algo", "action", "names"), [("dqn", "meta", ["meta"]), ("ppo", "residual", ["residual_accel", "residual_steer"])]
+    ("algo", "action", "names"),
+    [
+        ("dqn", "meta", ["meta"]),
+        ("ppo", "residual", ["residual_accel", "residual_steer"]),
+        ("dqn", "pick", ["pick"]),
+        ("ppo", "pick", ["pick"]),
+    ],
 )
 def test_other_action_modes_train_and_drive(tmp_path, algo, action, names):
-    """DQN on the discrete meta-actions, PPO on the residual: 16 steps each, then 3 harness steps, recorded."""
+    """DQN on the discrete meta-actions and picks, PPO on the residual and picks: 16 steps each, then 3 harness
+    steps, recorded."""
     run = tmp_path / "sb3"
     args = ["--algo", algo, "--action", action, "--agents", "5", "--timesteps", "16", "--n-steps", "8"]
     args += ["--batch-size", "4", "--n-epochs", "1", "--cnn-channels", "8,8,8,8", "--features-dim", "16"]
@@ -89,7 +96,7 @@ def test_other_action_modes_train_and_drive(tmp_path, algo, action, names):
     policy = SB3Policy.load(run)
     assert policy.action == action and policy.config["timesteps_done"] >= 16
     a = policy.predict(np.zeros((23, 100, 100), np.uint8))
-    assert a.shape == (() if action == "meta" else (2,))
+    assert a.shape == (() if action in ("meta", "pick") else (2,))
     rrd_path = tmp_path / "run.rrd"
     cl = ["--suite", "none", "--agents", "5", "--episodes", "1", "--max-steps", "3", "--no-benchmark"]
     cl += ["--workers", "1", "--configs", f"sb3:{run}", "--out", str(tmp_path / "cl"), "--rerun", str(rrd_path)]
@@ -106,7 +113,7 @@ def test_other_action_modes_train_and_drive(tmp_path, algo, action, names):
 
 
 def test_action_modes_refuse_algorithms_that_cannot_act_in_them(tmp_path):
-    for algo, action in (("dqn", "continuous"), ("dqn", "residual"), ("sac", "meta"), ("td3", "meta")):
+    for algo, action in (("dqn", "continuous"), ("dqn", "residual"), ("sac", "meta"), ("td3", "pick")):
         with pytest.raises(ConfigError, match=f"--algo {algo} with --action {action}"):
             train_sb3.main([*SMALL, "--algo", algo, "--action", action, "--out", str(tmp_path / "x")])
     assert not (tmp_path / "x").exists()

@@ -1,4 +1,4 @@
-"""planners.action_modes: meta-actions step their targets and are tracked; the residual adds to the occupancy planner."""
+"""planners.action_modes: meta-actions step their targets, picks track a candidate; the residual adds to the planner."""
 
 import numpy as np
 import pytest
@@ -9,12 +9,16 @@ from planners.action_modes import (
     META_ACTIONS,
     MetaActionConfig,
     MetaActionDriver,
+    PickDriver,
     ResidualConfig,
     ResidualDriver,
     action_names,
     action_space,
     observed_occupancy,
+    pick_candidate_names,
 )
+from planners.base import ego_state
+from planners.candidates import RoutePath, generate_candidates, local_route
 from planners.occupancy_planner import OccupancyPlanner
 from stopnet.errors import ConfigError
 
@@ -80,3 +84,28 @@ def test_residual_zero_is_the_occupancy_planner_on_the_observed_grid():
         d.control(np.array([np.nan, 0.0]), scene, ROUTE, obs)
     with pytest.raises(ConfigError, match="accel > 0"):
         ResidualConfig(accel=0.0)
+
+
+def test_pick_tracks_the_chosen_candidate_of_the_planners_set():
+    d = PickDriver()
+    names = pick_candidate_names()
+    assert action_space("pick") == spaces.Discrete(49) and len(names) == 49 and action_names("pick") == ("pick",)
+    k = {n: i for i, n in enumerate(names)}
+    scene = make_scene(ego_speed=5.0)
+    accel, steer = d.control(k["d=+0.00m,v=10.0m/s"], scene, ROUTE)
+    assert accel > 1.0 and abs(steer) < 1e-6  # full speed straight on
+    accel, _ = d.control(k["d=+0.00m,v=stop"], scene, ROUTE)
+    hold, _ = d.control(k["d=+0.00m,v=0.0m/s"], scene, ROUTE)
+    assert accel < hold < -0.5  # the hard stop brakes harder than the comfortable stop
+    _, left = d.control(k["d=+1.75m,v=6.0m/s"], scene, ROUTE)
+    _, right = d.control(k["d=-3.50m,v=6.0m/s"], scene, ROUTE)
+    assert left > 0.01 and right < -0.01
+    # The same control as the occupancy planner's controller tracking that candidate.
+    planner = OccupancyPlanner(CFG)
+    path = RoutePath(local_route(ROUTE, np.zeros(2)))
+    cands = generate_candidates(ego_state(scene), path, planner.candidates)
+    c = k["d=-0.75m,v=4.0m/s"]
+    expected = planner.controller.control(ego_state(scene), cands.poses[c], cands.speeds[c], cands.times)
+    assert d.control(c, scene, ROUTE) == expected and cands.num == 49
+    with pytest.raises(ConfigError, match=r"not a candidate index in \[0, 49\)"):
+        d.control(49, scene, ROUTE)
