@@ -1,55 +1,79 @@
 """Train an SB3 policy on StopNetCrowd-v0's predicted-occupancy observations.
 
     python -m eval.train_sb3 --algo ppo --agents 100 --timesteps 20000 --out runs/sb3
+    python -m eval.train_sb3 --out runs/sb3 --resume --timesteps 40000   # continue it
 
 ``--action`` picks what the policy's action means (``planners.action_modes``: continuous controls,
-highway-env's discrete meta-actions, or a residual on the occupancy planner; ``eval.sb3_actions``
-wraps the env); PPO and A2C train any of them, DQN the meta-actions, SAC and TD3 the continuous
-ones. The env observes ``observation="predicted_occupancy"`` (uint8 [C, H, W]: predicted occupancy per
-class and future step, current occupancy, drivable area) from ``--predictor`` (constant_velocity
-by default; ``stopnet`` uses the bundled model, with the harness's ``--trajectory-classes``). Episodes
-are the harness's (``eval.closed_loop_episode.env_options``: its crowd, time budget and families):
+highway-env's discrete meta-actions, one of the occupancy planner's candidates, or a residual on
+that planner; ``eval.sb3_actions`` wraps the env, or for the residual the batched VecEnv); PPO and
+A2C train any of them, DQN the discrete ones (meta, pick), SAC and TD3 the continuous ones. The env
+observes ``observation="predicted_occupancy"`` (uint8 [C, H, W]: predicted occupancy per class and
+future step, current occupancy, drivable area) from ``--predictor`` (constant_velocity by default;
+``stopnet`` uses the bundled model, with the harness's ``--trajectory-classes``). Episodes are the
+harness's (``eval.closed_loop_episode.env_options``: its crowd, time budget and families):
 ``--suite`` (default hard, as the harness) cycles them through the suite's scenario families, on
 seeds from ``--env-seed-start`` (10**6) on, which the harness never evaluates (it runs seeds 0, 1,
 ...; ``envs.scenarios.schedule``); policy.json records both. The policy is SB3's CnnPolicy with
 ``planners.features.OccupancyExtractor`` (``--obs-pool P``: on the image max-pooled P x P).
 ``--n-envs N`` steps N envs (``--vec subproc``: each in its own process) and predicts their N
-scenes in one batch per step (``envs.vector``: one StopNet forward of batch size N). Writes the policy network as DIR/policy.safetensors +
-DIR/policy.json (its SB3 class, spaces and how it was trained, which the harness reads; loading it
-unpickles nothing: ``planners.sb3_policy``), TensorBoard logs under DIR/tb and a progress bar.
-SB3's pickle format (model.zip) is not written. Evaluate it with
+scenes in one batch per step (``envs.vector``: one StopNet forward of batch size N).
+
+The run folder DIR (``--out``; one that holds files is refused without ``--resume`` or
+``--overwrite``) gets, every ``--save-every`` steps and at the end (also on SIGTERM / Ctrl-C):
+DIR/policy.safetensors + policy.json (the policy network, its SB3 class, spaces and how it was
+trained, which the harness reads; ``planners.sb3_policy``) and DIR/checkpoint.safetensors +
+checkpoint.json (optimizer state, counters, RNG, episode schedule: ``eval.sb3_checkpoint``), from
+which ``--resume`` continues the run exactly where it stopped. Nothing is pickled; SB3's
+model.zip is not written. At the end: DIR/learning_curve.png (the Monitor's training episodes:
+return, length, collision rate), TensorBoard logs under DIR/tb, and DIR/train.json with
+``env_steps_per_s``, ``timesteps``, the modes, predictor, suite, seeds, the commands run on DIR and
+``final_evaluation``: ``--eval-episodes`` held-out episodes of the suite through the harness's
+episode code for the policy and for no_prediction on the same seeds (collision rate, progress,
+score with 95% intervals). Evaluate it further with
 ``python -m eval.closed_loop --configs sb3:DIR,no_prediction``.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import shutil
 import signal
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 from gymnasium import spaces
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecEnvWrapper
 
 from envs.scenarios import SUITES, suite_families
 from envs.scenarios.schedule import MIN_TRAIN_SEED, TRAIN_SEED_START, EpisodeSchedule
 from envs.vector import VEC_KINDS
+from eval import sb3_checkpoint
 from eval.closed_loop_episode import (
     CROWD_DEFAULTS,
     STOPNET_TRAJECTORY_CLASSES,
     EpisodeSpec,
     build_predictor,
     env_options,
+    run_episode,
 )
+from eval.closed_loop_report import summary
+from eval.closed_loop_stats import ci95
 from eval.sb3_actions import vec_env_wrapper, wrap_vec_actions
+from eval.sb3_checkpoint import CHECKPOINT, EPISODE_FIELDS
 from planners.action_modes import ACTION_MODES, action_space
 from planners.features import OccupancyExtractor, pool_image, pooled_shape
 from planners.sb3_policy import algorithms, save_policy
 from stopnet.cli import float_in, int_in, int_list, name_list, positive_float, positive_int, run_main, seed_int
 from stopnet.config import DataConfig, data_preset
 from stopnet.errors import ConfigError
+from stopnet.fast import hardware_record
+from stopnet.scene_io import atomic_write_bytes, atomic_write_text, output_dir
 
 log = logging.getLogger("eval.train_sb3")
 
@@ -64,7 +88,36 @@ def build_parser() -> argparse.ArgumentParser:
         "--timesteps", type=positive_int, default=20_000, help="environment steps to train for (default 20000)"
     )
     p.add_argument(
-        "--out", type=Path, required=True, help="output folder: policy.safetensors, policy.json, tb/ (TensorBoard)"
+        "--out",
+        type=Path,
+        required=True,
+        help="run folder: policy.safetensors + policy.json (the policy), checkpoint.safetensors + checkpoint.json "
+        "(the resumable run), train.json, learning_curve.png, tb/ (TensorBoard). A folder that holds files is "
+        "refused without --resume or --overwrite",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue --out's run where its last save stopped (policy, optimizer, timestep counter, RNG, the next "
+        "scheduled episodes; eval.sb3_checkpoint), with its flags; --timesteps may raise the total",
+    )
+    p.add_argument(
+        "--overwrite", action="store_true", help="start --out's run over (removes only this command's outputs there)"
+    )
+    p.add_argument(
+        "--save-every",
+        type=positive_int,
+        default=10_000,
+        help="save the run (checkpoint + policy, atomically) every this many environment steps, between rollouts, "
+        "and at the end or on SIGTERM / Ctrl-C (default 10000)",
+    )
+    p.add_argument(
+        "--eval-episodes",
+        type=int_in(0),
+        default=20,
+        help="after training, this many held-out episodes of the suite (the harness's seeds 0, 1, ... in its "
+        "order) for the policy and no_prediction through the harness's episode code, into train.json "
+        "(default 20; 0: none)",
     )
     p.add_argument(
         "--predictor",
@@ -274,27 +327,78 @@ def build_model(args: argparse.Namespace):
     return algo("CnnPolicy", env, **kwargs), env, data_config
 
 
-def train(args: argparse.Namespace) -> Path:
-    """Train and save; returns DIR/policy.safetensors."""
-    model, env, data_config = build_model(args)
-    channels = tuple(args.cnn_channels)
-    t0 = time.perf_counter()
-    # SIGTERM (e.g. `timeout`) and Ctrl-C stop training early; the model trained so far is saved.
-    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
-    interrupted = False
-    try:
-        model.learn(total_timesteps=args.timesteps, progress_bar=not args.no_progress, tb_log_name=args.algo)
-    except KeyboardInterrupt:
-        interrupted = True
-        log.warning("training interrupted after %d timesteps; saving the model so far", model.num_timesteps)
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-    config = {
+# ---------------------------------------------------------------------- the run folder
+OUTPUTS = ("policy.safetensors", "policy.json", CHECKPOINT, "checkpoint.json", "train.json", "learning_curve.png", "tb")
+# Flags a --resume may change; any other flag given must equal the run's.
+RESUME_MAY_CHANGE = {"out", "resume", "overwrite", "timesteps", "save_every", "no_progress", "eval_episodes", "device"}
+
+
+def _args_json(args: argparse.Namespace) -> dict:
+    return {
+        k: (str(v) if isinstance(v, Path) else list(v) if isinstance(v, tuple) else v) for k, v in vars(args).items()
+    }
+
+
+def _given(argv: list[str]) -> dict:
+    """The flags ``argv`` sets explicitly, parsed (defaults left out)."""
+    p = build_parser()
+    for action in p._actions:
+        action.default = argparse.SUPPRESS
+    return vars(p.parse_args(argv))
+
+
+def prepare_out(args: argparse.Namespace, argv: list[str]) -> tuple[argparse.Namespace, tuple | None]:
+    """(the run's flags, (tensors, header) of its checkpoint or None); creates nothing.
+
+    ``--resume``: DIR's checkpoint and flags, updated by those of ``RESUME_MAY_CHANGE`` given now;
+    another flag given with a different value is a ConfigError. Without it, a DIR that holds
+    anything is a ConfigError unless ``--overwrite`` (which removes only ``OUTPUTS``).
+    """
+    out = args.out
+    if args.resume and args.overwrite:
+        raise ConfigError("give --resume (continue DIR's run) or --overwrite (start it over), not both")
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: exists and is not a folder")
+    if args.resume:
+        tensors, header = sb3_checkpoint.load(out)
+        stored = dict(header["args"])
+        given = _args_json(argparse.Namespace(**_given(argv)))
+        differ = sorted(k for k, v in given.items() if k not in RESUME_MAY_CHANGE and stored.get(k) != v)
+        if differ:
+            was = ", ".join(f"--{k.replace('_', '-')} {stored.get(k)!r} (given {given[k]!r})" for k in differ)
+            raise ConfigError(
+                f"--resume: {out} was trained with {was}; a resumed run keeps its flags (only "
+                f"{', '.join('--' + k.replace('_', '-') for k in sorted(RESUME_MAY_CHANGE))} may change)"
+            )
+        merged = {**stored, **{k: v for k, v in vars(args).items() if k in given and k in RESUME_MAY_CHANGE}}
+        merged.update(out=out, resume=True, overwrite=False)
+        for k in ("cnn_channels", "trajectory_classes"):
+            merged[k] = tuple(merged[k])
+        return argparse.Namespace(**merged), (tensors, header)
+    if out.is_dir() and any(out.iterdir()):
+        if not args.overwrite:
+            raise ConfigError(
+                f"--out {out} already holds files; --resume continues its run, --overwrite starts it over "
+                "(removing only this command's outputs), or give another --out"
+            )
+        for name in OUTPUTS:
+            target = out / name
+            if target.is_dir():
+                shutil.rmtree(target)
+            elif target.exists():
+                target.unlink()
+    return args, None
+
+
+def train_config(args: argparse.Namespace, model, data_config: DataConfig, sessions: list[dict]) -> dict:
+    """How the policy was trained: policy.json's ``train`` (the harness reads it) and the base of train.json."""
+    seconds = sum(s["seconds"] for s in sessions)
+    return {
         "algo": args.algo,
         "agents": args.agents,
         "timesteps": args.timesteps,
         "timesteps_done": int(model.num_timesteps),
-        "interrupted": interrupted,
+        "interrupted": bool(sessions and sessions[-1]["interrupted"]),
         "observation": "predicted_occupancy",
         "action": args.action,
         "predictor": args.predictor,
@@ -309,27 +413,200 @@ def train(args: argparse.Namespace) -> Path:
         "duration": args.duration,
         "goal_m": args.goal_m,
         "map_grid": args.map_grid,
-        "cnn_channels": list(channels),
+        "cnn_channels": list(args.cnn_channels),
         "features_dim": args.features_dim,
         "obs_pool": args.obs_pool,
         "n_envs": args.n_envs,
         "vec": args.vec if args.n_envs > 1 else "dummy",
         "n_steps": args.n_steps,
         "n_epochs": args.n_epochs,
-        "env_steps_per_s": int(model.num_timesteps) / max(time.perf_counter() - t0, 1e-9),
+        "env_steps_per_s": sessions[-1]["env_steps_per_s"] if sessions else None,  # of the last command
         "data_config": data_config.to_dict(),
-        "train_seconds": time.perf_counter() - t0,
-        "command": "python -m eval.train_sb3 " + " ".join(sys.argv[1:]),
+        "train_seconds": seconds,
+        "command": sessions[-1]["command"] if sessions else None,
     }
-    path = save_policy(args.out, args.algo, model.policy, config)
+
+
+class RunCallback(BaseCallback):
+    """Collects the Monitor's finished episodes and saves the run (checkpoint + policy) every ``save_every`` steps.
+
+    Saves happen between rollouts (``_on_rollout_start``), where SB3 holds no half-collected rollout.
+    """
+
+    def __init__(
+        self, model, args: argparse.Namespace, data_config: DataConfig, episodes: np.ndarray, sessions: list[dict]
+    ) -> None:
+        super().__init__()
+        self.init_callback(model)
+        self.args, self.data_config = args, data_config
+        self.episodes = [tuple(row) for row in episodes]
+        self.sessions = sessions  # the last one is this command's, updated at each save
+        self.t0 = time.perf_counter()
+        self.start = self.last_save = self.rollout_start = model.num_timesteps
+
+    def _on_step(self) -> bool:
+        for info in self.locals.get("infos", ()):
+            ep = info.get("episode")
+            if ep is not None:
+                row = (self.num_timesteps, ep["r"], ep["l"], float(ep.get("collision", 0.0)), ep.get("progress_m", 0.0))
+                self.episodes.append(tuple(float(v) for v in row))
+        return True
+
+    def _on_rollout_start(self) -> None:
+        self.rollout_start = self.model.num_timesteps
+        if self.model.num_timesteps - self.last_save >= self.args.save_every:
+            self.save()
+
+    def save(self, interrupted: bool = False) -> Path:
+        """Write the checkpoint and the policy of the model now (each file atomically); returns the policy's path.
+
+        ``interrupted``: mid-rollout; the steps of the unfinished rollout were never learnt from, so the
+        timestep counter goes back to that rollout's start.
+        """
+        model, seconds = self.model, time.perf_counter() - self.t0
+        if interrupted:
+            model.num_timesteps = self.rollout_start
+        steps = model.num_timesteps - self.start
+        self.sessions[-1].update(
+            timesteps_to=int(model.num_timesteps),
+            seconds=seconds,
+            env_steps_per_s=steps / max(seconds, 1e-9),
+            interrupted=interrupted,
+        )
+        env_episodes = model.get_env().get_attr("episode_in_progress")  # restarted by a resume
+        episodes = np.asarray(self.episodes, np.float64).reshape(-1, len(EPISODE_FIELDS))
+        sb3_checkpoint.save(self.args.out, model, _args_json(self.args), env_episodes, episodes, self.sessions)
+        self.last_save = model.num_timesteps
+        config = train_config(self.args, model, self.data_config, self.sessions)
+        return save_policy(self.args.out, self.args.algo, model.policy, config)
+
+
+def plot_learning_curve(path: Path, episodes: np.ndarray, window: int = 20) -> None:
+    """PNG of the training episodes float64 [E, 5] (``EPISODE_FIELDS``): return, length, collision rate vs timestep,
+    each with its running mean over ``window`` episodes."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
+    t = episodes[:, 0]
+    for ax, col, label in zip(axes, (1, 2, 3), ("episode return", "episode length [steps]", "collision")):
+        y = episodes[:, col]
+        if col != 3:
+            ax.plot(t, y, ".", ms=3, alpha=0.4, color="tab:blue")
+        if len(y):
+            w = min(window, len(y))
+            mean = np.convolve(y, np.ones(w) / w, mode="valid")
+            ax.plot(t[w - 1 :], mean, color="tab:red", label=f"mean of {w} episodes")
+            ax.legend(loc="best", fontsize=8)
+        ax.set_ylabel(label if col != 3 else f"collision rate ({min(window, max(len(y), 1))} ep.)")
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("environment steps")
+    axes[0].set_title(f"training episodes ({len(episodes)})")
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100, bbox_inches="tight")
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def evaluation_specs(args: argparse.Namespace, template: EpisodeSpec, n: int) -> list[EpisodeSpec]:
+    """The first ``n`` episodes of the harness's seed-major order over the suite (seed 0 of every family,
+    then seed 1, ...: what ``eval.closed_loop --suite S`` runs first), for the policy and no_prediction."""
+    families = (None,) if args.suite == "none" else suite_families(args.suite)
+    configs = (("sb3:" + str(args.out), args.predictor), ("no_prediction", "none"))
+    return [
+        replace(
+            template, planner=planner, predictor=predictor, seed=k // len(families), family=families[k % len(families)]
+        )
+        for k in range(n)
+        for planner, predictor in configs
+    ]
+
+
+def final_evaluation(args: argparse.Namespace, template: EpisodeSpec, progress: bool) -> dict:
+    """``--eval-episodes`` held-out episodes through the harness's episode code (``eval.closed_loop_episode``),
+    the policy and no_prediction on the same (family, seed): the harness's rows with 95% intervals."""
+    from tqdm import tqdm
+
+    specs = evaluation_specs(args, template, args.eval_episodes)
+    rows = [run_episode(s) for s in tqdm(specs, desc="final evaluation", disable=not progress)]
+    report = summary(rows)
+    keys = ("planner", "predictor", "episodes", "errors", "collision_rate", "collision_rate_ci95")
+    keys += ("at_fault_collision_rate", "progress_m", "success_rate", "score", "score_ci95", "family_rates")
+    runs = [{k: r.get(k) for k in keys} for r in report["runs"]]
+    for r in runs:
+        progress = [e["progress_m"] for e in rows if e["planner"] == r["planner"] and e["status"] == "ok"]
+        r["progress_m_ci95"] = ci95(progress)
+    return {
+        "episodes": args.eval_episodes,
+        "seeds": sorted({s.seed for s in specs}),
+        "families": sorted({str(s.family) for s in specs}),
+        "runs": runs,
+        "pairwise": report["pairwise"],
+        "rows": [
+            {k: e.get(k) for k in ("planner", "family", "seed", "status", "collision", "progress_m", "error")}
+            for e in rows
+        ],
+    }
+
+
+def train(args: argparse.Namespace, argv: list[str]) -> Path:
+    """Train (or resume), save, evaluate; returns DIR/policy.safetensors."""
+    args, resumed = prepare_out(args, argv)
+    model, env, data_config = build_model(args)
+    output_dir(args.out, "--out")
+    episodes, sessions = np.zeros((0, len(EPISODE_FIELDS))), []
+    if resumed is not None:
+        tensors, header = resumed
+        episodes = sb3_checkpoint.restore(model, tensors, header, str(args.out / CHECKPOINT))
+        sessions = list(header["sessions"])
+        for i, n in enumerate(header["env_episodes"]):
+            env.env_method("continue_from", int(n), indices=[i])
+        log.info("resuming %s at %d of %d timesteps", args.out, model.num_timesteps, args.timesteps)
+    sessions.append(
+        {"command": "python -m eval.train_sb3 " + " ".join(argv), "timesteps_from": int(model.num_timesteps)}
+    )
+    callback = RunCallback(model, args, data_config, episodes, sessions)
+    remaining = args.timesteps - model.num_timesteps
+    # SIGTERM (e.g. `timeout`) and Ctrl-C stop training early; the run so far is saved and resumable.
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    interrupted = False
+    try:
+        if remaining > 0:
+            model.learn(
+                total_timesteps=remaining,
+                callback=callback,
+                progress_bar=not args.no_progress,
+                tb_log_name=args.algo,
+                reset_num_timesteps=resumed is None,
+            )
+    except KeyboardInterrupt:
+        interrupted = True
+        log.warning("training interrupted after %d timesteps; saving the run so far", model.num_timesteps)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    path = callback.save(interrupted)
     env.close()
+    episodes = np.asarray(callback.episodes, np.float64).reshape(-1, len(EPISODE_FIELDS))
+    plot_learning_curve(args.out / "learning_curve.png", episodes)
+    doc = {"format": "stopnet-sb3-train-v1", **train_config(args, model, data_config, sessions)}
+    doc.update(sessions=sessions, training_episodes=len(episodes), hardware=hardware_record())
+    doc["final_evaluation"] = None
+    if args.eval_episodes and not interrupted:
+        template = episode_template(args, data_config)
+        doc["final_evaluation"] = final_evaluation(args, template, not args.no_progress)
+    atomic_write_text(args.out / "train.json", json.dumps(doc, indent=1))
     return path
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    path = train(args)
+    path = train(args, argv)
     log.info("saved %s", path)
     return 0
 

@@ -182,7 +182,7 @@ def save_policy(out: str | Path, algo: str, policy: Any, train: dict) -> Path:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / WEIGHTS
-    save_tensors(path, {f"policy/{k}": v for k, v in _untied(policy).items()}, header)
+    save_tensors(path, {f"policy/{k}": v for k, v in policy_state(policy).items()}, header)
     return path
 
 
@@ -194,10 +194,26 @@ def _tied_groups(module: nn.Module) -> list[list[str]]:
     return [g for g in groups.values() if len(g) > 1]
 
 
-def _untied(module: nn.Module) -> dict[str, torch.Tensor]:
+def policy_state(module: nn.Module) -> dict[str, torch.Tensor]:
     """The state dict with each shared tensor once (safetensors refuses aliases), under its first name."""
     aliases = {k for g in _tied_groups(module) for k in g[1:]}
     return {k: v for k, v in module.state_dict().items() if k not in aliases}
+
+
+def load_policy_state(policy: nn.Module, state: dict[str, torch.Tensor], where: str) -> None:
+    """Load a ``policy_state`` into ``policy`` strictly (the shared names too); CheckpointError naming ``where``."""
+    state = dict(state)
+    for group in _tied_groups(policy):  # the names policy_state left out: the same tensor as the first
+        if group[0] in state:
+            state.update({k: state[group[0]] for k in group[1:] if k not in state})
+    try:
+        missing, unexpected = policy.load_state_dict(state, strict=False)
+    except RuntimeError as e:  # shape mismatches
+        raise CheckpointError(f"{where}: weights do not fit the policy its header describes ({e})"[:800]) from None
+    if missing or unexpected:
+        raise CheckpointError(
+            f"{where}: weights do not fit the policy its header describes (missing {missing[:5]}, unexpected {unexpected[:5]})"
+        )
 
 
 def _dummy_schedule(_progress: float) -> float:
@@ -232,18 +248,7 @@ def load_policy(path: str | Path, device: str = "cpu") -> tuple[Any, dict]:
         if isinstance(e, CheckpointError):
             raise
         raise CheckpointError(f"{where}: cannot build {header['algo']} {header['policy']} from its header ({e})") from e
-    state = {k.removeprefix("policy/"): v for k, v in tensors.items()}
-    for group in _tied_groups(policy):  # the names save_policy left out: the same tensor as the first
-        if group[0] in state:
-            state.update({k: state[group[0]] for k in group[1:] if k not in state})
-    try:
-        missing, unexpected = policy.load_state_dict(state, strict=False)
-    except RuntimeError as e:  # shape mismatches
-        raise CheckpointError(f"{where}: weights do not fit the policy its header describes ({e})"[:800]) from None
-    if missing or unexpected:
-        raise CheckpointError(
-            f"{where}: weights do not fit the policy its header describes (missing {missing[:5]}, unexpected {unexpected[:5]})"
-        )
+    load_policy_state(policy, {k.removeprefix("policy/"): v for k, v in tensors.items()}, where)
     policy.set_training_mode(False)
     return policy.to(device), header
 

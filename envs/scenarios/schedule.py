@@ -62,7 +62,8 @@ class ScheduledEpisodes(gym.Wrapper):
     """StopNetCrowd-v0 whose every ``reset`` runs the schedule's next episode of env ``env_index``.
 
     The seed passed to ``reset`` is ignored (SB3 passes its own to the first reset): the schedule's
-    decides. ``episodes`` counts the resets so far; set it to continue a run where it stopped.
+    decides. ``episodes`` counts the resets so far; ``continue_from(episode_in_progress)`` makes a
+    resumed run restart the episode a saved one was in.
     """
 
     def __init__(self, env: gym.Env, schedule: EpisodeSchedule, env_index: int) -> None:
@@ -71,6 +72,17 @@ class ScheduledEpisodes(gym.Wrapper):
             raise ConfigError(f"env_index {env_index} is not one of the schedule's {schedule.n_envs} envs")
         self.schedule, self.env_index = schedule, env_index
         self.episodes = 0
+
+    @property
+    def episode_in_progress(self) -> int:
+        """Index j of this env's episode now (0 before the first reset)."""
+        return max(self.episodes - 1, 0)
+
+    def continue_from(self, episodes: int) -> None:
+        """Make the next reset this env's scheduled episode ``episodes`` (0 = its first): resumes a run."""
+        if not isinstance(episodes, int) or episodes < 0:
+            raise ConfigError(f"continue_from needs an episode count >= 0, got {episodes!r}")
+        self.episodes = episodes
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         family, episode_seed = self.schedule.episode(self.env_index, self.episodes)

@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from envs.scenarios import SUITES
 from eval import closed_loop, train_sb3
@@ -14,10 +15,23 @@ from stopnet.errors import CheckpointError, ConfigError
 def test_train_64_steps_then_drive_it_in_the_harness(tmp_path):
     run = tmp_path / "sb3"
     args = ["--agents", "10", "--timesteps", "64", "--n-steps", "32", "--batch-size", "16", "--n-epochs", "1"]
+    args += ["--eval-episodes", "2", "--duration", "2"]
     assert (
         train_sb3.main(args + ["--cnn-channels", "8,8,8,8", "--features-dim", "32", "--out", str(run), "--no-progress"])
         == 0
     )
+    # The final evaluation: the harness's first 2 hard-suite episodes, the policy and no_prediction on each.
+    final = json.loads((run / "train.json").read_text())["final_evaluation"]
+    assert [(r["planner"], r["family"], r["seed"]) for r in final["rows"]] == [
+        (f"sb3:{run}", "jaywalker", 0),
+        ("no_prediction", "jaywalker", 0),
+        (f"sb3:{run}", "ped_group", 0),
+        ("no_prediction", "ped_group", 0),
+    ]
+    assert all(r["status"] == "ok" for r in final["rows"])
+    by = {r["planner"]: r for r in final["runs"]}
+    assert by["no_prediction"]["episodes"] == 2 and by["no_prediction"]["progress_m"] > 0
+    assert by[f"sb3:{run}"]["collision_rate"] in (0.0, 0.5, 1.0) and "collision_rate_ci95" in by["no_prediction"]
     header = json.loads((run / "policy.json").read_text())
     cfg = header["train"]
     assert header["format"] == "stopnet-sb3-policy-v1" and header["algo"] == "ppo"
@@ -25,7 +39,8 @@ def test_train_64_steps_then_drive_it_in_the_harness(tmp_path):
     # It trained on the harness's suite, on seeds the harness never evaluates (it runs 0, 1, ...).
     assert cfg["suite"] == "hard" and cfg["episodes"]["seed_start"] == 10**6
     assert cfg["episodes"]["families"] == list(SUITES["hard"]) and cfg["crowd"]["jaywalker_share"] == 0.3
-    assert sorted(p.name for p in run.iterdir()) == ["policy.json", "policy.safetensors", "tb"]  # no pickle
+    names = ["checkpoint.json", "checkpoint.safetensors", "learning_curve.png", "policy.json", "policy.safetensors"]
+    assert sorted(p.name for p in run.iterdir()) == [*names, "tb", "train.json"]  # no pickle
     assert any((run / "tb").rglob("events.out.tfevents.*"))
     policy = SB3Policy.load(run)
     assert isinstance(policy, ObservationPolicy)
@@ -92,6 +107,7 @@ def test_other_action_modes_train_and_drive(tmp_path, algo, action, names):
     run = tmp_path / "sb3"
     args = ["--algo", algo, "--action", action, "--agents", "5", "--timesteps", "16", "--n-steps", "8"]
     args += ["--batch-size", "4", "--n-epochs", "1", "--cnn-channels", "8,8,8,8", "--features-dim", "16"]
+    args += ["--eval-episodes", "0"]
     assert train_sb3.main(args + ["--out", str(run), "--no-progress"]) == 0
     policy = SB3Policy.load(run)
     assert policy.action == action and policy.config["timesteps_done"] >= 16
@@ -121,7 +137,7 @@ def test_action_modes_refuse_algorithms_that_cannot_act_in_them(tmp_path):
 
 # A run that finishes in seconds if a bad value slips through.
 SMALL = ["--agents", "5", "--timesteps", "8", "--n-steps", "4", "--batch-size", "4", "--n-epochs", "1"]
-SMALL += ["--cnn-channels", "8,8,8,8", "--features-dim", "8", "--no-progress"]
+SMALL += ["--cnn-channels", "8,8,8,8", "--features-dim", "8", "--no-progress", "--eval-episodes", "0"]
 
 
 @pytest.mark.parametrize(
@@ -181,3 +197,51 @@ def test_vec_and_pool_options_are_checked(tmp_path, capsys):
         with pytest.raises(SystemExit):
             train_sb3.main([*SMALL, "--out", str(tmp_path / "x"), f"{flag}={value}"])
         assert f"argument {flag}: " in capsys.readouterr().err
+
+
+# 16-step episodes (3.2 s at 5 Hz) and 16-step rollouts: every save falls on an episode boundary.
+RUN = ["--agents", "5", "--n-steps", "16", "--batch-size", "8", "--n-epochs", "2", "--duration", "3.2"]
+RUN += ["--cnn-channels", "8,8,8,8", "--features-dim", "8", "--save-every", "16", "--no-progress"]
+
+
+def test_a_resumed_run_ends_exactly_where_an_uninterrupted_one_does(tmp_path):
+    from stopnet.checkpoint import load_tensors
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert train_sb3.main([*RUN, "--timesteps", "64", "--eval-episodes", "0", "--out", str(a)]) == 0
+    assert train_sb3.main([*RUN, "--timesteps", "32", "--eval-episodes", "0", "--out", str(b)]) == 0
+    assert train_sb3.main(["--out", str(b), "--resume", "--timesteps", "64", "--eval-episodes", "0"]) == 0
+    wa, _ = load_tensors(a / "policy.safetensors", "stopnet-sb3-policy-v1")
+    wb, header = load_tensors(b / "policy.safetensors", "stopnet-sb3-policy-v1")
+    assert header["train"]["timesteps_done"] == 64 and sorted(wa) == sorted(wb)
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)  # the same weights, bit for bit
+    ca, _ = load_tensors(a / "checkpoint.safetensors", "stopnet-sb3-run-v1")
+    cb, run = load_tensors(b / "checkpoint.safetensors", "stopnet-sb3-run-v1")
+    assert all(torch.equal(ca[k], cb[k]) for k in ca if k.startswith("optim/"))  # and the same Adam state
+    assert run["counters"]["num_timesteps"] == 64 and run["env_episodes"] == [4]
+    doc = json.loads((b / "train.json").read_text())
+    assert [(s["timesteps_from"], s["timesteps_to"]) for s in doc["sessions"]] == [(0, 32), (32, 64)]
+    assert doc["sessions"][1]["command"].endswith("--resume --timesteps 64 --eval-episodes 0")
+    assert doc["training_episodes"] == 4 and doc["timesteps"] == 64 and doc["env_steps_per_s"] > 0
+    assert doc["suite"] == "hard" and doc["action"] == "continuous" and doc["observation"] == "predicted_occupancy"
+    ep = cb["monitor/episodes"].numpy()
+    assert ep.shape == (4, 5) and (ep[:, 2] == 16).all() and (ep[:, 0] == [16, 32, 48, 64]).all()
+    assert (b / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"
+    assert not list(b.glob("*.zip")) and not list(b.glob("*.pkl"))  # no pickle anywhere
+
+
+def test_a_run_folder_is_never_replaced_silently(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "notes.txt").write_text("mine")
+    with pytest.raises(ConfigError, match="already holds files; --resume continues"):
+        train_sb3.main([*SMALL, "--out", str(run)])
+    with pytest.raises(CheckpointError, match="holds no resumable run"):
+        train_sb3.main([*SMALL, "--out", str(run), "--resume"])
+    with pytest.raises(ConfigError, match="--resume .* or --overwrite .*, not both"):
+        train_sb3.main([*SMALL, "--out", str(run), "--resume", "--overwrite"])
+    assert train_sb3.main([*SMALL, "--out", str(run), "--overwrite", "--eval-episodes", "0"]) == 0
+    assert (run / "notes.txt").read_text() == "mine"  # --overwrite removes only the run's own files
+    with pytest.raises(ConfigError, match=r"trained with --agents 5 \(given 7\)"):
+        train_sb3.main(["--out", str(run), "--resume", "--agents", "7"])
+    assert train_sb3.main(["--out", str(run), "--resume", "--agents", "5", "--eval-episodes", "0"]) == 0  # same: fine
