@@ -68,7 +68,7 @@ from eval.sb3_actions import vec_env_wrapper, wrap_vec_actions
 from eval.sb3_checkpoint import CHECKPOINT, EPISODE_FIELDS
 from planners.action_modes import ACTION_MODES, action_space
 from planners.features import OccupancyExtractor, pool_image, pooled_shape
-from planners.sb3_policy import algorithms, save_policy
+from planners.sb3_policy import algorithms, bundle_policy, bundle_target, save_policy
 from stopnet.cli import float_in, int_in, int_list, name_list, positive_float, positive_int, run_main, seed_int
 from stopnet.config import DataConfig, data_preset
 from stopnet.errors import ConfigError
@@ -111,6 +111,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="save the run (checkpoint + policy, atomically) every this many environment steps, between rollouts, "
         "and at the end or on SIGTERM / Ctrl-C (default 10000)",
     )
+    p.add_argument(
+        "--export",
+        metavar="NAME",
+        default=None,
+        help="after training, copy the policy (+ train.json) to the bundled planners/policies/NAME/, which the "
+        "harness loads as --configs sb3:NAME (planners.sb3_policy.bundle_policy; never over an existing one "
+        "without --overwrite-export)",
+    )
+    p.add_argument("--overwrite-export", action="store_true", help="with --export: replace a bundled policy NAME")
     p.add_argument(
         "--eval-episodes",
         type=int_in(0),
@@ -331,6 +340,7 @@ def build_model(args: argparse.Namespace):
 OUTPUTS = ("policy.safetensors", "policy.json", CHECKPOINT, "checkpoint.json", "train.json", "learning_curve.png", "tb")
 # Flags a --resume may change; any other flag given must equal the run's.
 RESUME_MAY_CHANGE = {"out", "resume", "overwrite", "timesteps", "save_every", "no_progress", "eval_episodes", "device"}
+RESUME_MAY_CHANGE |= {"export", "overwrite_export"}
 
 
 def _args_json(args: argparse.Namespace) -> dict:
@@ -556,6 +566,8 @@ def final_evaluation(args: argparse.Namespace, template: EpisodeSpec, progress: 
 def train(args: argparse.Namespace, argv: list[str]) -> Path:
     """Train (or resume), save, evaluate; returns DIR/policy.safetensors."""
     args, resumed = prepare_out(args, argv)
+    if args.export:
+        bundle_target(args.export, args.overwrite_export)  # a bad or taken name fails now, not after training
     model, env, data_config = build_model(args)
     output_dir(args.out, "--out")
     episodes, sessions = np.zeros((0, len(EPISODE_FIELDS))), []
@@ -599,6 +611,8 @@ def train(args: argparse.Namespace, argv: list[str]) -> Path:
         template = episode_template(args, data_config)
         doc["final_evaluation"] = final_evaluation(args, template, not args.no_progress)
     atomic_write_text(args.out / "train.json", json.dumps(doc, indent=1))
+    if args.export and not interrupted:
+        log.info("bundled as sb3:%s in %s", args.export, bundle_policy(args.out, args.export, args.overwrite_export))
     return path
 
 

@@ -19,7 +19,8 @@ schedules: loading one can run arbitrary code) is read only with ``trust_pickle=
 --trust-pickle`` turns a legacy DIR (``model.zip`` + ``config.json``) into the safe pair once.
 
 ``resolve_policy_dir``: ``sb3:NAME`` names a bundled policy folder ``planners/policies/NAME/``,
-``sb3:PATH`` a user's run. ``python -m eval.train_sb3 ... --out DIR`` writes DIR; the closed-loop
+``sb3:PATH`` a user's run; ``python -m planners.sb3_policy bundle DIR NAME`` (or ``eval.train_sb3
+--export NAME``) copies a run's policy there (``bundle_policy``; never over one without ``--overwrite``). ``python -m eval.train_sb3 ... --out DIR`` writes DIR; the closed-loop
 harness takes it as ``--configs sb3:DIR``.
 """
 
@@ -367,15 +368,60 @@ def convert_zip(run: str | Path, trust_pickle: bool) -> Path:
     return save_policy(run, config["algo"], model.policy, config)
 
 
+def bundle_target(name: str, overwrite: bool = False, policies_dir: Path | None = None) -> Path:
+    """The folder of bundled policy ``name``; ConfigError for a name that is not a plain folder name, or
+    when a policy of that name is bundled and not ``overwrite``."""
+    if not name or not all(c.isalnum() or c in "_-" for c in name):
+        raise ConfigError(f"bundled policy name {name!r}: use letters, digits, '_' and '-' only (e.g. crowd)")
+    dst = (POLICIES_DIR if policies_dir is None else Path(policies_dir)) / name
+    if (dst / WEIGHTS).exists() and not overwrite:
+        raise ConfigError(f"a bundled policy {name!r} exists ({dst}); pass --overwrite to replace it")
+    return dst
+
+
+def bundle_policy(run: str | Path, name: str, overwrite: bool = False, policies_dir: Path | None = None) -> Path:
+    """Copy run folder ``run``'s policy (and its train.json) to the bundled policy ``name``
+    (``POLICIES_DIR/NAME/``, which ``sb3:NAME`` loads); returns the new folder.
+
+    The policy is loaded first (a broken one is refused) and rewritten with the same atomic writes.
+    ConfigError for a name that is not a plain folder name, or a bundled policy of that name
+    without ``overwrite``.
+    """
+    dst = bundle_target(name, overwrite, policies_dir)
+    src = Path(run)
+    load_policy(src)  # refuse a broken or foreign policy before writing anything
+    tensors, header = load_tensors(src / WEIGHTS, FORMAT)
+    dst.mkdir(parents=True, exist_ok=True)
+    save_tensors(dst / WEIGHTS, tensors, header)
+    record = src / "train.json"  # how it was trained and its final evaluation, if the run wrote one
+    if record.is_file():
+        from stopnet.scene_io import atomic_write_text
+
+        atomic_write_text(dst / "train.json", record.read_text())
+    return dst
+
+
 def main(argv: list[str] | None = None) -> int:
-    """``python -m planners.sb3_policy convert DIR --trust-pickle``: SB3 model.zip -> policy.safetensors + policy.json."""
-    parser = argparse.ArgumentParser(prog="python -m planners.sb3_policy", description=main.__doc__)
+    """``python -m planners.sb3_policy convert DIR --trust-pickle``: SB3 model.zip -> policy.safetensors + policy.json;
+    ``python -m planners.sb3_policy bundle DIR NAME [--overwrite]``: DIR's policy as the bundled ``sb3:NAME``."""
+    parser = argparse.ArgumentParser(
+        prog="python -m planners.sb3_policy",
+        description=main.__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     c = sub.add_parser("convert", help="write DIR/policy.safetensors + policy.json from DIR/model.zip + config.json")
     c.add_argument("dirs", nargs="+", type=Path, help="policy folders written by an older eval.train_sb3")
     c.add_argument("--trust-pickle", action="store_true", help=TRUST_PICKLE_HELP)
+    b = sub.add_parser("bundle", help=f"copy DIR's policy (+ train.json) to {POLICIES_DIR}/NAME, loaded as sb3:NAME")
+    b.add_argument("dir", type=Path, help="a run folder of python -m eval.train_sb3 --out DIR")
+    b.add_argument("name", help="the bundled policy's name (e.g. crowd)")
+    b.add_argument("--overwrite", action="store_true", help="replace a bundled policy of that name")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if args.command == "bundle":
+        print(f"{args.dir}: bundled as sb3:{args.name} in {bundle_policy(args.dir, args.name, args.overwrite)}")
+        return 0
     for d in args.dirs:
         print(f"{d}: wrote {convert_zip(d, args.trust_pickle)}")
     return 0

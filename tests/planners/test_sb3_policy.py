@@ -202,3 +202,34 @@ def test_convert_a_legacy_zip_once_then_load_it_safely(tmp_path):
     assert loaded.config["algo"] == "ppo"
     for obs in _observations(4):
         np.testing.assert_array_equal(loaded.predict(obs), model.predict(obs, deterministic=True)[0])
+
+
+def test_a_bundled_policy_round_trips_through_sb3_name(tmp_path, monkeypatch):
+    """eval.train_sb3 --export NAME and planners.sb3_policy bundle DIR NAME write POLICIES_DIR/NAME, which sb3:NAME loads."""
+    from eval import train_sb3
+
+    policies = tmp_path / "policies"
+    monkeypatch.setattr(sb3_policy, "POLICIES_DIR", policies)  # not the real planners/policies/
+    run = tmp_path / "run"
+    small = ["--agents", "5", "--timesteps", "8", "--n-steps", "4", "--batch-size", "4", "--n-epochs", "1"]
+    small += ["--cnn-channels", "8,8,8,8", "--features-dim", "8", "--no-progress", "--eval-episodes", "0"]
+    assert train_sb3.main([*small, "--out", str(run), "--export", "tiny"]) == 0
+    bundled = SB3Policy.load("tiny")
+    assert sb3_policy.resolve_policy_dir("tiny") == policies / "tiny"
+    assert sorted(p.name for p in (policies / "tiny").iterdir()) == ["policy.json", "policy.safetensors", "train.json"]
+    obs = np.random.default_rng(0).integers(0, 256, (23, 100, 100), dtype=np.uint8)
+    np.testing.assert_array_equal(bundled.predict(obs), SB3Policy.load(run).predict(obs))
+    assert bundled.config == SB3Policy.load(run).config
+    with pytest.raises(ConfigError, match="bundled policy 'tiny' exists"):
+        sb3_policy.main(["bundle", str(run), "tiny"])
+    assert sb3_policy.main(["bundle", str(run), "tiny", "--overwrite"]) == 0
+    with pytest.raises(ConfigError, match="letters, digits"):
+        sb3_policy.main(["bundle", str(run), "../up"])
+    with pytest.raises(ConfigError, match="bundled policy 'tiny' exists"):  # before any training
+        train_sb3.main([*small, "--out", str(tmp_path / "run2"), "--export", "tiny"])
+    assert not (tmp_path / "run2").exists()
+    out = tmp_path / "cl"
+    cl = ["--suite", "none", "--agents", "5", "--episodes", "1", "--max-steps", "2", "--no-benchmark", "--workers", "1"]
+    assert closed_loop.main([*cl, "--configs", "sb3:tiny,no_prediction", "--out", str(out)]) == 0
+    runs = json.loads((out / "results.json").read_text())["runs"]
+    assert [r["planner"] for r in runs] == ["sb3:tiny", "no_prediction"] and all(r["episodes"] == 1 for r in runs)
