@@ -251,8 +251,8 @@ def schedule_of(args: argparse.Namespace) -> EpisodeSchedule:
 
 
 def make_env(args: argparse.Namespace):
-    """(The training VecEnv, its DataConfig, the episode template): the harness's env of ``episode_template``
-    on predicted occupancy, its episodes from ``schedule_of``, each env in a Monitor for episode stats.
+    """(The training VecEnv, its DataConfig): the harness's env of ``episode_template`` on predicted
+    occupancy, its episodes from ``schedule_of``, each env in a Monitor for episode stats.
 
     ``--n-envs`` envs whose scenes are predicted in one batch per step (``envs.vector.make_vec_env``).
     """
@@ -264,14 +264,13 @@ def make_env(args: argparse.Namespace):
         args.predictor, None if stopnet else data_preset("small"), args.model, args.device, classes
     )
     data_config = predictor.data_config
-    template = episode_template(args, data_config)
-    env_kwargs = env_options(template, data_config)  # scenario_family: the schedule's, per reset
+    env_kwargs = env_options(episode_template(args, data_config), data_config)  # family: the schedule's
     vec = args.vec if args.n_envs > 1 else "dummy"
     wrap = vec_env_wrapper(args.action, data_config)
     venv = make_vec_env(args.n_envs, vec, predictor, env_kwargs, wrap=wrap, schedule=schedule_of(args))
     venv = wrap_vec_actions(venv, args.action, data_config)
     env = PooledObservation(venv, args.obs_pool) if args.obs_pool > 1 else venv
-    return env, data_config, template
+    return env, data_config
 
 
 class PooledObservation(VecEnvWrapper):
@@ -310,7 +309,7 @@ def build_model(args: argparse.Namespace):
             "sac and td3 a continuous one (continuous, residual); ppo and a2c take any"
         )
     algo = algorithms()[args.algo]
-    env, data_config, _ = make_env(args)
+    env, data_config = make_env(args)
     channels = tuple(args.cnn_channels)
     policy_kwargs = dict(
         features_extractor_class=OccupancyExtractor,
@@ -380,7 +379,8 @@ def prepare_out(args: argparse.Namespace, argv: list[str]) -> tuple[argparse.Nam
                 f"--resume: {out} was trained with {was}; a resumed run keeps its flags (only "
                 f"{', '.join('--' + k.replace('_', '-') for k in sorted(RESUME_MAY_CHANGE))} may change)"
             )
-        merged = {**stored, **{k: v for k, v in vars(args).items() if k in given and k in RESUME_MAY_CHANGE}}
+        may_change = {k: v for k, v in vars(args).items() if k in given and k in RESUME_MAY_CHANGE}
+        merged = {**vars(args), **stored, **may_change}  # flags newer than the run: their defaults
         merged.update(out=out, resume=True, overwrite=False)
         for k in ("cnn_channels", "trajectory_classes"):
             merged[k] = tuple(merged[k])
@@ -566,6 +566,7 @@ def final_evaluation(args: argparse.Namespace, template: EpisodeSpec, progress: 
 def train(args: argparse.Namespace, argv: list[str]) -> Path:
     """Train (or resume), save, evaluate; returns DIR/policy.safetensors."""
     args, resumed = prepare_out(args, argv)
+    schedule_of(args)  # an unknown suite fails now, before a model loads
     if args.export:
         bundle_target(args.export, args.overwrite_export)  # a bad or taken name fails now, not after training
     model, env, data_config = build_model(args)
