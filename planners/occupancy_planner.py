@@ -4,11 +4,14 @@ At each check time the ego box (grown by safety margins) of every candidate is c
 points no farther apart than one occupancy cell; every point looks up, through
 ``stopnet.grid.Grid``, the predicted occupancy of each class at the prediction step nearest in
 time. A candidate's risk at that time is the largest class-weighted occupancy under its
-footprint (pedestrians weigh more) in the two prediction steps around that time (the grids are
-0.6 s apart: at 10 m/s the ego moves 6 m between them while a crossing pedestrian moves 1.2 m, so
-one nearest step alone misses a pedestrian who is beside the ego's path at both steps and in it
-between; ``ped_group`` seed 1000 with the oracle drove into one that way), each probability first passed through the scoring config's
-soft threshold (``ScoringConfig.calibrated``: low, diffuse probabilities count as none). The
+footprint (pedestrians weigh more), summed over the classes, each class's taken over the two
+prediction steps around that time (the grids are 0.6 s apart: at 10 m/s the ego moves 6 m between
+them while a crossing pedestrian moves 1.2 m, so one nearest step alone misses a pedestrian who is
+beside the ego's path at both steps and in it between; ``ped_group`` seed 1000 with the oracle
+drove into one that way) and over the steps within the class's time margin
+(``ScoringConfig.time_margin``: for pedestrians a time gap, not only a space gap), each
+probability first passed through the scoring config's soft threshold
+(``ScoringConfig.calibrated``: low, diffuse probabilities count as none). The
 footprint starts just behind the ego's centre (``ScoringConfig.rear_margin``). The work is M
 candidates x S check times x P footprint points x C classes lookups: it reads only the grids,
 never the agents, so its cost does not depend on how many agents the scene holds.
@@ -108,13 +111,13 @@ class OccupancyPlanner(CandidatePlanner):
         own = own_box_cells(grid, state)[flat] if set(w.own_box_classes) & set(names) else None  # [M, S, P]
         flat_occ = occ.reshape(C, T * H * W)
         risk = np.zeros(flat.shape[:2], np.float64)
-        for step in self.bracketing_steps(scene.meta.future_times):  # [S] each: the steps before and after
-            idx = step[None, :, None] * (H * W) + flat  # [M, S, P] into one class's [T * H * W]
-            weighted = np.zeros(idx.shape, np.float32)
-            for c in range(C):  # C is 2 or 3: one gather per class
-                risk_c = w.calibrated(np.take(flat_occ[c], idx), self.class_weights[c])
+        for c in range(C):  # C is 2 or 3
+            risk_c = np.zeros(flat.shape[:2], np.float32)
+            for step in self.check_steps(scene.meta.future_times, w.time_margin.get(names[c], 0.0)):  # [S] each
+                idx = step[None, :, None] * (H * W) + flat  # [M, S, P] into one class's [T * H * W]
+                r = w.calibrated(np.take(flat_occ[c], idx), self.class_weights[c])
                 if own is not None and names[c] in w.own_box_classes:
-                    risk_c[own] = 0.0
-                weighted += risk_c
-            risk = np.maximum(risk, np.where(inside, weighted, 0.0).max(-1))  # [M, S]
+                    r[own] = 0.0
+                risk_c = np.maximum(risk_c, np.where(inside, r, 0.0).max(-1))  # [M, S]
+            risk += risk_c
         return risk, {"convert": t1 - t0, "lookup": time.perf_counter() - t1}

@@ -77,6 +77,12 @@ class ScoringConfig:
         check_stride: check the footprint every this many candidate steps (2 x 0.1 s = 0.2 s).
         lane_width: [m].
         class_weights: risk weight per occupancy class name (others weigh ``default_class_weight``).
+        time_margin: [s] per occupancy class name: a check at time t also reads that class's
+            grids predicted within t +- margin (``CandidatePlanner.check_steps``), so the ego
+            keeps a time gap to where such an agent will be, not only a space gap. Without it the
+            planner squeezes through a crosswalk 0.5 s ahead of a crossing group at 10 m/s (risk 0
+            at every check), and when the group's next walker closes the gap only a hard stop on
+            the crosswalk is left (``ped_group``, oracle: 19 of 50 collided, docs/closed_loop.md).
         front_margin, rear_margin, side_margin: growth of the ego box for collision checks [m].
             A negative ``rear_margin`` shrinks the box from the back: the default checks from
             0.4 m behind the centre forward, because occupancy arriving from behind is the
@@ -114,6 +120,7 @@ class ScoringConfig:
     lane_width: float = 3.5  # [m]
     class_weights: dict[str, float] = field(default_factory=lambda: {"vehicle": 1.0, "pedestrian": 3.0})
     default_class_weight: float = 1.0
+    time_margin: dict[str, float] = field(default_factory=lambda: {"pedestrian": 1.2})  # [s]
     front_margin: float = 1.0  # [m]
     rear_margin: float = -2.0  # [m] < 0: the rear of the box is left out (see the docstring)
     side_margin: float = 0.4  # [m]
@@ -131,6 +138,9 @@ class ScoringConfig:
                 "ScoringConfig needs 0 <= occupancy_floor < occupancy_full <= 1, "
                 f"got {self.occupancy_floor}, {self.occupancy_full}"
             )
+        bad = {k: v for k, v in self.time_margin.items() if not (np.isfinite(v) and v >= 0)}
+        if bad:
+            raise ConfigError(f"ScoringConfig.time_margin must be finite and >= 0 seconds per class, got {bad}")
         if self.emergency_horizon <= 0 or self.emergency_risk <= 0 or self.emergency_tolerance < 0:
             raise ConfigError(
                 "ScoringConfig needs emergency_horizon > 0, emergency_risk > 0 and emergency_tolerance >= 0, got "
@@ -294,6 +304,21 @@ class CandidatePlanner:
         """float64 [M] mean speed of each candidate over its first ``switch_horizon`` seconds [m/s]."""
         n = max(1, int(round(self.scoring.switch_horizon / self.candidates.dt)))
         return cands.speeds[:, :n].mean(1)
+
+    def check_steps(self, future_times: tuple[float, ...], margin: float = 0.0) -> np.ndarray:
+        """int [K, S]: the prediction steps each check time reads: the two bracketing it
+        (``bracketing_steps``) and every step within ``margin`` [s] of it; rows beyond a check
+        time's own count repeat its first step (a max over rows is unchanged by them)."""
+        before, after = self.bracketing_steps(future_times)
+        if margin <= 0:
+            return np.stack([before, after])
+        ft = np.asarray(future_times, np.float64)
+        near = np.abs(ft[None, :] - self.check_times[:, None]) <= margin + 1e-9  # [S, T]
+        near[np.arange(len(before)), before] = near[np.arange(len(after)), after] = True
+        k = int(near.sum(1).max())
+        order = np.argsort(~near, axis=1, kind="stable")[:, :k]  # [S, k] the steps in the window first
+        valid = np.take_along_axis(near, order, 1)
+        return np.where(valid, order, order[:, :1]).T.astype(np.int64)
 
     def bracketing_steps(self, future_times: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
         """(int [S], int [S]): for each check time, the last prediction step at or before it and the

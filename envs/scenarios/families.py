@@ -220,15 +220,22 @@ class CyclistMerge(Scenario):
 class CrowdDispersal(Scenario):
     """A dense crowd is still clearing the far crosswalk as the ego's light turns green.
 
-    Some walk on, some turn back halfway (a change of direction), and two late ones run across
-    from the curbs (from standstill), timed to reach the ego's lane as it does.
+    Some walk on, some turn back halfway (a change of direction). Two late ones run across from
+    the curbs (from standstill) just after the crowd has left the ego's lane: an ego that goes as
+    soon as its lane looks clear meets them in it. Their clock is set from the crowd's (scripted,
+    so known at the start, ``crowd_clear_time``), not from the nominal ego, which the crowd holds up.
     """
 
     name = "crowd_dispersal"
     green_lead_s = 2.5
+    lane_margin_m = 1.0  # [m] beyond the ego's lane edges that still counts as in its lane
 
     def build(self, world, f: RoadFrame, rng):
         n = int(rng.integers(10, 16))
+        self._crowd, self._runners = [], []
+        ego_lat = lane_lat(self.lane)
+        self._band = (ego_lat - LANE_W / 2 - self.lane_margin_m, ego_lat + LANE_W / 2 + self.lane_margin_m)
+        self._frame = f
         for _ in range(n):
             along = 12.0 + rng.uniform(-1.3, 1.3)
             lat0 = rng.uniform(-WALK + 1, WALK - 1)
@@ -238,14 +245,34 @@ class CrowdDispersal(Scenario):
                 path = f.xy([along, along + 0.3, along], [lat0, mid, -to])
             else:
                 path = f.xy([along, along], [lat0, to])
-            self.add_actor(world, PED, path, Program("cruise"), speed=rng.uniform(0.8, 1.4))
-        ego_lat = lane_lat(self.lane)
-        for side in (1.0, -1.0):  # two late runners, one from each curb, timed to reach the ego's lane with it
+            speed = rng.uniform(0.8, 1.4)
+            self._crowd.append(self.add_actor(world, PED, path, Program("cruise"), speed=speed))
+        for side in (1.0, -1.0):  # two late runners, one from each curb, into the ego's lane as it goes
             v = rng.uniform(2.8, 3.4)
             path = f.xy([12.5 + rng.uniform(-0.5, 0.5)] * 2, [side * (WALK + 1.0), -side * (WALK + 1)])
-            lead = go_time_s(WALK + 1.0 - side * ego_lat, v, 3.0) + self.lerp(0.8, 0.0) + (side < 0) * 0.8
-            self.add_actor(world, PED, path, Program("hold", [(0.0, v)], lead_s=lead, accel=3.0))
-        return f.xy(12.0, lane_lat(self.lane))
+            reach = go_time_s(WALK + 1.0 - side * ego_lat, v, 3.0)  # [s] from its start to the lane centre
+            delay = self.lerp(2.6, 1.8) + (side < 0) * 0.8 + rng.uniform(-0.3, 0.3)  # [s] after the lane clears
+            self._runners.append(
+                (self.add_actor(world, PED, path, Program("hold", [(0.0, v)], accel=3.0)), delay - reach)
+            )
+        return f.xy(12.0, ego_lat)
+
+    def crowd_clear_time(self, now: float) -> float:
+        """Sim time [s] at which the last of the crowd leaves the ego's lane band for good (``now``: its clock's start)."""
+        lo, hi = self._band
+        clear = now
+        for a in self._crowd:
+            lat = (a.path - self._frame.center) @ self._frame.r  # [P]
+            inside = np.flatnonzero((lat >= lo) & (lat <= hi) & (a.cum >= a.s))
+            if inside.size and a.speed > 0:
+                clear = max(clear, now + (float(a.cum[inside[-1]]) - a.s) / a.speed)
+        return clear
+
+    def before_warm_up(self, world, how) -> None:
+        super().before_warm_up(world, how)
+        clear = self.crowd_clear_time(world.time)
+        for actor, offset in self._runners:
+            actor.program.trigger_at = clear + offset
 
 
 class LeftTurnAcross(Scenario):

@@ -6,7 +6,7 @@ from planners.no_prediction import NoPredictionPlanner
 from planners.occupancy_planner import OccupancyPlanner
 from planners.scoring import ScoringConfig
 from planners.trajectory_planner import TrajectoryPlanner
-from stopnet.errors import PredictionError
+from stopnet.errors import ConfigError, PredictionError
 from stopnet.geometry import boxes_overlap
 from stopnet.types import AgentType
 
@@ -253,3 +253,36 @@ def test_occupancy_planner_reads_the_grids_on_both_sides_of_each_check_time():
     before, after = planner.bracketing_steps((0.6, 1.2, 1.8))
     np.testing.assert_array_equal(before, [0, 0, 0, 1, 1, 2])  # before the first grid: the first
     np.testing.assert_array_equal(after, [0, 0, 1, 1, 2, 2])  # after the last grid: the last
+
+
+def test_time_margin_reads_every_grid_within_the_margin_of_a_check_time():
+    planner = OccupancyPlanner(CFG)
+    planner.check_times = np.array([0.2, 1.2, 3.0])
+    ft = (0.6, 1.2, 1.8, 2.4)
+    np.testing.assert_array_equal(planner.check_steps(ft, 0.0), np.stack(planner.bracketing_steps(ft)))
+    rows = planner.check_steps(ft, 0.6)  # [K, S]
+    assert [sorted(set(rows[:, s])) for s in range(3)] == [[0], [0, 1, 2], [3]]
+
+
+def test_time_margin_keeps_a_time_gap_to_a_pedestrian_crossing_ahead():
+    """A pedestrian predicted in the ego's path from 1 s after the ego passes there: no risk for the
+    full-speed candidate without a time margin, risk with one."""
+    from planners.base import default_route, ego_state
+    from planners.candidates import RoutePath, generate_candidates
+
+    scene = make_scene(10.0)
+    ped = CFG.occupancy_class_names.index("pedestrian")
+    occ = occupancy_block(19.0, 21.0, -1.0, 1.0, cls=ped)  # 20 m ahead, where the ego is at 2 s
+    occ[:, np.asarray(CFG.future_times) < 3.0 - 1e-6] = 0.0  # ... and the pedestrian from 3 s on
+    state = ego_state(scene)
+    no_margin = OccupancyPlanner(CFG, ScoringConfig(time_margin={}))
+    margin = OccupancyPlanner(CFG, ScoringConfig(time_margin={"pedestrian": 1.2}))
+    cands = generate_candidates(state, RoutePath(default_route(state)), no_margin.candidates)
+    full = int(np.flatnonzero((cands.lateral_target == 0) & (cands.speed_target == cands.speed_target.max()))[0])
+    assert no_margin.collision_risk(scene, grid_prediction(occ), cands, state)[0][full].max() == 0.0
+    assert margin.collision_risk(scene, grid_prediction(occ), cands, state)[0][full].max() > 0.0
+
+
+def test_time_margin_must_be_finite_and_non_negative():
+    with pytest.raises(ConfigError, match="time_margin"):
+        ScoringConfig(time_margin={"pedestrian": -1.0})
