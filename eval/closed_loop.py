@@ -259,7 +259,15 @@ def parse_configs(args: argparse.Namespace) -> list[tuple[str, str]]:
         if item.startswith("sb3:"):
             from planners.sb3_policy import SB3Policy
 
-            out.append((item, SB3Policy.load(item[4:], trust_pickle=args.trust_pickle).predictor))
+            policy = SB3Policy.load(item[4:], trust_pickle=args.trust_pickle)
+            trained_hz = policy.config.get("policy_frequency")
+            if trained_hz is not None and int(trained_hz) != args.policy_frequency:
+                raise ConfigError(
+                    f"config {item!r}: the policy was trained acting at {trained_hz} Hz, the harness runs at "
+                    f"--policy-frequency {args.policy_frequency} (its actions would be held for another time); "
+                    f"run with --policy-frequency {trained_hz}"
+                )
+            out.append((item, policy.predictor))
             continue
         planner, _, predictor = item.partition("+")
         if planner not in PLANNER_FACTORIES:

@@ -212,7 +212,12 @@ def build_parser() -> argparse.ArgumentParser:
         "the harness pools the same way for this policy",
     )
     p.add_argument("--learning-rate", type=positive_float, default=3e-4, help="learning rate (default 3e-4)")
-    p.add_argument("--policy-frequency", type=positive_int, default=5, help="actions per second [Hz] (default 5)")
+    p.add_argument(
+        "--policy-frequency",
+        type=positive_int,
+        default=10,
+        help="actions per second [Hz] (default 10, as the harness, which refuses a policy trained at another rate)",
+    )
     p.add_argument("--duration", type=positive_float, default=30.0, help="episode length [s] (default 30)")
     p.add_argument("--goal-m", type=positive_float, default=100.0, help="route distance to the goal [m] (default 100)")
     p.add_argument(

@@ -201,6 +201,7 @@ def test_vec_and_pool_options_are_checked(tmp_path, capsys):
 
 # 16-step episodes (3.2 s at 5 Hz) and 16-step rollouts: every save falls on an episode boundary.
 RUN = ["--agents", "5", "--n-steps", "16", "--batch-size", "8", "--n-epochs", "2", "--duration", "3.2"]
+RUN += ["--policy-frequency", "5"]
 RUN += ["--cnn-channels", "8,8,8,8", "--features-dim", "8", "--save-every", "16", "--no-progress"]
 
 

@@ -233,3 +233,14 @@ def test_a_bundled_policy_round_trips_through_sb3_name(tmp_path, monkeypatch):
     assert closed_loop.main([*cl, "--configs", "sb3:tiny,no_prediction", "--out", str(out)]) == 0
     runs = json.loads((out / "results.json").read_text())["runs"]
     assert [r["planner"] for r in runs] == ["sb3:tiny", "no_prediction"] and all(r["episodes"] == 1 for r in runs)
+
+
+def test_the_harness_refuses_a_policy_trained_at_another_action_rate(tmp_path):
+    """A policy trained acting at 5 Hz would have its actions held for another time at 10 Hz."""
+    run = tmp_path / "run"
+    save_policy(run, "ppo", _policy("ppo", spaces.Box(-1, 1, (2,), np.float32)), {**TRAIN, "policy_frequency": 5})
+    parse = closed_loop.build_parser().parse_args
+    with pytest.raises(ConfigError, match="trained acting at 5 Hz.*--policy-frequency 5"):
+        closed_loop.parse_configs(parse(["--configs", f"sb3:{run}", "--out", str(tmp_path / "cl")]))
+    args = parse(["--configs", f"sb3:{run}", "--policy-frequency", "5", "--out", str(tmp_path / "cl")])
+    assert closed_loop.parse_configs(args) == [(f"sb3:{run}", "constant_velocity")]
