@@ -181,8 +181,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--max-steps",
         type=int,
-        default=250,
-        help="policy steps per episode, the time budget to reach the goal (default 250 = 25 s)",
+        default=300,
+        help="policy steps per episode, the time budget to reach the goal (default 300 = 30 s: the oracle reaches "
+        "its goal in >= 90%% of the hard suite's episodes, eval/README.md 'Scenario suite')",
     )
     p.add_argument("--policy-frequency", type=int, default=10, help="planning / control rate [Hz] (default 10)")
     p.add_argument("--goal-m", type=float, default=100.0, help="route distance to the goal [m] (default 100)")
