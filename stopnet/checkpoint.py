@@ -14,8 +14,8 @@ Tensors are stored under "model/<state-dict key>", and for training checkpoints 
 The weights file is the single commit point: its safetensors metadata carries the whole header
 (key ``"stopnet"``), so one atomic rename publishes a checkpoint and a kill at any moment leaves
 either the old or the new one, never a torn pair. The ``.json`` sibling is a readable copy written
-atomically after the weights (with their SHA-256); when it is missing or stale (a kill between the
-two writes), loading warns and uses the embedded header. A copy that names the current weights but
+atomically after the weights (with their SHA-256); loading uses the embedded header when the copy is
+missing (a weights file copied alone) or stale (a kill between the two writes; a warning). A copy that names the current weights but
 says something else (an edited config: ``occupancy_size``, the anchors, ...) is a
 ``CheckpointError`` naming the file and the fields: edits to a checkpoint's JSON are never silently
 ignored, nor silently used. Checkpoints written before the header was embedded are read from the
@@ -172,11 +172,25 @@ def _write(path: Path, blob: bytes, header: dict) -> None:
     atomic_write_text(json_path(path), json.dumps(readable, indent=1))
 
 
-def copy_checkpoint(src: str | Path, dst: str | Path) -> None:
-    """Copy a valid checkpoint to ``dst`` (.safetensors) with the same atomic writes as a save."""
+def copy_checkpoint(src: str | Path, dst: str | Path, weights_only: bool = False) -> None:
+    """Copy a valid checkpoint to ``dst`` (.safetensors) with the same atomic writes as a save.
+
+    ``weights_only`` drops what only resuming needs (optimizer state, RNG state, train_state) and
+    records the source and its step in ``meta["exported_from"]``: a training checkpoint
+    (``RUN_DIR/last.safetensors``) becomes a model file a third of its size.
+    """
     load_checkpoint(src)  # refuse to copy a broken checkpoint
     src, blob = _read_weights(src)
-    _write(Path(dst), blob, _header(src, blob))
+    header = _header(src, blob)
+    if not weights_only or (header.get("optimizer") is None and header.get("train_state") is None):
+        _write(Path(dst), blob, header)
+        return
+    tensors = {k: v for k, v in st_load(blob).items() if k.startswith("model/")}
+    step = (header.get("train_state") or {}).get("step")
+    meta = {**(header.get("meta") or {}), "exported_from": {"path": str(src), "step": step}}
+    if step is not None:
+        meta["steps"] = step
+    save_tensors(dst, tensors, {**header, "meta": meta, "optimizer": None, "train_state": None})
 
 
 def _depth(obj: object) -> int:
@@ -296,7 +310,10 @@ def _header(path: Path, blob: bytes, fmt: str = FORMAT) -> dict:
     except CheckpointError:
         copy = None
     if not isinstance(copy, dict) or copy.get("weights_sha256") != sha:
-        log.warning("%s is missing or stale (interrupted save?); using the header embedded in %s", jpath, path)
+        if jpath.exists():
+            log.warning("%s is stale (interrupted save?); using the header embedded in %s", jpath, path)
+        else:  # e.g. the weights file alone was copied: the embedded header is the whole header
+            log.debug("%s is missing; using the header embedded in %s", jpath, path)
         return header
     readable = {k: v for k, v in copy.items() if k != "weights_sha256"}
     if _canonical(readable) != _canonical(header):
@@ -428,13 +445,31 @@ def _tensor_bytes(blob: bytes) -> bytes:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m stopnet.checkpoint migrate PATH...``: rewrite legacy checkpoints (``migrate_checkpoint``)."""
-    parser = argparse.ArgumentParser(prog="python -m stopnet.checkpoint", description=main.__doc__)
+    """``python -m stopnet.checkpoint migrate PATH...``: rewrite legacy checkpoints (``migrate_checkpoint``).
+
+    ``python -m stopnet.checkpoint export CKPT NAME [--overwrite]``: bundle a checkpoint, e.g. a
+    run's ``last.safetensors`` stopped before its ``--steps``, as ``stopnet/models/NAME.*`` (weights
+    only; ``stopnet.train.export``), as ``stopnet.train --export`` does at the end of a run.
+    """
+    parser = argparse.ArgumentParser(
+        prog="python -m stopnet.checkpoint",
+        description=main.__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     m = sub.add_parser("migrate", help="embed the JSON header of checkpoints saved before headers were embedded")
     m.add_argument("paths", nargs="+", type=Path, help="NAME.safetensors (or NAME.json) files")
+    e = sub.add_parser("export", help="bundle a checkpoint (weights only) as stopnet/models/NAME.*")
+    e.add_argument("checkpoint", type=Path, help="CKPT.safetensors (a run's last.safetensors, model.safetensors, ...)")
+    e.add_argument("name", help="bundled model name: letters, digits, _ and -")
+    e.add_argument("--overwrite", action="store_true", help="replace a bundled model of that name")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if args.command == "export":
+        from stopnet.train import export  # lazy: stopnet.train imports this module
+
+        print(f"{args.checkpoint} -> {export(args.checkpoint, args.name, overwrite=args.overwrite)}")
+        return 0
     for p in args.paths:
         print(f"{p}: {'migrated' if migrate_checkpoint(p) else 'already current, left as it is'}")
     return 0

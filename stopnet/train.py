@@ -449,14 +449,14 @@ def train(args: argparse.Namespace) -> dict:
 
 
 def export(checkpoint_path: str | Path, name: str, models_dir: Path | None = None, overwrite: bool = False) -> Path:
-    """Copy a finished run's checkpoint pair to ``models_dir/NAME.safetensors`` + ``NAME.json``; returns the path.
+    """Copy a run's checkpoint, weights only, to ``models_dir/NAME.safetensors`` + ``NAME.json``; returns the path.
 
     ``name`` must be a plain name (letters, digits, ``_``, ``-``); an existing model of that name is
     replaced only with ``overwrite`` (ConfigError otherwise).
     """
     src = Path(checkpoint_path)
     dst = export_target(name, models_dir, overwrite)
-    copy_checkpoint(src, dst)
+    copy_checkpoint(src, dst, weights_only=True)
     log.info("exported %s -> %s", src, dst)
     return dst
 

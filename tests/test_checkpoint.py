@@ -156,7 +156,11 @@ def test_an_edited_json_copy_is_an_error_naming_the_file_and_field(saved, caplog
     path.with_suffix(".json").unlink()  # the copy is only a copy: without it, the embedded header
     with caplog.at_level("WARNING"):
         assert load_checkpoint(path).config == saved[2]
-    assert "missing or stale" in caplog.text
+    assert caplog.text == ""  # a weights file copied alone is a whole checkpoint
+    path.with_suffix(".json").write_text('{"format": "stopnet-checkpoint-v1"}')  # a stale copy (kill mid-save)
+    with caplog.at_level("WARNING"):
+        assert load_checkpoint(path).config == saved[2]
+    assert "m.json is stale" in caplog.text
 
 
 def test_bundled_models_cover_their_config(tmp_path, caplog):

@@ -17,6 +17,7 @@ from tiny_stopnet import tiny_config, write_sim_dir
 
 from stopnet import train
 from stopnet.checkpoint import load_checkpoint, read_header
+from stopnet.checkpoint import main as checkpoint_cli
 from stopnet.errors import ConfigError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -85,6 +86,23 @@ def test_final_checkpoint_records_metrics_and_exports(setup, tmp_path):
     assert (tmp_path / "runs").exists() is False
 
 
+def test_export_of_a_training_checkpoint_keeps_the_weights_and_drops_the_resume_state(setup, tmp_path, monkeypatch):
+    data, cfg = setup
+    out, models = tmp_path / "run", tmp_path / "models"
+    assert train.main(_args(data, cfg, out, "--steps", "4", "--ckpt-every", "2", "--stop-after", "2")) == 0
+    src = out / "last.safetensors"
+    monkeypatch.setattr(train, "MODELS_DIR", models)
+    assert checkpoint_cli(["export", str(src), "early"]) == 0  # python -m stopnet.checkpoint export
+    dst = models / "early.safetensors"
+    full, bundled = load_checkpoint(src), load_checkpoint(dst)
+    assert bundled.optimizer_state is None and bundled.train_state is None
+    assert bundled.meta["steps"] == 2 and bundled.meta["exported_from"] == {"path": str(src), "step": 2}
+    assert bundled.state_dict.keys() == full.state_dict.keys()
+    for k in full.state_dict:
+        torch.testing.assert_close(bundled.state_dict[k], full.state_dict[k], rtol=0, atol=0, msg=k)
+    assert dst.stat().st_size < src.stat().st_size / 2
+
+
 def test_eval_every_keeps_the_best_heldout_model_across_a_resume(setup, tmp_path):
     data, cfg = setup
     full, cut = tmp_path / "full", tmp_path / "cut"
@@ -123,7 +141,7 @@ def test_resume_refuses_other_config(setup, tmp_path):
         train.main(_args(data, cfg, out, "--steps", "3", "--resume", "--variant", "T"))
 
 
-def _no_export(src, dst):
+def _no_export(src, dst, **kwargs):
     raise AssertionError(f"exported {src} to {dst}")
 
 
