@@ -299,10 +299,6 @@ class PooledObservation(VecEnvWrapper):
         return pool_image(obs, self.pool), rewards, dones, infos
 
 
-def _raise_interrupt(signum, frame) -> None:
-    raise KeyboardInterrupt
-
-
 def build_model(args: argparse.Namespace):
     """(SB3 algorithm on its envs, the envs, their DataConfig) as ``args`` (``build_parser``) describe them."""
     import torch
@@ -446,6 +442,9 @@ class RunCallback(BaseCallback):
     """Collects the Monitor's finished episodes and saves the run (checkpoint + policy) every ``save_every`` steps.
 
     Saves happen between rollouts (``_on_rollout_start``), where SB3 holds no half-collected rollout.
+    ``request_stop`` (the SIGTERM / Ctrl-C handler) makes the next ``_on_step`` end training: the
+    step has finished, so no subprocess env still owes a reply, and the run can be saved. A second
+    signal stops at once (KeyboardInterrupt), leaving the last periodic save as the run.
     """
 
     def __init__(
@@ -458,6 +457,14 @@ class RunCallback(BaseCallback):
         self.sessions = sessions  # the last one is this command's, updated at each save
         self.t0 = time.perf_counter()
         self.start = self.last_save = self.rollout_start = model.num_timesteps
+        self.stop_requested = False
+
+    def request_stop(self, signum, frame) -> None:
+        """Signal handler: end training after the env step in flight; a second signal stops at once."""
+        if self.stop_requested:
+            raise KeyboardInterrupt
+        self.stop_requested = True
+        log.warning("signal %d: stopping after this env step and saving the run (again: stop at once)", signum)
 
     def _on_step(self) -> bool:
         for info in self.locals.get("infos", ()):
@@ -465,7 +472,7 @@ class RunCallback(BaseCallback):
             if ep is not None:
                 row = (self.num_timesteps, ep["r"], ep["l"], float(ep.get("collision", 0.0)), ep.get("progress_m", 0.0))
                 self.episodes.append(tuple(float(v) for v in row))
-        return True
+        return not self.stop_requested
 
     def _on_rollout_start(self) -> None:
         self.rollout_start = self.model.num_timesteps
@@ -589,9 +596,10 @@ def train(args: argparse.Namespace, argv: list[str]) -> Path:
     )
     callback = RunCallback(model, args, data_config, episodes, sessions)
     remaining = args.timesteps - model.num_timesteps
-    # SIGTERM (e.g. `timeout`) and Ctrl-C stop training early; the run so far is saved and resumable.
-    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
-    interrupted = False
+    # SIGTERM (e.g. `timeout`) and Ctrl-C stop training after the env step in flight; the run so far
+    # is saved and resumable. Stopping inside a step instead would leave SubprocVecEnv replies unread
+    # in its pipes, and the save's own queries to the envs would read those.
+    previous = {sig: signal.signal(sig, callback.request_stop) for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
         if remaining > 0:
             model.learn(
@@ -601,11 +609,20 @@ def train(args: argparse.Namespace, argv: list[str]) -> Path:
                 tb_log_name=args.algo,
                 reset_num_timesteps=resumed is None,
             )
-    except KeyboardInterrupt:
-        interrupted = True
-        log.warning("training interrupted after %d timesteps; saving the run so far", model.num_timesteps)
+    except KeyboardInterrupt:  # the envs may owe replies: no env.close() (its workers are daemons)
+        log.error(
+            "training stopped at once by a second signal; %s holds its last periodic save (timestep %d), "
+            "which --resume continues",
+            args.out,
+            callback.last_save,
+        )
+        raise SystemExit(130) from None
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    interrupted = callback.stop_requested
+    if interrupted:
+        log.warning("training stopped after %d timesteps; saving the run so far", model.num_timesteps)
     path = callback.save(interrupted)
     env.close()
     episodes = np.asarray(callback.episodes, np.float64).reshape(-1, len(EPISODE_FIELDS))

@@ -246,3 +246,35 @@ def test_a_run_folder_is_never_replaced_silently(tmp_path):
     with pytest.raises(ConfigError, match=r"trained with --agents 5 \(given 7\)"):
         train_sb3.main(["--out", str(run), "--resume", "--agents", "7"])
     assert train_sb3.main(["--out", str(run), "--resume", "--agents", "5", "--eval-episodes", "0"]) == 0  # same: fine
+
+
+def test_sigterm_mid_run_with_subprocess_envs_saves_a_resumable_run(tmp_path):
+    """SIGTERM once stops after the env step in flight and saves; it once crashed the save (TypeError:
+    SubprocVecEnv replies left in the pipes were read as the envs' episode counters)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from stopnet.checkpoint import load_tensors
+
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "eval.train_sb3", *RUN, "--agents", "100", "--n-envs", "2", "--vec", "subproc"]
+    cmd += ["--timesteps", "100000"]  # 100 agents: the main process spends most of its time waiting on env steps
+    proc = subprocess.Popen([*cmd, "--eval-episodes", "0", "--out", str(run)], stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 240
+        while not (run / "checkpoint.json").exists():  # the first periodic save: training is under way
+            assert proc.poll() is None and time.monotonic() < deadline, proc.stderr.read() if proc.poll() else "slow"
+            time.sleep(0.2)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    assert "stopping after this env step" in err and "Traceback" not in err
+    _, header = load_tensors(run / "checkpoint.safetensors", "stopnet-sb3-run-v1")
+    done = header["counters"]["num_timesteps"]
+    assert done >= 32 and done % 32 == 0  # rewound to the start of the rollout it stopped in (16 steps x 2 envs)
+    assert header["sessions"][-1]["interrupted"] is True and len(header["env_episodes"]) == 2
+    assert json.loads((run / "policy.json").read_text())["train"]["timesteps_done"] == done
