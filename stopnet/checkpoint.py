@@ -15,10 +15,10 @@ The weights file is the single commit point: its safetensors metadata carries th
 (key ``"stopnet"``), so one atomic rename publishes a checkpoint and a kill at any moment leaves
 either the old or the new one, never a torn pair. The ``.json`` sibling is a readable copy written
 atomically after the weights (with their SHA-256); loading uses the embedded header when the copy is
-missing (a weights file copied alone) or stale (a kill between the two writes; a warning). A copy that names the current weights but
-says something else (an edited config: ``occupancy_size``, the anchors, ...) is a
-``CheckpointError`` naming the file and the fields: edits to a checkpoint's JSON are never silently
-ignored, nor silently used. Checkpoints written before the header was embedded are read from the
+missing (a weights file copied alone) or stale (a kill between the two writes; a warning). A copy
+that names the current weights but says something else (an edited config: ``occupancy_size``, the
+anchors, ...) is a ``CheckpointError`` naming the file and the fields: edits to a checkpoint's JSON
+are never silently ignored, nor silently used. Checkpoints written before the header was embedded are read from the
 JSON, whose SHA-256 must match the weights; nothing checks their config, so loading one warns, and
 ``python -m stopnet.checkpoint migrate PATH`` (``migrate_checkpoint``) rewrites it in the current
 form, its tensors byte for byte unchanged. A truncated, foreign or mismatched file is a
@@ -188,8 +188,6 @@ def copy_checkpoint(src: str | Path, dst: str | Path, weights_only: bool = False
     tensors = {k: v for k, v in st_load(blob).items() if k.startswith("model/")}
     step = (header.get("train_state") or {}).get("step")
     meta = {**(header.get("meta") or {}), "exported_from": {"path": str(src), "step": step}}
-    if step is not None:
-        meta["steps"] = step
     save_tensors(dst, tensors, {**header, "meta": meta, "optimizer": None, "train_state": None})
 
 
