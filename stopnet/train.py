@@ -21,7 +21,9 @@ learning rate and its schedule. At the end the model is evaluated on the held-ou
 without optimizer state) records the metrics and how it was trained. ``--export NAME`` copies that
 into ``stopnet/models/NAME.*`` so ``make_predictor("stopnet", model=NAME)`` loads it (NAME is a plain
 name; an existing model is replaced only with ``--overwrite``). Every numeric option is checked when
-parsed (an error naming the option, e.g. ``--clip`` must be > 0).
+parsed (an error naming the option, e.g. ``--clip`` must be > 0). ``--init-from CKPT`` starts a new run
+from a checkpoint's weights and anchors (fine-tuning on other data; a fresh optimizer and schedule),
+recorded in the meta as ``init_from``.
 
 Model selection: with ``--eval-every N`` the held-out split is scored every N steps (TensorBoard
 ``heldout/*``) and the best model so far, by held-out minADE@``--eval-k`` (occupancy CE for M_O), is
@@ -37,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import hashlib
 import json
 import logging
 import math
@@ -187,6 +190,16 @@ def _restore(path: Path, cfg: ModelConfig, model_type: str) -> Checkpoint:
     return ckpt
 
 
+def _initial_weights(path: Path, cfg: ModelConfig, model_type: str) -> Checkpoint:
+    """The checkpoint ``--init-from`` starts a new run from (weights and anchors; its optimizer is not used)."""
+    if not path.is_file():
+        raise ConfigError(f"--init-from {path}: no such checkpoint file")
+    ckpt = load_checkpoint(path, expected_config=cfg)
+    if ckpt.model_type != model_type:
+        raise ConfigError(f"--init-from {path}: a {ckpt.model_type!r} model, --model-type asks for {model_type!r}")
+    return ckpt
+
+
 RUN_FILES = ("last", "best", "model")  # the checkpoint pairs a run writes into RUN_DIR
 
 
@@ -259,6 +272,8 @@ def _defining_options(meta: dict) -> dict[str, object]:
     if isinstance(meta.get("augment"), dict):
         out["--augment-rotation"] = meta["augment"].get("rotate")
         out["--augment-scale"] = meta["augment"].get("max_scale")
+        out["--augment-ego-shift"] = meta["augment"].get("ego_shift_m", 0.0)  # runs from before: 0 (off)
+        out["--augment-ego-turn"] = meta["augment"].get("ego_turn_deg", 0.0)
     if isinstance(meta.get("data"), dict):  # the dataset's identity; the spec's path may move
         out["--data (its scenes)"] = {k: v for k, v in meta["data"].items() if k != "spec"}
     return out
@@ -314,7 +329,12 @@ def train(args: argparse.Namespace) -> dict:
         "grad_accum": args.grad_accum,
         "eval_fraction": args.eval_fraction,
         "eval_k": args.eval_k,
-        "augment": {"rotate": args.augment_rotation, "max_scale": args.augment_scale},
+        "augment": {
+            "rotate": args.augment_rotation,
+            "max_scale": args.augment_scale,
+            "ego_shift_m": args.augment_ego_shift,
+            "ego_turn_deg": args.augment_ego_turn,
+        },
         "lr_schedule": {"name": args.lr_schedule, "warmup_steps": args.warmup_steps},
     }
     if args.lr_schedule == "cosine":  # the cosine's length is part of the run
@@ -337,11 +357,24 @@ def train(args: argparse.Namespace) -> dict:
         ckpt = _restore(last, cfg, args.model_type)
         anchors, step = ckpt.anchors, int(ckpt.train_state["step"])
         meta["resumes"][-1]["step"] = step
+    elif args.init_from:
+        init = _initial_weights(Path(args.init_from), cfg, args.model_type)
+        anchors = init.anchors
+        meta["init_from"] = {
+            "path": str(args.init_from),
+            "steps": init.meta.get("steps"),
+            "sha256": hashlib.sha256(Path(args.init_from).read_bytes()).hexdigest(),
+        }
     else:
         anchors = fit_dataset_anchors(data, cfg, args.seed)
+    if resuming and "init_from" in stored:
+        meta["init_from"] = stored["init_from"]
     torch.manual_seed(args.seed)
     model = build_model(args.model_type, cfg, anchors)
     optimizer = torch.optim.Adam(model.parameters(), lr=args.lr)
+    if ckpt is None and args.init_from:
+        model.load_state_dict(init.state_dict)
+        log.info("started from the weights of %s (step %s)", args.init_from, init.meta.get("steps"))
     if ckpt is not None:
         model.load_state_dict(ckpt.state_dict)
         optimizer.load_state_dict(ckpt.optimizer_state)
@@ -390,7 +423,12 @@ def train(args: argparse.Namespace) -> dict:
             checkpoint(best_path, with_optimizer=False, extra={"metrics": metrics, "selection": selection})
             log.info("step %d: new best held-out %s %.4f -> %s", step, by, best, best_path)
 
-    augment = Augmentation(rotate=args.augment_rotation, max_scale=args.augment_scale)
+    augment = Augmentation(
+        rotate=args.augment_rotation,
+        max_scale=args.augment_scale,
+        ego_shift_m=args.augment_ego_shift,
+        ego_turn_deg=args.augment_ego_turn,
+    )
     n = len(data.train)
     bar = tqdm(total=args.steps, initial=step, disable=rank != 0 or args.quiet, desc="train", dynamic_ncols=True)
     t0 = time.time()
@@ -526,6 +564,12 @@ def build_parser() -> argparse.ArgumentParser:
         "model config) must be the checkpoint's, the others (e.g. a larger --steps) may change",
     )
     p.add_argument(
+        "--init-from",
+        metavar="CKPT",
+        help="start a new run from the weights and anchors of this checkpoint (fine-tuning: the optimizer, step "
+        "and schedule start afresh; the model config must be the checkpoint's); recorded in the run's meta",
+    )
+    p.add_argument(
         "--overwrite",
         action="store_true",
         help="replace what exists: a run in --out (its checkpoints are removed first, unless --resume continues "
@@ -557,6 +601,21 @@ def build_parser() -> argparse.ArgumentParser:
         default=1.0,
         metavar="S",
         help="scale each scene about its origin by a factor log-uniform in [1/S, S] (default: 1, off)",
+    )
+    p.add_argument(
+        "--augment-ego-shift",
+        type=float_in(0.0, 90.0),
+        default=0.0,
+        metavar="M",
+        help="shift everything but the ego by up to M metres along each axis (default: 0, off; "
+        "train_data.Augmentation says why)",
+    )
+    p.add_argument(
+        "--augment-ego-turn",
+        type=float_in(0.0, 90.0),
+        default=0.0,
+        metavar="DEG",
+        help="then turn everything but the ego about it by up to DEG degrees (default: 0, off)",
     )
     p.add_argument("--no-eval", action="store_true", help="skip the held-out evaluation at the end")
     p.add_argument(

@@ -186,18 +186,35 @@ class Augmentation:
         max_scale: scale each scene (positions, extents, velocities, accelerations, map points) by a
             factor log-uniform in [1 / max_scale, max_scale]; 1 keeps the scale. A change of units,
             as if the same crowd walked faster or slower in a larger or smaller world.
+        ego_shift_m, ego_turn_deg: move everything but the ego (other agents, road, lights) by a
+            rigid transform about the ego: a shift uniform in [-ego_shift_m, ego_shift_m] along each
+            axis [m], then a turn uniform in [-ego_turn_deg, ego_turn_deg] [deg] (``jitter_around_ego``).
+            Every simulated ego drives exactly on a lane centre line; a model trained on that alone
+            told the ego from other vehicles by it: with the map moved 0.8 m, or turned 1 degree,
+            about a lone ego, the ``crowd`` model predicted p ~ 1.0 vehicle occupancy on the ego's
+            own path (the closed-loop ego, which steers, is never exactly on the line).
     """
 
     rotate: bool = False
     max_scale: float = 1.0
+    ego_shift_m: float = 0.0
+    ego_turn_deg: float = 0.0
 
     def __post_init__(self) -> None:
         if not (np.isfinite(self.max_scale) and self.max_scale >= 1.0):
             raise ConfigError(f"augmentation max_scale must be a finite number >= 1, got {self.max_scale}")
+        for name in ("ego_shift_m", "ego_turn_deg"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and 0.0 <= v <= 90.0):
+                raise ConfigError(f"augmentation {name} must be a number in [0, 90], got {v}")
+
+    @property
+    def jitters_ego(self) -> bool:
+        return self.ego_shift_m > 0.0 or self.ego_turn_deg > 0.0
 
     @property
     def active(self) -> bool:
-        return self.rotate or self.max_scale > 1.0
+        return self.rotate or self.max_scale > 1.0 or self.jitters_ego
 
 
 def rotate_scene(scene: Scene, angle: float) -> Scene:
@@ -219,6 +236,20 @@ def scale_scene(scene: Scene, factor: float) -> Scene:
     )
 
 
+def jitter_around_ego(scene: Scene, shift_xy: tuple[float, float], turn: float) -> Scene:
+    """``scene`` with everything but its ego shifted by ``shift_xy`` [m], then turned by ``turn``
+    [rad] about the origin (augmentation; the ego's own history and future are kept as they are).
+    A scene without an ego is returned unchanged."""
+    e = scene.ego_index
+    if e is None:
+        return scene
+    # transform_scene maps p -> R(-h) (p - o): with o = -shift and h = -turn, p -> R(turn) (p + shift).
+    moved = transform_scene(scene, (-float(shift_xy[0]), -float(shift_xy[1])), -turn)
+    hist, fut = moved.agent_history.copy(), moved.agent_future.copy()
+    hist[e], fut[e] = scene.agent_history[e], scene.agent_future[e]
+    return moved.replace(agent_history=hist, agent_future=fut, meta=scene.meta)
+
+
 def make_batch(
     scenes: list[Scene],
     cfg: DataConfig,
@@ -227,7 +258,8 @@ def make_batch(
     seed: tuple[int, ...] = (0,),
 ) -> tuple[SceneBatch, torch.Tensor | None]:
     """Collate scenes (optionally augmented, drawn from ``seed``) -> (SceneBatch, occupancy target bool
-    [B, C, T, H, W] or None). Each scene draws its rotation angle, then its scale."""
+    [B, C, T, H, W] or None). Each scene draws its rotation angle, then its scale, then its jitter
+    about the ego (each only when that augmentation is on)."""
     if augment is not None and augment.active:
         rng = np.random.default_rng(list(seed))
         out = []
@@ -236,6 +268,10 @@ def make_batch(
                 s = rotate_scene(s, float(rng.uniform(-np.pi, np.pi)))
             if augment.max_scale > 1.0:
                 s = scale_scene(s, float(np.exp(rng.uniform(-1.0, 1.0) * np.log(augment.max_scale))))
+            if augment.jitters_ego:
+                shift = rng.uniform(-1.0, 1.0, 2) * augment.ego_shift_m
+                turn = np.deg2rad(rng.uniform(-1.0, 1.0) * augment.ego_turn_deg)
+                s = jitter_around_ego(s, (float(shift[0]), float(shift[1])), float(turn))
             out.append(s)
         scenes = out
     batch = collate_scenes(scenes)

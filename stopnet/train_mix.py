@@ -18,7 +18,10 @@ hold out (clip names, file stems, AV2 scenario ids, sim shard seeds), ``[]`` for
 ``load_dataset``'s) for the default held-out choice, evenly spaced logs in name order;
 ``stride_s`` the window stride of logged sources [s] (default 1.0) and ``eval_stride_s`` that of
 their held-out windows (default ``stride_s``; a whole multiple of it); ``min_agents`` the fewest
-occupancy-class agents observed at a window's t = 0 (default 1); ``name`` (default the kind).
+occupancy-class agents observed at a window's t = 0 (default 1); ``name`` (default the kind);
+``pseudo_ego`` (logged sources, default false) marks one agent of every ego-less window as its ego
+(``data.log.with_pseudo_ego``: the frame is centred on it and it leaves the occupancy targets, as
+the simulator's ego does; without it a mix teaches two rules for the agent at the origin).
 
 PATHs may use ``${VAR}`` / ``${VAR:-default}`` (environment; the bundled mixes read
 ``STOPNET_SHARED_DATA`` like ``stopnet.paths`` and ``STOPNET_SIM``); a relative PATH is relative to
@@ -64,7 +67,17 @@ WOMD_REFUSED = (
 )
 _VAR = re.compile(r"\$\{([A-Za-z_][A-Za-z0-9_]*)(?::-([^}]*))?\}")
 _NAME = re.compile(r"[A-Za-z0-9_-]{1,100}")
-_SOURCE_KEYS = {"spec", "weight", "held_out", "eval_fraction", "stride_s", "eval_stride_s", "min_agents", "name"}
+_SOURCE_KEYS = {
+    "spec",
+    "weight",
+    "held_out",
+    "eval_fraction",
+    "stride_s",
+    "eval_stride_s",
+    "min_agents",
+    "name",
+    "pseudo_ego",
+}
 _MIX_KEYS = {"name", "description", "sources"}
 
 
@@ -80,6 +93,7 @@ class SourceConfig:
     min_agents: int = 1
     name: str = ""
     eval_stride_s: float | None = None  # [s] None: stride_s
+    pseudo_ego: bool = False
 
     @property
     def kind(self) -> str:
@@ -132,9 +146,14 @@ class SourceConfig:
         name = d.get("name", kind)
         if not isinstance(name, str) or not _NAME.fullmatch(name):
             raise ConfigError(f"{where}.name must be a plain name (letters, digits, _ and -), got {name!r}")
+        pseudo_ego = d.get("pseudo_ego", False)
+        if not isinstance(pseudo_ego, bool):
+            raise ConfigError(f"{where}.pseudo_ego must be true or false, got {pseudo_ego!r}"[:200])
+        if pseudo_ego and kind == "sim":
+            raise ConfigError(f"{where}.pseudo_ego is for logged sources (every simulated scene has an ego)")
         frac = None if frac is None else float(frac)
         eval_stride = None if eval_stride is None else float(eval_stride)
-        return cls(spec, float(weight), held, frac, float(stride), min_agents, name, eval_stride)
+        return cls(spec, float(weight), held, frac, float(stride), min_agents, name, eval_stride, pseudo_ego)
 
 
 @dataclass(frozen=True)
@@ -267,14 +286,17 @@ def _refuse_womd(path: Path, where: str) -> None:
 
 
 def _group_windows(logs: list, cfg: DataConfig, src: SourceConfig, where: str) -> list[tuple[str, list[Scene]]]:
-    from stopnet.data.log import sliding_scenes
+    from stopnet.data.log import sliding_scenes, with_pseudo_ego
     from stopnet.train_data import _scene_frame
 
     out = []
     for lg in logs:
         if lg.source == "womd":
             raise ConfigError(f"{where}: {lg.where} {WOMD_REFUSED}")
-        out.append((lg.scene_id, _scene_frame(sliding_scenes(lg, cfg, src.stride_s, src.min_agents))))
+        windows = sliding_scenes(lg, cfg, src.stride_s, src.min_agents)
+        if src.pseudo_ego:
+            windows = [with_pseudo_ego(w) for w in windows]
+        out.append((lg.scene_id, _scene_frame(windows)))
     names = [g[0] for g in out]
     if len(set(names)) != len(names):
         raise DataFormatError(
@@ -414,6 +436,8 @@ def load_mix(mix: MixConfig, cfg: DataConfig, eval_fraction: float, spec: str):
         }
         if src.kind != "sim":
             entry.update(stride_s=src.stride_s, eval_stride_s=src.eval_stride_s, min_agents=src.min_agents)
+            if src.pseudo_ego:  # recorded only when set, so runs from before the option keep their identity
+                entry["pseudo_ego"] = True
         ids.append({**entry, **loaded.extra})
     mixed = MixedScenes(parts, weights, names)
     share = {n: int(k) for n, k in zip(names, mixed.slots)}

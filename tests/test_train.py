@@ -18,7 +18,7 @@ from tiny_stopnet import tiny_config, write_sim_dir
 from stopnet import train
 from stopnet.checkpoint import load_checkpoint, read_header
 from stopnet.checkpoint import main as checkpoint_cli
-from stopnet.errors import ConfigError
+from stopnet.errors import ConfigError, StopNetError
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -345,3 +345,37 @@ def test_resume_check_compares_only_the_data_fields_both_versions_record(tmp_pat
     changed = {"seed": 0, "data": {"train_scenes": 11, "generator_sha256_16": "bb", "config": {"seed": 1}}}
     with pytest.raises(ConfigError, match="--data"):
         train._check_resume_options(tmp_path / "last.safetensors", old, changed)
+
+
+def test_init_from_starts_a_new_run_from_the_checkpoints_weights(setup, tmp_path):
+    data, cfg = setup
+    base = tmp_path / "base"
+    assert train.main(_args(data, cfg, base, "--steps", "3", "--no-eval")) == 0
+    src = load_checkpoint(base / "last.safetensors")
+    tuned = tmp_path / "tuned"
+    # --lr so small that one step leaves the weights within float noise of the start.
+    args = _args(data, cfg, tuned, "--steps", "1", "--no-eval", "--lr", "1e-12", "--seed", "5")
+    assert train.main([*args, "--init-from", str(base / "last.safetensors")]) == 0
+    out = load_checkpoint(tuned / "last.safetensors")
+    assert out.train_state["step"] == 1  # a new run: its own step count and optimizer
+    torch.testing.assert_close(out.anchors, src.anchors, rtol=0, atol=0)
+    for k, v in src.state_dict.items():
+        if v.is_floating_point() and "running" not in k:
+            torch.testing.assert_close(out.state_dict[k], v, rtol=0, atol=1e-6, msg=k)
+    init = out.meta["init_from"]
+    assert init["steps"] == 3 and len(init["sha256"]) == 64 and init["path"].endswith("last.safetensors")
+    fresh = tmp_path / "fresh"
+    assert train.main(_args(data, cfg, fresh, "--steps", "1", "--no-eval", "--lr", "1e-12", "--seed", "5")) == 0
+    far = load_checkpoint(fresh / "last.safetensors").state_dict
+    assert any(not torch.equal(far[k], v) for k, v in src.state_dict.items() if v.is_floating_point())
+    # The resume of a fine-tuning run keeps its record; a missing or mismatched checkpoint is refused.
+    assert train.main([*args, "--init-from", str(base / "last.safetensors"), "--steps", "2", "--resume"]) == 0
+    assert read_header(tuned / "last.safetensors")["meta"]["init_from"] == init
+    with pytest.raises(ConfigError, match="--init-from .*no such checkpoint"):
+        train.main([*_args(data, cfg, tmp_path / "x", "--steps", "1"), "--init-from", str(tmp_path / "none")])
+    other = json.loads(cfg.read_text())
+    other["traj_hidden"] = other["traj_hidden"] + 8
+    cfg2 = tmp_path / "cfg2.json"
+    cfg2.write_text(json.dumps(other))
+    with pytest.raises(StopNetError, match="different config"):
+        train.main([*_args(data, cfg2, tmp_path / "y", "--steps", "1"), "--init-from", str(base / "last.safetensors")])

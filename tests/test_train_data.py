@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import pytest
 import torch
-from tiny_stopnet import TINY_DATA, write_sim_dir
+from tiny_stopnet import TINY_DATA, make_scene, write_sim_dir
 
 from stopnet.config import data_preset
 from stopnet.errors import ConfigError, DataFormatError
@@ -76,3 +77,36 @@ def test_make_batch_scale_keeps_kinematics_consistent(tmp_path):
     assert ratio[near].std() > 0.01  # the scenes got different factors
     with pytest.raises(ConfigError, match="max_scale"):
         Augmentation(max_scale=0.5)
+
+
+def test_jitter_around_ego_moves_the_world_rigidly_and_keeps_the_ego():
+    from stopnet.scene import HEADING, VX, VY, X, Y
+    from stopnet.train_data import jitter_around_ego
+
+    s = make_scene(3)
+    e = s.ego_index
+    j = jitter_around_ego(s, (0.5, -0.3), np.pi / 2)
+    np.testing.assert_array_equal(j.agent_history[e], s.agent_history[e])
+    np.testing.assert_array_equal(j.agent_future[e], s.agent_future[e])
+    other = int(np.flatnonzero(~s.agent_is_ego & s.current_valid)[0])
+    x, y = s.agent_history[other, -1, [X, Y]]
+    np.testing.assert_allclose(j.agent_history[other, -1, [X, Y]], [-(y - 0.3), x + 0.5], atol=1e-4)  # R(90) (p + d)
+    np.testing.assert_allclose(
+        j.agent_history[other, -1, [VX, VY]],
+        [-s.agent_history[other, -1, VY], s.agent_history[other, -1, VX]],
+        atol=1e-4,
+    )
+    dh = np.angle(np.exp(1j * (j.agent_history[other, -1, HEADING] - s.agent_history[other, -1, HEADING])))
+    np.testing.assert_allclose(dh, np.pi / 2, atol=1e-5)
+    r = s.road_points[0]
+    np.testing.assert_allclose(j.road_points[0], [-(r[1] - 0.3), r[0] + 0.5], atol=1e-4)
+    assert j.meta == s.meta
+    # In a batch: drawn from the seed (the same seed, the same jitter), off by default.
+    aug = Augmentation(ego_shift_m=1.0, ego_turn_deg=5.0)
+    a, _ = make_batch([s], TINY_DATA, True, aug, (1, 2))
+    b, _ = make_batch([s], TINY_DATA, True, aug, (1, 2))
+    c, _ = make_batch([s], TINY_DATA, True, None, (1, 2))
+    torch.testing.assert_close(a.road_points, b.road_points)
+    assert not torch.equal(a.road_points, c.road_points)
+    with pytest.raises(ConfigError, match="ego_turn_deg"):
+        Augmentation(ego_turn_deg=-1.0)

@@ -67,6 +67,8 @@ def _sharded_sim(directory, shards=4, per_shard=3):
         ({"sources": [{"spec": "dut:x", "weight": 1, "name": "a/b"}]}, "plain name"),
         ({"sources": [{"spec": "dut:x", "weight": 1}, {"spec": "dut:y", "weight": 1}]}, "appear twice"),
         ({"sources": [{"spec": "dut:x", "weight": 1, "colour": 1}]}, "unknown field"),
+        ({"sources": [{"spec": "dut:x", "weight": 1, "pseudo_ego": 1}]}, "pseudo_ego must be true or false"),
+        ({"sources": [{"spec": "sim:x", "weight": 1, "pseudo_ego": True}]}, "pseudo_ego is for logged sources"),
     ],
 )
 def test_malformed_mix_fields_are_config_errors(mix, match):
@@ -208,3 +210,15 @@ def test_real_sources_hold_out_whole_logs(tmp_path, shared_data):
     p = _mix_file(tmp_path, [{"spec": f"av2:{shared_data / 'av2_sample' / 'motion_forecasting'}", "weight": 1}])
     with pytest.raises(ConfigError, match="cannot be split by log"):
         load_dataset(f"mix:{p}", data_preset("small"))
+
+
+def test_pseudo_ego_gives_every_logged_window_an_ego_and_is_recorded(tmp_path, shared_data):
+    dut = {"spec": f"dut:{shared_data / 'dut_vci'}", "weight": 1, "eval_fraction": 0.2}
+    plain = load_dataset(f"mix:{_mix_file(tmp_path, [dut])}", data_preset("small"))
+    marked = load_dataset(f"mix:{_mix_file(tmp_path, [{**dut, 'pseudo_ego': True}], 'p.json')}", data_preset("small"))
+    assert not any(s.meta.has_ego for s in plain.train.parts[0])
+    assert all(s.meta.has_ego and s.agent_is_ego.sum() == 1 for s in marked.train.parts[0] + marked.eval)
+    ego = [s.agent_type[s.ego_index] for s in marked.train.parts[0]]
+    assert ego.count(0) > len(ego) / 2  # a vehicle wherever one is seen throughout (most DUT windows)
+    assert "pseudo_ego" not in plain.identity["sources"][0] and marked.identity["sources"][0]["pseudo_ego"] is True
+    assert [s.meta.scene_id for s in marked.train.parts[0]] == [s.meta.scene_id for s in plain.train.parts[0]]

@@ -21,7 +21,8 @@ one for a valid state:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import hashlib
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -343,3 +344,39 @@ def sliding_scenes(log: Log, config: DataConfig, stride_s: float, min_agents: in
             continue
         out.append(log.scene_at(int(c), config))
     return out
+
+
+def with_pseudo_ego(scene: Scene) -> Scene:
+    """``scene`` (world frame) with one of its agents marked as the ego, when it has none.
+
+    Logs without an ego (DUT, ETH/UCY) would otherwise be centred on the agents' mean position
+    with every agent in the occupancy targets, while every simulated and AV log puts a target-free
+    ego at the origin. Mixed in one run, the two teach a model that the agent at the origin is
+    left out only in some contexts: trained on the ``crowd`` mix, it predicted p ~ 0.99 vehicle
+    occupancy on the closed-loop ego's own path when the scene looked unlike the simulator's
+    (a lone ego, an unfamiliar map), and the planner stopped for it. Marking a pseudo-ego makes
+    every training scene say the same thing, as the simulator does (``envs.sim_dataset`` picks a
+    random background vehicle as each scene's ego).
+
+    The choice mirrors the simulator's: a vehicle observed at every history and future step,
+    else any agent observed at every step, else any agent observed at t = 0; among those, one
+    drawn by a generator seeded from the scene id (the same scene always gets the same ego). A
+    scene that has an ego, or no agent observed at t = 0, is returned unchanged. The chosen id is
+    recorded in ``meta.extra["pseudo_ego_id"]``.
+    """
+    if scene.meta.has_ego:
+        return scene
+    now = scene.current_valid
+    whole = now & scene.agent_history_valid.all(1) & scene.agent_future_valid.all(1)
+    for pool in (whole & (scene.agent_type == int(AgentType.VEHICLE)), whole, now):
+        if pool.any():
+            break
+    else:
+        return scene
+    seed = int.from_bytes(hashlib.sha256(scene.meta.scene_id.encode()).digest()[:8], "little")
+    ego = int(np.random.default_rng(seed).choice(np.flatnonzero(pool)))
+    is_ego = np.zeros(scene.num_agents, bool)
+    is_ego[ego] = True
+    extra = {**scene.meta.extra, "pseudo_ego_id": int(scene.agent_id[ego])}
+    meta = replace(scene.meta, has_ego=True, extra=extra)
+    return scene.replace(agent_is_ego=is_ego, meta=meta).validate()

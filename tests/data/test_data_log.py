@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -137,3 +139,29 @@ def test_validate_rejects_nan_and_bad_indices():
         Log(**{**log.__dict__, "ego_index": 5}).validate()
     with pytest.raises(DataFormatError, match="field valid must be bool"):
         Log(**{**log.__dict__, "valid": log.valid.astype(np.int8)}).validate()
+
+
+def test_pseudo_ego_prefers_a_vehicle_seen_throughout_and_leaves_the_targets():
+    from stopnet.data.log import with_pseudo_ego
+    from stopnet.occupancy import future_occupancy
+    from stopnet.scene import to_scene_frame
+
+    cfg = DataConfig(history_steps=3, history_dt=0.2, future_times=(0.1, 0.3), occupancy_classes=((0, 2), (1,)))
+    s = make_log(ego=None).scene_at(5, cfg)
+    assert not s.meta.has_ego
+    p = with_pseudo_ego(s)
+    assert p.meta.has_ego and p.agent_is_ego.tolist() == [True, False, False]  # the one vehicle
+    assert p.meta.extra["pseudo_ego_id"] == 7
+    assert with_pseudo_ego(s).agent_is_ego.tolist() == p.agent_is_ego.tolist()  # a pure function of the scene
+    framed = to_scene_frame(p)  # centred on it: its centre at the origin, the cyclist 200 m along -y
+    np.testing.assert_allclose(framed.agent_history[0, -1, [X, Y]], 0.0, atol=1e-5)
+    occ = future_occupancy(framed, cfg)
+    assert not occ[0, :, occ.shape[2] // 2, occ.shape[3] // 2].any()  # its own box is not a target
+    with_ego = future_occupancy(framed, dataclasses.replace(cfg, ego_in_occupancy=True))
+    assert with_ego[0, 0, occ.shape[2] // 2, occ.shape[3] // 2]  # it is there at 0.1 s, left out as the ego
+    assert with_pseudo_ego(p) is p  # a scene with an ego keeps it
+    # No vehicle seen at every step: any agent seen at every step; the vehicle seen only late is not one.
+    valid = np.ones((3, 10), bool)
+    valid[0, :4] = False
+    q = with_pseudo_ego(make_log(valid, ego=None).scene_at(5, cfg))
+    assert q.agent_is_ego.tolist()[0] is False and q.agent_is_ego.sum() == 1
