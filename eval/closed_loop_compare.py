@@ -20,17 +20,17 @@ from pathlib import Path
 import numpy as np
 
 from eval.closed_loop_report import config_name
-from eval.closed_loop_stats import ci95
+from eval.closed_loop_stats import METRICS, ci95
 from eval.nuplan_metrics import pair_key
 from stopnet.cli import run_main
 from stopnet.errors import ConfigError, DataFormatError
 from stopnet.scene_io import atomic_write_text
 
-METRICS = {  # column -> per-episode value
-    "collision": lambda e: float(bool(e["collision"])),
-    "success": lambda e: float(bool(e.get("success"))),
-    "progress [m]": lambda e: float(e["progress_m"]),
-    "score": lambda e: None if e.get("score") is None else float(e["score"]),
+COLUMNS = {  # column -> its per-episode value, ``eval.closed_loop_stats.METRICS``
+    "collision": "collision_rate",
+    "success": "success_rate",
+    "progress [m]": "progress_m",
+    "score": "score",
 }
 
 
@@ -63,7 +63,8 @@ def compare(old: dict[tuple, dict], new: dict[tuple, dict]) -> list[dict]:
     for fam in [*families, "all"]:
         ks = [k for k in keys if fam == "all" or (k[0] or "none") == fam]
         row: dict = {"family": fam, "pairs": len(ks)}
-        for name, value in METRICS.items():
+        for name, metric in COLUMNS.items():
+            value = METRICS[metric]
             pairs = [(value(old[k]), value(new[k])) for k in ks]
             pairs = [(a, b) for a, b in pairs if a is not None and b is not None]
             a = np.array([p[0] for p in pairs])
@@ -89,11 +90,11 @@ def _cell(m: dict, digits: int) -> str:
 
 def table(rows: list[dict]) -> str:
     """Markdown: one row per family and "all", each metric as old -> new (diff [95% CI])."""
-    head = "| family | pairs | " + " | ".join(METRICS) + " |"
-    lines = [head, "| --- | ---: |" + " ---: |" * len(METRICS)]
+    head = "| family | pairs | " + " | ".join(COLUMNS) + " |"
+    lines = [head, "| --- | ---: |" + " ---: |" * len(COLUMNS)]
     for r in rows:
         fam = f"**{r['family']}**" if r["family"] == "all" else r["family"]
-        cells = [_cell(r[name], 1 if "progress" in name else 2) for name in METRICS]
+        cells = [_cell(r[name], 1 if "progress" in name else 2) for name in COLUMNS]
         lines.append(f"| {fam} | {r['pairs']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -34,6 +34,8 @@ FAMILY_NONE = "none"  # family_rates key of episodes without a scenario family
 METRICS = {  # pairwise metric -> per-episode value
     "collision_rate": lambda e: float(bool(e["collision"])),
     "score": lambda e: e.get("score"),
+    "success_rate": lambda e: float(bool(e.get("success"))),
+    "progress_m": lambda e: float(e["progress_m"]),
 }
 
 

@@ -181,22 +181,17 @@ def _best_score(path: Path) -> float:
     return float(read_header(path)["meta"]["selection"]["score"])
 
 
-def _restore(path: Path, cfg: ModelConfig, model_type: str) -> Checkpoint:
-    ckpt = load_checkpoint(path, expected_config=cfg)
-    if ckpt.model_type != model_type:
-        raise ConfigError(f"{path}: a {ckpt.model_type!r} run, --model-type asks for {model_type!r}")
-    if ckpt.train_state is None or ckpt.optimizer_state is None:
-        raise ConfigError(f"{path}: has no training state to resume from")
-    return ckpt
-
-
-def _initial_weights(path: Path, cfg: ModelConfig, model_type: str) -> Checkpoint:
-    """The checkpoint ``--init-from`` starts a new run from (weights and anchors; its optimizer is not used)."""
+def _load_for_run(path: Path, cfg: ModelConfig, model_type: str, resume: bool) -> Checkpoint:
+    """The checkpoint a run continues (``resume``: with its training state) or starts from
+    (``--init-from``: its weights and anchors; its optimizer is not used)."""
+    where = str(path) if resume else f"--init-from {path}"
     if not path.is_file():
-        raise ConfigError(f"--init-from {path}: no such checkpoint file")
+        raise ConfigError(f"{where}: no such checkpoint file")
     ckpt = load_checkpoint(path, expected_config=cfg)
     if ckpt.model_type != model_type:
-        raise ConfigError(f"--init-from {path}: a {ckpt.model_type!r} model, --model-type asks for {model_type!r}")
+        raise ConfigError(f"{where}: a {ckpt.model_type!r} run, --model-type asks for {model_type!r}")
+    if resume and (ckpt.train_state is None or ckpt.optimizer_state is None):
+        raise ConfigError(f"{path}: has no training state to resume from")
     return ckpt
 
 
@@ -354,11 +349,11 @@ def train(args: argparse.Namespace) -> dict:
 
     step, ckpt = 0, None
     if resuming:
-        ckpt = _restore(last, cfg, args.model_type)
+        ckpt = _load_for_run(last, cfg, args.model_type, resume=True)
         anchors, step = ckpt.anchors, int(ckpt.train_state["step"])
         meta["resumes"][-1]["step"] = step
     elif args.init_from:
-        init = _initial_weights(Path(args.init_from), cfg, args.model_type)
+        init = _load_for_run(Path(args.init_from), cfg, args.model_type, resume=False)
         anchors = init.anchors
         meta["init_from"] = {
             "path": str(args.init_from),

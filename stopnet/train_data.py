@@ -245,9 +245,8 @@ def jitter_around_ego(scene: Scene, shift_xy: tuple[float, float], turn: float) 
         return scene
     # transform_scene maps p -> R(-h) (p - o): with o = -shift and h = -turn, p -> R(turn) (p + shift).
     moved = transform_scene(scene, (-float(shift_xy[0]), -float(shift_xy[1])), -turn)
-    hist, fut = moved.agent_history.copy(), moved.agent_future.copy()
-    hist[e], fut[e] = scene.agent_history[e], scene.agent_future[e]
-    return moved.replace(agent_history=hist, agent_future=fut, meta=scene.meta)
+    moved.agent_history[e], moved.agent_future[e] = scene.agent_history[e], scene.agent_future[e]  # fresh arrays
+    return moved.replace(meta=scene.meta)
 
 
 def make_batch(
