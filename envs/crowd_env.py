@@ -58,6 +58,9 @@ STEER_RANGE = ContinuousAction.STEERING_RANGE  # (-pi/4, pi/4) [rad]
 PROGRESS_SPEED = 10.0  # [m/s] route progress at this speed earns the full progress reward
 OFF_ROUTE_M = 8.0  # [m] lateral distance from the route that ends the episode
 SHORT_OF_AGENTS = 0.9  # warn at reset when fewer than this share of the requested agents fit on the map
+# ... and at least this many are missing: one or two agents cleared from the ego's start box or
+# between a despawn and its respawn at the end of the warm-up are churn, not a full map.
+SHORT_MIN_MISSING = 3
 
 
 class ActionError(StopNetError):
@@ -273,7 +276,8 @@ class StopNetCrowdEnv(gym.Env):
     def _warn_if_short(self, placed: int) -> None:
         """Warn when the crowd holds clearly fewer agents than requested (the map is full)."""
         requested = self.world_config.agents
-        if self.config["scenario"] is None and placed < SHORT_OF_AGENTS * requested:
+        short = placed < SHORT_OF_AGENTS * requested and requested - placed >= SHORT_MIN_MISSING
+        if self.config["scenario"] is None and short:
             grid = self.background.map.config.grid
             hint = (
                 f"a larger map_grid (at most {MAX_MAP_GRID}) holds more"

@@ -59,6 +59,7 @@ from eval.closed_loop_report import (
 )
 from eval.sweep_runner import import_ray, run_sweep, set_threads
 from planners.sb3_policy import TRUST_PICKLE_HELP
+from planners.scoring import ScoringConfig
 from stopnet.cli import name_list, run_main
 from stopnet.config import DataConfig, data_preset
 from stopnet.errors import CheckpointError, ConfigError
@@ -79,6 +80,24 @@ def _int_list(text: str) -> list[int]:
     if not vals or min(vals) < 0:
         raise argparse.ArgumentTypeError(f"expected non-negative integers, got {text!r}")
     return vals
+
+
+def _scoring_overrides(text: str) -> dict[str, float]:
+    """``KEY=VALUE,...`` -> {ScoringConfig field: value}; the fields are checked by ``ScoringConfig.with_overrides``."""
+    out = {}
+    for part in (p.strip() for p in text.split(",") if p.strip()):
+        key, eq, value = part.partition("=")
+        try:
+            out[key.strip()] = float(value)
+        except ValueError:
+            eq = ""
+        if not eq or not key.strip():
+            raise argparse.ArgumentTypeError(f"expected KEY=NUMBER pairs separated by commas, got {part!r}")
+    try:
+        ScoringConfig().with_overrides(out)  # unknown fields and bad values fail here, before any episode
+    except ConfigError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    return out
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -127,6 +146,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--predictor",
         default=None,
         help="comma list of predictors (stopnet, constant_velocity, oracle, ...); crossed with --planner",
+    )
+    p.add_argument(
+        "--scoring",
+        type=_scoring_overrides,
+        default={},
+        metavar="KEY=VALUE,...",
+        help="ScoringConfig fields of the occupancy and trajectory planners instead of their defaults, e.g. "
+        "occupancy_floor=0.3,occupancy_full=0.7 (planners/scoring.py; recorded in the results' settings)",
     )
     p.add_argument(
         "--model",
@@ -366,6 +393,8 @@ def _settings(args: argparse.Namespace, cfg: DataConfig) -> dict:
         "model": args.model,
         "trajectory_classes": list(args.trajectory_classes),
         "data_config": cfg.to_dict(),
+        # Only when given: results written before the flag existed resume under the defaults.
+        **({"scoring": args.scoring} if args.scoring else {}),
     }
 
 
@@ -478,6 +507,7 @@ def main(argv: list[str] | None = None) -> int:
             rerun=str(args.rerun) if args.rerun and not specs and not episodes else "",
             rerun_steps=args.rerun_steps,
             env_kwargs=env_kwargs,
+            scoring=args.scoring,
             crowd_reaction=args.crowd_reaction,
             suite=args.suite_name,
             family=family,

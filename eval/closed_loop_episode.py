@@ -36,6 +36,7 @@ from eval import nuplan_metrics
 from planners.base import Planner
 from planners.no_prediction import NoPredictionPlanner
 from planners.occupancy_planner import OccupancyPlanner
+from planners.scoring import ScoringConfig
 from planners.trajectory_planner import TrajectoryPlanner
 from stopnet.cli import rss_mb
 from stopnet.config import DataConfig
@@ -52,11 +53,11 @@ CROWD_DEFAULTS = {"jaywalker_share": 0.3, "pedestrian_share": 0.4}
 # Classes the stopnet predictor also renders from its trajectory head (the harness's --trajectory-classes).
 STOPNET_TRAJECTORY_CLASSES = ("pedestrian", "cyclist")
 
-# Planner factories by name: f(data_config) -> Planner. "sb3:PATH" is handled separately.
+# Planner factories by name: f(data_config, scoring) -> Planner. "sb3:PATH" is handled separately.
 PLANNER_FACTORIES = {
-    "occupancy": lambda cfg: OccupancyPlanner(cfg),
-    "trajectory": lambda cfg: TrajectoryPlanner(cfg),
-    "no_prediction": lambda cfg: NoPredictionPlanner(),
+    "occupancy": lambda cfg, scoring: OccupancyPlanner(cfg, scoring),
+    "trajectory": lambda cfg, scoring: TrajectoryPlanner(cfg, scoring),
+    "no_prediction": lambda cfg, scoring: NoPredictionPlanner(),
 }
 
 
@@ -89,6 +90,8 @@ class EpisodeSpec:
         rerun: write a rerun recording of this episode to this path ("" = none).
         rerun_steps: log at most this many steps to the recording.
         env_kwargs: extra StopNetCrowd-v0 keyword arguments.
+        scoring: ``ScoringConfig`` fields the sampling planners use instead of their defaults
+            (``ScoringConfig.with_overrides``), e.g. {"occupancy_floor": 0.3}; {} = the defaults.
     """
 
     planner: str
@@ -111,6 +114,7 @@ class EpisodeSpec:
     rerun: str = ""
     rerun_steps: int = 100
     env_kwargs: dict = field(default_factory=dict)
+    scoring: dict = field(default_factory=dict)
 
     @property
     def key(self) -> tuple:
@@ -153,10 +157,11 @@ def build_predictor(
     return _PREDICTORS[key]
 
 
-def build_planner(name: str, data_config: DataConfig) -> Planner:
+def build_planner(name: str, data_config: DataConfig, scoring: dict | None = None) -> Planner:
+    """Planner ``name`` for ``data_config``; ``scoring``: ScoringConfig overrides of the sampling planners."""
     if name not in PLANNER_FACTORIES:
         raise KeyError(f"unknown planner {name!r}; choose one of {sorted(PLANNER_FACTORIES)} or sb3:PATH")
-    return PLANNER_FACTORIES[name](data_config)
+    return PLANNER_FACTORIES[name](data_config, ScoringConfig().with_overrides(scoring or {}))
 
 
 def env_options(spec: EpisodeSpec, data_config: DataConfig) -> dict:
@@ -258,7 +263,7 @@ def _run(spec: EpisodeSpec) -> dict:
     else:
         policy = None
         env = make_env(spec, cfg)
-        planner = build_planner(spec.planner, cfg)
+        planner = build_planner(spec.planner, cfg, spec.scoring)
         getattr(planner, "reset", lambda: None)()
     u = env.unwrapped
     rec = None

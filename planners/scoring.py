@@ -28,7 +28,7 @@ Dimension letters: M candidates, N candidate steps, S check times, C occupancy c
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 
 import numpy as np
 
@@ -146,6 +146,19 @@ class ScoringConfig:
                 "ScoringConfig needs emergency_horizon > 0, emergency_risk > 0 and emergency_tolerance >= 0, got "
                 f"{self.emergency_horizon}, {self.emergency_risk}, {self.emergency_tolerance}"
             )
+
+    def with_overrides(self, overrides: dict[str, float]) -> ScoringConfig:
+        """A copy with the scalar fields in ``overrides`` replaced; ConfigError naming an unknown or non-scalar field."""
+        scalar = {f.name for f in fields(self) if f.type in ("float", "int")}
+        bad = sorted(set(overrides) - scalar)
+        if bad:
+            raise ConfigError(
+                f"ScoringConfig has no scalar field {', '.join(map(repr, bad))}; choose from {', '.join(sorted(scalar))}"
+            )
+        typed = {k: int(v) if k == "check_stride" else float(v) for k, v in overrides.items()}
+        if "check_stride" in overrides and typed["check_stride"] != overrides["check_stride"]:
+            raise ConfigError(f"ScoringConfig.check_stride must be a whole number, got {overrides['check_stride']}")
+        return replace(self, **typed)
 
     def calibrated(self, occupancy: np.ndarray, weight: float = 1.0) -> np.ndarray:
         """Risk [...] of occupancy probabilities [...] of a class of this ``weight``: weight * soft_threshold(weight * p).

@@ -43,9 +43,9 @@ def test_gymnasium_and_sb3_checkers_pass_without_warnings(mode, predictor):
         warnings.simplefilter("always")
         check_env(env.unwrapped, skip_render_check=False)
         sb3_check_env(env.unwrapped)
-    # SB3's checker resets without a seed; on a rare layout one of the 8 agents finds no free spot
-    # and the env says so (its own warning, not a checker's: seen once in CI, 2026-12-22).
-    assert [str(w.message) for w in caught if "of the agents=8 requested fit" not in str(w.message)] == []
+    # SB3's checker resets without a seed: on 1 layout in 300 only 7 of the 8 agents are there,
+    # which is churn, not a full map (``SHORT_MIN_MISSING``), and must not warn either.
+    assert [str(w.message) for w in caught] == []
     obs, _ = env.reset(seed=1)
     assert env.observation_space.contains(obs)
     if mode != "kinematics":

@@ -120,3 +120,11 @@ def test_record_video_writes_a_file(tmp_path):
     env.close()
     videos = list((tmp_path / "videos").glob("*.mp4"))
     assert len(videos) == 1 and videos[0].stat().st_size > 0
+
+
+def test_one_missing_agent_is_churn_not_a_full_map():
+    # Seed 134 at agents=8 (the one of seeds 0-299): an agent is cleared at the end of the warm-up.
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _, info = gym.make("StopNetCrowd-v0", agents=8).reset(seed=134)
+    assert info["agents"] == 7 and info["agents_requested"] == 8

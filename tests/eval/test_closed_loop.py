@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 
 import pytest
 
@@ -158,7 +159,7 @@ def test_a_crashing_episode_is_reported_and_the_others_kept(tmp_path, monkeypatc
         CrashOnSeed1.seed = spec.seed
         return real_run(spec)
 
-    monkeypatch.setitem(closed_loop_episode.PLANNER_FACTORIES, "crash", lambda cfg: CrashOnSeed1())
+    monkeypatch.setitem(closed_loop_episode.PLANNER_FACTORIES, "crash", lambda cfg, scoring: CrashOnSeed1())
     monkeypatch.setattr(closed_loop_episode, "_run", run_with_seed)
     out = tmp_path / "cl"
     # Two worker processes (fork inherits the patched factory): seed 1 fails, seeds 0 and 2 finish.
@@ -421,3 +422,39 @@ def test_unknown_suite_or_family_fails_before_any_episode(tmp_path, flags, match
     with pytest.raises(ConfigError, match=match):
         closed_loop.main(flags + ["--configs", "no_prediction", "--no-benchmark", "--out", str(tmp_path / "x")])
     assert not (tmp_path / "x" / "results.json").exists()
+
+
+def test_scoring_overrides_reach_the_planner_and_the_settings(tmp_path, monkeypatch):
+    seen = []
+    real = closed_loop_episode.build_planner
+
+    def spy(name, cfg, scoring=None):
+        planner = real(name, cfg, scoring)
+        seen.append(planner.scoring)
+        return planner
+
+    monkeypatch.setattr(closed_loop_episode, "build_planner", spy)
+    out = tmp_path / "cl"
+    flags = ["--configs", "occupancy+constant_velocity", "--episodes", "1", "--out", str(out)]
+    assert closed_loop.main(TINY + flags + ["--scoring", "occupancy_floor=0.2, occupancy_full=0.6"]) == 0
+    assert [(s.occupancy_floor, s.occupancy_full, s.collision) for s in seen] == [(0.2, 0.6, 40.0)]
+    assert _read(out)["settings"]["scoring"] == {"occupancy_floor": 0.2, "occupancy_full": 0.6}
+    with pytest.raises(ConfigError, match="other settings"):  # a resume keeps the run's scoring
+        closed_loop.main(TINY + flags + ["--resume"])
+
+
+@pytest.mark.parametrize(
+    ("value", "match"),
+    [
+        ("occupancy_flor=0.3", r"no scalar field 'occupancy_flor'; choose from .*occupancy_floor"),
+        ("class_weights=2", "no scalar field 'class_weights'"),
+        ("occupancy_floor=0.95", "occupancy_floor < occupancy_full"),
+        ("occupancy_floor", "KEY=NUMBER"),
+        ("check_stride=1.5", "whole number"),
+    ],
+)
+def test_bad_scoring_overrides_are_named(tmp_path, capsys, value, match):
+    with pytest.raises(SystemExit):
+        closed_loop.main(TINY + ["--scoring", value, "--out", str(tmp_path / "cl")])
+    assert re.search(match, capsys.readouterr().err)
+    assert not (tmp_path / "cl").exists()
