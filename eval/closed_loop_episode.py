@@ -258,7 +258,8 @@ def _run(spec: EpisodeSpec) -> dict:
         policy = SB3Policy.load(spec.planner[4:], device=spec.device, trust_pickle=spec.trust_pickle)
         from eval.sb3_actions import wrap_actions
 
-        env = wrap_actions(make_env(spec, cfg, observation=policy.observation, predictor=predictor), policy.action, cfg)
+        env = make_env(spec, cfg, observation=policy.observation, predictor=predictor)
+        env = wrap_actions(env, policy.action, cfg, policy.planner_scoring)
         planner = None
     else:
         policy = None

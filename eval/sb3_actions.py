@@ -27,6 +27,7 @@ from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from envs.crowd_env import StopNetCrowdEnv
 from envs.vector import BatchedPrediction
 from planners.action_modes import ACTION_MODES, MetaActionDriver, PickDriver, ResidualDriver, action_space
+from planners.scoring import ScoringConfig
 from stopnet.config import DataConfig
 from stopnet.errors import ConfigError
 
@@ -35,8 +36,8 @@ class PolicyActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """The env with the action space of ``mode`` ("meta", "pick" or "residual"); recorded in ``env.spec``, so
     ``gymnasium.make(env.spec)`` rebuilds it."""
 
-    def __init__(self, env: gym.Env, mode: str, data_config: DataConfig) -> None:
-        gym.utils.RecordConstructorArgs.__init__(self, mode=mode, data_config=data_config)
+    def __init__(self, env: gym.Env, mode: str, data_config: DataConfig, scoring: ScoringConfig | None = None) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, mode=mode, data_config=data_config, scoring=scoring)
         super().__init__(env)
         if mode == "meta":
             self.driver: MetaActionDriver | PickDriver | ResidualDriver = MetaActionDriver()
@@ -45,7 +46,7 @@ class PolicyActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         elif mode == "residual":
             if env.unwrapped.observation_mode != "predicted_occupancy":
                 raise ConfigError("the residual action mode needs observation='predicted_occupancy' (it plans on it)")
-            self.driver = ResidualDriver(data_config)
+            self.driver = ResidualDriver(data_config, scoring=scoring)
         else:
             raise ConfigError(f"PolicyActionWrapper: action mode {mode!r} is not meta, pick or residual")
         self.mode = mode
@@ -76,11 +77,14 @@ class PolicyActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return obs, reward, terminated, truncated, info
 
 
-def wrap_actions(env: gym.Env, mode: str, data_config: DataConfig) -> gym.Env:
-    """``env`` in action mode ``mode`` (``planners.action_modes.ACTION_MODES``); ConfigError for others."""
+def wrap_actions(env: gym.Env, mode: str, data_config: DataConfig, scoring: ScoringConfig | None = None) -> gym.Env:
+    """``env`` in action mode ``mode`` (``planners.action_modes.ACTION_MODES``); ConfigError for others.
+
+    ``scoring``: the residual mode's occupancy planner (a policy's ``SB3Policy.planner_scoring``).
+    """
     if mode not in ACTION_MODES:
         raise ConfigError(f"unknown action mode {mode!r}; choose one of {ACTION_MODES}")
-    return env if mode == "continuous" else PolicyActionWrapper(env, mode, data_config)
+    return env if mode == "continuous" else PolicyActionWrapper(env, mode, data_config, scoring)
 
 
 class RouteInInfo(gym.Wrapper):
@@ -105,11 +109,11 @@ class BatchedResidual(VecEnvWrapper):
     ``last_controls[i]`` is env i's physical (acceleration [m/s^2], steering [rad]); ``infos[i]["control"]`` too.
     """
 
-    def __init__(self, venv: BatchedPrediction, data_config: DataConfig) -> None:
+    def __init__(self, venv: BatchedPrediction, data_config: DataConfig, scoring: ScoringConfig | None = None) -> None:
         if not isinstance(venv, BatchedPrediction):
             raise ConfigError("BatchedResidual wraps the VecEnv of envs.vector.make_vec_env (a BatchedPrediction)")
         super().__init__(venv, action_space=action_space("residual"))
-        self.drivers = [ResidualDriver(data_config) for _ in range(venv.num_envs)]
+        self.drivers = [ResidualDriver(data_config, scoring=scoring) for _ in range(venv.num_envs)]
         self._obs: np.ndarray | None = None
         self._routes: list[np.ndarray] = []
         self.last_controls: list[tuple[float, float]] = []
@@ -171,6 +175,6 @@ def vec_env_wrapper(mode: str, data_config: DataConfig) -> Callable[[gym.Env], g
     return RouteInInfo if mode == "residual" else _InEnv(mode, data_config)
 
 
-def wrap_vec_actions(venv: VecEnv, mode: str, data_config: DataConfig) -> VecEnv:
+def wrap_vec_actions(venv: VecEnv, mode: str, data_config: DataConfig, scoring: ScoringConfig | None = None) -> VecEnv:
     """The batched ``venv`` (its envs wrapped by ``vec_env_wrapper(mode, ...)``) in action mode ``mode``."""
-    return BatchedResidual(venv, data_config) if mode == "residual" else venv
+    return BatchedResidual(venv, data_config, scoring) if mode == "residual" else venv

@@ -69,6 +69,7 @@ from eval.sb3_checkpoint import CHECKPOINT, EPISODE_FIELDS
 from planners.action_modes import ACTION_MODES, action_space
 from planners.features import OccupancyExtractor, pool_image, pooled_shape
 from planners.sb3_policy import algorithms, bundle_policy, bundle_target, save_policy
+from planners.scoring import SCORING_UNRECORDED, ScoringConfig
 from stopnet.cli import float_in, int_in, int_list, name_list, positive_float, positive_int, run_main, seed_int
 from stopnet.config import DataConfig, data_preset
 from stopnet.errors import ConfigError
@@ -273,7 +274,7 @@ def make_env(args: argparse.Namespace):
     vec = args.vec if args.n_envs > 1 else "dummy"
     wrap = vec_env_wrapper(args.action, data_config)
     venv = make_vec_env(args.n_envs, vec, predictor, env_kwargs, wrap=wrap, schedule=schedule_of(args))
-    venv = wrap_vec_actions(venv, args.action, data_config)
+    venv = wrap_vec_actions(venv, args.action, data_config, planner_scoring(args))
     env = PooledObservation(venv, args.obs_pool) if args.obs_pool > 1 else venv
     return env, data_config
 
@@ -383,6 +384,7 @@ def prepare_out(args: argparse.Namespace, argv: list[str]) -> tuple[argparse.Nam
         may_change = {k: v for k, v in vars(args).items() if k in given and k in RESUME_MAY_CHANGE}
         merged = {**vars(args), **stored, **may_change}  # flags newer than the run: their defaults
         merged.update(out=out, resume=True, overwrite=False)
+        merged.setdefault("planner_scoring", dict(SCORING_UNRECORDED))  # a run begun before it was recorded
         for k in ("cnn_channels", "trajectory_classes"):
             merged[k] = tuple(merged[k])
         return argparse.Namespace(**merged), (tensors, header)
@@ -398,7 +400,13 @@ def prepare_out(args: argparse.Namespace, argv: list[str]) -> tuple[argparse.Nam
                 shutil.rmtree(target)
             elif target.exists():
                 target.unlink()
+    args.planner_scoring = ScoringConfig().scalars()  # recorded in the checkpoint: a resume keeps it
     return args, None
+
+
+def planner_scoring(args: argparse.Namespace) -> ScoringConfig:
+    """The residual mode's occupancy planner: the run's recorded scoring (``prepare_out``), else the defaults."""
+    return ScoringConfig().with_overrides(vars(args).get("planner_scoring", {}))
 
 
 def train_config(args: argparse.Namespace, model, data_config: DataConfig, sessions: list[dict]) -> dict:
@@ -412,6 +420,7 @@ def train_config(args: argparse.Namespace, model, data_config: DataConfig, sessi
         "interrupted": bool(sessions and sessions[-1]["interrupted"]),
         "observation": "predicted_occupancy",
         "action": args.action,
+        "planner_scoring": planner_scoring(args).scalars(),  # the residual mode's occupancy planner
         "predictor": args.predictor,
         "model": args.model if args.predictor == "stopnet" else None,
         "seed": args.seed,

@@ -38,6 +38,7 @@ from planners.base import EgoState, Plan, default_route, ego_state
 from planners.candidates import CandidateConfig, RoutePath, generate_candidates, local_route
 from planners.control import ControllerConfig, TrackingController
 from planners.occupancy_planner import OccupancyPlanner
+from planners.scoring import ScoringConfig
 from stopnet.config import DataConfig
 from stopnet.errors import ConfigError
 from stopnet.prediction import Prediction
@@ -222,10 +223,12 @@ def observed_occupancy(observation: np.ndarray, data_config: DataConfig) -> np.n
 class ResidualDriver:
     """(residual action, observation) -> the occupancy planner's control plus the scaled residual."""
 
-    def __init__(self, data_config: DataConfig, config: ResidualConfig | None = None) -> None:
+    def __init__(
+        self, data_config: DataConfig, config: ResidualConfig | None = None, scoring: ScoringConfig | None = None
+    ) -> None:
         self.data_config = data_config
         self.config = config or ResidualConfig()
-        self.planner = OccupancyPlanner(data_config)
+        self.planner = OccupancyPlanner(data_config, scoring)
         self.last_plan: Plan | None = None
 
     def reset(self) -> None:

@@ -37,6 +37,7 @@ import torch
 from gymnasium import spaces
 from torch import nn
 
+from planners.scoring import SCORING_UNRECORDED, ScoringConfig
 from stopnet.checkpoint import load_tensors, save_tensors
 from stopnet.config import DataConfig
 from stopnet.errors import CheckpointError, ConfigError
@@ -300,6 +301,11 @@ class SB3Policy:
     def action(self) -> str:
         """The env action mode it was trained on (``envs.actions``)."""
         return self.config.get("action", "continuous")
+
+    @property
+    def planner_scoring(self) -> ScoringConfig:
+        """The scoring of the occupancy planner its action mode drives (``residual``), as it was in training."""
+        return ScoringConfig().with_overrides(self.config.get("planner_scoring", SCORING_UNRECORDED))
 
     @classmethod
     def load(cls, path: str | Path, device: str = "cpu", trust_pickle: bool = False) -> SB3Policy:

@@ -147,6 +147,10 @@ class ScoringConfig:
                 f"{self.emergency_horizon}, {self.emergency_risk}, {self.emergency_tolerance}"
             )
 
+    def scalars(self) -> dict[str, float]:
+        """Every scalar field by name (what an SB3 policy records of the planner it was trained on)."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.type in ("float", "int")}
+
     def with_overrides(self, overrides: dict[str, float]) -> ScoringConfig:
         """A copy with the scalar fields in ``overrides`` replaced; ConfigError naming an unknown or non-scalar field."""
         scalar = {f.name for f in fields(self) if f.type in ("float", "int")}
@@ -177,6 +181,11 @@ class ScoringConfig:
         return np.array(
             [self.class_weights.get(n, self.default_class_weight) for n in data_config.occupancy_class_names]
         )
+
+
+# The planner every SB3 policy whose policy.json records no ``planner_scoring`` was trained on: the
+# defaults before the soft threshold was recalibrated for the fine-tuned ``crowd`` model (docs/closed_loop.md).
+SCORING_UNRECORDED = {"occupancy_floor": 0.5, "occupancy_full": 0.9}
 
 
 class CandidatePlanner:

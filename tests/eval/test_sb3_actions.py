@@ -14,6 +14,7 @@ from envs.vector import make_vec_env
 from eval.sb3_actions import BatchedResidual, vec_env_wrapper, wrap_actions, wrap_vec_actions
 from planners.action_modes import ACTION_MODES, action_space, observed_occupancy
 from planners.occupancy_planner import OccupancyPlanner
+from planners.scoring import ScoringConfig
 from stopnet.errors import ConfigError
 from stopnet.prediction import Prediction, make_predictor
 
@@ -107,3 +108,17 @@ def test_gymnasium_check_env_passes_in_every_action_mode(mode):
         warnings.simplefilter("always")
         check_env(env, skip_render_check=True)
     assert [str(w.message) for w in caught if "wrapped" not in str(w.message)] == []
+
+
+def test_the_residual_drivers_plan_with_the_scoring_they_are_given():
+    register_envs()
+    pred = make_predictor("constant_velocity")
+    strict = ScoringConfig(occupancy_floor=0.1, occupancy_full=0.3)
+    venv = make_vec_env(
+        2, "dummy", pred, dict(KW, data_config=pred.data_config), wrap=vec_env_wrapper("residual", pred.data_config)
+    )
+    batched = wrap_vec_actions(venv, "residual", pred.data_config, strict)
+    assert [d.planner.scoring for d in batched.drivers] == [strict, strict]
+    single = wrap_actions(_single(pred), "residual", pred.data_config, strict)
+    assert single.driver.planner.scoring == strict
+    assert wrap_actions(_single(pred), "residual", pred.data_config).driver.planner.scoring == ScoringConfig()

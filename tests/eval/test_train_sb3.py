@@ -1,6 +1,7 @@
 """eval.train_sb3: a 64-step PPO run writes a safe policy that SB3Policy loads and the closed-loop harness drives."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -9,6 +10,7 @@ import torch
 from envs.scenarios import SUITES
 from eval import closed_loop, train_sb3
 from planners.sb3_policy import ObservationPolicy, SB3Policy
+from planners.scoring import ScoringConfig
 from stopnet.errors import CheckpointError, ConfigError
 
 
@@ -188,8 +190,18 @@ def test_residual_trains_on_batched_envs(tmp_path):
     """--action residual --n-envs 2: it plans on the batch observation (eval.sb3_actions.BatchedResidual)."""
     run = tmp_path / "sb3"
     assert train_sb3.main([*SMALL, "--action", "residual", "--n-envs", "2", "--vec", "dummy", "--out", str(run)]) == 0
-    cfg = SB3Policy.load(run).config
+    policy = SB3Policy.load(run)
+    cfg = policy.config
     assert cfg["action"] == "residual" and cfg["n_envs"] == 2 and cfg["timesteps_done"] >= 8
+    # The planner it adjusts is recorded, so the harness rebuilds that one whatever the defaults become.
+    assert cfg["planner_scoring"] == ScoringConfig().scalars() and policy.planner_scoring == ScoringConfig()
+
+
+def test_a_policy_that_records_no_planner_scoring_gets_the_one_it_was_trained_on():
+    legacy = SB3Policy(None, {"action": "residual"}).planner_scoring
+    assert (legacy.occupancy_floor, legacy.occupancy_full) == (0.5, 0.9)
+    recorded = SB3Policy(None, {"planner_scoring": {**ScoringConfig().scalars(), "occupancy_floor": 0.1}})
+    assert recorded.planner_scoring == replace(ScoringConfig(), occupancy_floor=0.1)
 
 
 def test_vec_and_pool_options_are_checked(tmp_path, capsys):
@@ -220,6 +232,7 @@ def test_a_resumed_run_ends_exactly_where_an_uninterrupted_one_does(tmp_path):
     cb, run = load_tensors(b / "checkpoint.safetensors", "stopnet-sb3-run-v1")
     assert all(torch.equal(ca[k], cb[k]) for k in ca if k.startswith("optim/"))  # and the same Adam state
     assert run["counters"]["num_timesteps"] == 64 and run["env_episodes"] == [4]
+    assert run["args"]["planner_scoring"] == ScoringConfig().scalars()  # a resume plans as the run began
     doc = json.loads((b / "train.json").read_text())
     assert [(s["timesteps_from"], s["timesteps_to"]) for s in doc["sessions"]] == [(0, 32), (32, 64)]
     assert doc["sessions"][1]["command"].endswith("--resume --timesteps 64 --eval-episodes 0")
