@@ -5,20 +5,28 @@ on others (AVX2 only: hundreds of times slower). ``fast_path_dtype()`` picks bf1
 reports bf16 instructions (``/proc/cpuinfo``; where it cannot be read, the probe alone decides) and a
 short GEMM probe measures bf16 at least ``BF16_MIN_SPEEDUP`` times faster than fp32;
 ``hardware_record()`` is what every benchmark JSON stores under ``hardware``.
+
+``$STOPNET_FAST_DTYPE`` (``auto``, the default, ``fp32`` or ``bf16``) pins the choice, e.g. to
+reproduce on a bf16-native CPU a closed-loop row run where the fast path was fp32 (bf16 logits move
+some occupancy cells across the planner's soft threshold, so episodes can differ).
 """
 
 from __future__ import annotations
 
 import functools
+import os
 import platform
 import time
 from pathlib import Path
 
 import torch
 
+from stopnet.errors import ConfigError
+
 BF16_MIN_SPEEDUP = 1.5  # bf16 GEMM / fp32 GEMM throughput needed to run the fast path in bf16
 PROBE_BUDGET_S = 0.05  # [s] one probe GEMM grows until it takes about this long
 _BF16_FLAGS = ("amx_bf16", "avx512_bf16")
+DTYPE_ENV = "STOPNET_FAST_DTYPE"
 
 
 @functools.cache
@@ -85,7 +93,16 @@ def bf16_is_fast() -> bool:
 
 
 def fast_path_dtype() -> torch.dtype | None:
-    """The fast path's dense dtype on this CPU: ``torch.bfloat16`` where bf16 is fast, else None (fp32)."""
+    """The fast path's dense dtype: ``torch.bfloat16`` where bf16 is fast on this CPU, else None (fp32).
+
+    ``$STOPNET_FAST_DTYPE`` = ``fp32`` / ``bf16`` overrides the measurement (``auto`` or unset: measure);
+    ConfigError for any other value.
+    """
+    pinned = os.environ.get(DTYPE_ENV, "auto").strip().lower()
+    if pinned not in ("auto", "fp32", "bf16"):
+        raise ConfigError(f"${DTYPE_ENV}={os.environ[DTYPE_ENV]!r}: choose auto, fp32 or bf16")
+    if pinned != "auto":
+        return torch.bfloat16 if pinned == "bf16" else None
     return torch.bfloat16 if bf16_is_fast() else None
 
 
@@ -105,4 +122,7 @@ def hardware_record() -> dict:
         **peaks,
         "bf16_min_speedup": BF16_MIN_SPEEDUP,
         "fast_path_dtype": dtype_name(fast_path_dtype()),
+        "fast_path_dtype_from": DTYPE_ENV
+        if os.environ.get(DTYPE_ENV, "auto").strip().lower() != "auto"
+        else "measured",
     }

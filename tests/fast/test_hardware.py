@@ -11,6 +11,7 @@ import torch
 import stopnet.fast.hardware as hardware
 from stopnet.batch import collate_scenes
 from stopnet.fast import hardware_record, optimize_for_inference
+from stopnet.errors import ConfigError
 from stopnet.fast.model import InferenceStopNet
 
 
@@ -40,6 +41,24 @@ def test_no_bf16_instructions_means_fp32_whatever_a_probe_says(peaks, monkeypatc
     assert hardware.fast_path_dtype() is None
     monkeypatch.setattr(hardware, "bf16_cpu_flags", lambda: None)  # flags unknown: the probe decides
     assert hardware.fast_path_dtype() is torch.bfloat16
+
+
+def test_environment_pins_the_dtype(peaks, monkeypatch):
+    peaks(100.0, 400.0)
+    monkeypatch.setenv("STOPNET_FAST_DTYPE", "fp32")
+    assert hardware.fast_path_dtype() is None
+    assert (
+        hardware_record()["fast_path_dtype"] == "fp32"
+        and hardware_record()["fast_path_dtype_from"] == "STOPNET_FAST_DTYPE"
+    )
+    peaks(106.0, 0.28)
+    monkeypatch.setenv("STOPNET_FAST_DTYPE", "BF16")
+    assert hardware.fast_path_dtype() is torch.bfloat16
+    monkeypatch.setenv("STOPNET_FAST_DTYPE", "auto")
+    assert hardware.fast_path_dtype() is None and hardware_record()["fast_path_dtype_from"] == "measured"
+    monkeypatch.setenv("STOPNET_FAST_DTYPE", "fp16")
+    with pytest.raises(ConfigError, match=r"STOPNET_FAST_DTYPE='fp16': choose auto, fp32 or bf16"):
+        hardware.fast_path_dtype()
 
 
 def test_auto_dtype_follows_the_measurement(peaks, model_maker):
