@@ -10,8 +10,8 @@ import torch
 
 import stopnet.fast.hardware as hardware
 from stopnet.batch import collate_scenes
-from stopnet.fast import hardware_record, optimize_for_inference
 from stopnet.errors import ConfigError
+from stopnet.fast import hardware_record, optimize_for_inference
 from stopnet.fast.model import InferenceStopNet
 
 
