@@ -51,9 +51,13 @@ class PillarEncoder(nn.Module):
     def forward(self, points: PointSet) -> torch.Tensor:
         """PointSet -> pillar features [B, C, M, N] (row M along +y, column N along +x)."""
         B, S, C = points.batch_size, self.grid.size, self.linear.out_features
-        out = torch.zeros(B * S * S, C, device=points.xy.device)
-        if points.xy.shape[0] > 0:
+        if points.xy.shape[0] == 0:
+            out = torch.zeros(B * S * S, C, device=points.xy.device)
+        else:
             aug, key = self.augment(points)
             x = torch.relu(self.norm(self.linear(torch.cat([points.features, aug], -1))))  # [P, C]
-            out = out.scatter_reduce(0, key[:, None].expand(-1, C), x, reduce="amax", include_self=False)
+            # In x's dtype: under bf16 autocast the linear layer's output is bf16, and scatter needs one dtype.
+            out = x.new_zeros(B * S * S, C).scatter_reduce(
+                0, key[:, None].expand(-1, C), x, reduce="amax", include_self=False
+            )
         return out.reshape(B, S, S, C).permute(0, 3, 1, 2)  # [B, C, M, N]

@@ -60,3 +60,15 @@ def test_empty_input_gives_zero_map():
         torch.zeros(0, 2), torch.zeros(0, 3), torch.zeros(0, dtype=torch.long), torch.zeros(2, dtype=torch.long), 2
     )
     assert torch.equal(enc(pts), torch.zeros(2, 4, 4, 4))
+
+
+def test_bf16_autocast_scatters_in_the_linear_layers_dtype():
+    # Training under bf16 autocast (--precision auto on AMX / AVX512-BF16 CPUs): the point features
+    # come out of the linear layer in bf16, and the pillar map must take them.
+    torch.manual_seed(1)
+    enc = PillarEncoder(3, 4, Grid(4, 8.0))
+    pts = _points([[0.5, 0.5], [1.5, 0.5], [-3.0, -3.0]], [0, 0, 1])
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = enc(pts)
+    assert out.dtype == torch.bfloat16 and out.shape == (2, 4, 4, 4)
+    torch.testing.assert_close(out.float(), enc(pts), atol=0.05, rtol=0.02)
