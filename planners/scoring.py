@@ -155,8 +155,8 @@ class ScoringConfig:
 
     def with_overrides(self, overrides: dict[str, float]) -> ScoringConfig:
         """A copy with the scalar fields in ``overrides`` replaced; ConfigError naming an unknown or non-scalar field."""
-        scalar = {f.name for f in fields(self) if f.type in ("float", "int")}
-        bad = sorted(set(overrides) - scalar)
+        scalar = self.scalars()
+        bad = sorted(set(overrides) - set(scalar))
         if bad:
             raise ConfigError(
                 f"ScoringConfig has no scalar field {', '.join(map(repr, bad))}; choose from {', '.join(sorted(scalar))}"

@@ -92,15 +92,20 @@ def bf16_is_fast() -> bool:
     return peaks["bf16_gflops_per_s"] >= BF16_MIN_SPEEDUP * peaks["fp32_gflops_per_s"]
 
 
-def fast_path_dtype() -> torch.dtype | None:
-    """The fast path's dense dtype: ``torch.bfloat16`` where bf16 is fast on this CPU, else None (fp32).
-
-    ``$STOPNET_FAST_DTYPE`` = ``fp32`` / ``bf16`` overrides the measurement (``auto`` or unset: measure);
-    ConfigError for any other value.
-    """
+def pinned_dtype() -> str:
+    """``$STOPNET_FAST_DTYPE``: "auto" (unset: measure), "fp32" or "bf16"; ConfigError for any other value."""
     pinned = os.environ.get(DTYPE_ENV, "auto").strip().lower()
     if pinned not in ("auto", "fp32", "bf16"):
         raise ConfigError(f"${DTYPE_ENV}={os.environ[DTYPE_ENV]!r}: choose auto, fp32 or bf16")
+    return pinned
+
+
+def fast_path_dtype() -> torch.dtype | None:
+    """The fast path's dense dtype: ``torch.bfloat16`` where bf16 is fast on this CPU, else None (fp32).
+
+    ``$STOPNET_FAST_DTYPE`` = ``fp32`` / ``bf16`` overrides the measurement (``pinned_dtype``).
+    """
+    pinned = pinned_dtype()
     if pinned != "auto":
         return torch.bfloat16 if pinned == "bf16" else None
     return torch.bfloat16 if bf16_is_fast() else None
@@ -122,7 +127,5 @@ def hardware_record() -> dict:
         **peaks,
         "bf16_min_speedup": BF16_MIN_SPEEDUP,
         "fast_path_dtype": dtype_name(fast_path_dtype()),
-        "fast_path_dtype_from": DTYPE_ENV
-        if os.environ.get(DTYPE_ENV, "auto").strip().lower() != "auto"
-        else "measured",
+        "fast_path_dtype_from": "measured" if pinned_dtype() == "auto" else DTYPE_ENV,
     }
