@@ -23,8 +23,8 @@ from stopnet.model.occupancy_head import OccupancyHead
 class FastOccupancyHead(nn.Module):
     """``OccupancyHead(cat([features, occ_now]))`` -> float32 logits [B, C, T, H, W].
 
-    On the CPU the logits are a view of the per-step 1 x 1 conv's output in the convs' memory format
-    (channels_last: [B, H, W, T, C] in memory).
+    On the CPU the logits are a view of [B, T, C, H, W] memory: the per-step 1 x 1 conv is a matmul
+    that writes whole planes (``_per_step``).
 
     Args:
         head: the eval-mode head, BatchNorms folded (``fold_batchnorm``).
@@ -55,7 +55,7 @@ class FastOccupancyHead(nn.Module):
         """Features [B, D, H, W] and the current occupancy (bool [B, C, H, W]) -> logits [B, C, T, H, W]."""
         if self.reference_only or not kernels_run_on(features):
             return self.reference(torch.cat([features, occ_now.to(features.dtype)], 1)).float()
-        first, head = self.first, self.reference
+        first = self.first
         h = conv2d_relu(features, first, self.w_features, first.bias, relu=False, packed=self.packed)
         B, hidden, H, W = h.shape
         kernel_threads()
@@ -70,8 +70,21 @@ class FastOccupancyHead(nn.Module):
             hidden,
         )
         h = conv2d_relu(h, self.second, packed=self.packed)  # [B, hidden, H, W]
-        logits = conv2d_relu(h, head.per_step, relu=False, packed=self.packed).float()  # [B, T * C, H, W]
-        return logits.view(B, head.future_steps, head.num_classes, H, W).transpose(1, 2)  # a view
+        return self._per_step(h)
+
+    def _per_step(self, h: torch.Tensor) -> torch.Tensor:
+        """The per-step 1 x 1 conv as one matmul per scene that writes channels-first: h [B, hidden, H, W]
+        -> float32 logits [B, C, T, H, W], a view of [B, T, C, H, W] memory (whole H x W planes).
+
+        A conv would write channels_last, and the sigmoid and copy after it would then stride over the
+        T * C channels: conv, sigmoid and copy of 8 scenes at 100 x 100 took 16 ms, the matmul and the
+        same sigmoid and copy 6 ms (bf16; 10 ms in fp32; AMD EPYC with AVX512-BF16, one thread)."""
+        head = self.reference
+        B, hidden, H, W = h.shape
+        x = h.permute(0, 2, 3, 1).reshape(B, H * W, hidden)  # channels_last: a view
+        weight = head.per_step.weight.view(-1, hidden)  # [T * C, hidden]
+        logits = torch.matmul(weight, x.transpose(1, 2)).float().add_(head.per_step.bias.float()[:, None])
+        return logits.view(B, head.future_steps, head.num_classes, H, W).transpose(1, 2)
 
 
 # ---------------------------------------------------------------------- kernel

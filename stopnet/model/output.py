@@ -17,9 +17,8 @@ class ModelOutput:
 
     Attributes:
         occupancy_logits: [B, C, T, H, W] per-class occupancy logits, or None (trajectory-only models);
-            a strided view in whatever memory layout the heads computed ([B, T, C, H, W] for the
-            trained model, [B, H, W, T, C] for its channels-last inference path): ``.contiguous()``
-            where a consumer needs one.
+            a strided view of [B, T, C, H, W] memory (the per-step channels as the heads compute
+            them): ``.contiguous()`` where a consumer needs one.
         anchor_logits: [B, A, K] mode logits, or None (occupancy-only models).
         trajectories: [B, A, K, T, 2] waypoints in the scene frame [m] (anchor + delta, rotated and
             translated from the agent frame), or None.
