@@ -36,6 +36,7 @@ score with 95% intervals). Evaluate it further with
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import logging
 import shutil
@@ -186,8 +187,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--vec",
         choices=VEC_KINDS,
-        default="subproc",
-        help="with --n-envs > 1: subproc (each env in its own process; default) or dummy (all in this process)",
+        default="workers",
+        help="with --n-envs > 1: workers (the envs split over --workers processes, each predicting its own "
+        "batch; default), subproc (each env in its own process, one batch predicted here) or dummy (all in "
+        "this process); envs.vector",
+    )
+    p.add_argument(
+        "--workers",
+        type=positive_int,
+        default=None,
+        help="processes of --vec workers (default: the CPUs, at most --n-envs)",
     )
     p.add_argument(
         "--n-steps",
@@ -266,15 +275,25 @@ def make_env(args: argparse.Namespace):
 
     stopnet = args.predictor == "stopnet"
     classes = tuple(args.trajectory_classes) if stopnet else ()
-    predictor = build_predictor(
-        args.predictor, None if stopnet else data_preset("small"), args.model, args.device, classes
+    # A picklable recipe: with --vec workers every worker builds its own predictor from it.
+    make_predictor = functools.partial(
+        build_predictor, args.predictor, None if stopnet else data_preset("small"), args.model, args.device, classes
     )
-    data_config = predictor.data_config
+    data_config = make_predictor().data_config
     env_kwargs = env_options(episode_template(args, data_config), data_config)  # family: the schedule's
     vec = args.vec if args.n_envs > 1 else "dummy"
-    wrap = vec_env_wrapper(args.action, data_config)
-    venv = make_vec_env(args.n_envs, vec, predictor, env_kwargs, wrap=wrap, schedule=schedule_of(args))
-    venv = wrap_vec_actions(venv, args.action, data_config, planner_scoring(args))
+    venv = make_vec_env(
+        args.n_envs,
+        vec,
+        make_predictor,
+        env_kwargs,
+        wrap=vec_env_wrapper(args.action, data_config),
+        schedule=schedule_of(args),
+        wrap_vec=functools.partial(
+            wrap_vec_actions, mode=args.action, data_config=data_config, scoring=planner_scoring(args)
+        ),
+        workers=args.workers if vec == "workers" else None,
+    )
     env = PooledObservation(venv, args.obs_pool) if args.obs_pool > 1 else venv
     return env, data_config
 
@@ -342,6 +361,7 @@ OUTPUTS = ("policy.safetensors", "policy.json", CHECKPOINT, "checkpoint.json", "
 # Flags a --resume may change; any other flag given must equal the run's.
 RESUME_MAY_CHANGE = {"out", "resume", "overwrite", "timesteps", "save_every", "no_progress", "eval_episodes", "device"}
 RESUME_MAY_CHANGE |= {"export", "overwrite_export"}
+RESUME_MAY_CHANGE |= {"vec", "workers"}  # where the envs run, not what they run
 
 
 def _args_json(args: argparse.Namespace) -> dict:
@@ -438,6 +458,7 @@ def train_config(args: argparse.Namespace, model, data_config: DataConfig, sessi
         "obs_pool": args.obs_pool,
         "n_envs": args.n_envs,
         "vec": args.vec if args.n_envs > 1 else "dummy",
+        "workers": args.workers if args.n_envs > 1 and args.vec == "workers" else None,
         "n_steps": args.n_steps,
         "n_epochs": args.n_epochs,
         "env_steps_per_s": sessions[-1]["env_steps_per_s"] if sessions else None,  # of the last command

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import functools
+
 import gymnasium as gym
 import numpy as np
 import pytest
 
+from envs.crowd_env import ActionError
 from envs.registration import register_envs
-from envs.vector import make_vec_env
+from envs.vector import make_vec_env, prediction_totals
 from stopnet.errors import ConfigError
 from stopnet.prediction import make_predictor
 
@@ -93,3 +96,47 @@ def test_bad_arguments():
         make_vec_env(2, "ray", pred, {})
     with pytest.raises(ConfigError, match="sets \\['observation'\\] itself"):
         make_vec_env(2, "dummy", pred, {"observation": "occupancy"})
+    with pytest.raises(ConfigError, match="needs a picklable callable that builds the predictor"):
+        make_vec_env(2, "workers", pred, {})
+    with pytest.raises(ConfigError, match="workers must be an integer in \\[1, n_envs=2\\]"):
+        make_vec_env(2, "workers", functools.partial(make_predictor, "constant_velocity"), {}, workers=3)
+
+
+def test_workers_equal_one_process_env_for_env_and_reach_envs_by_global_index():
+    """3 envs in 2 workers (2 + 1), each worker predicting its own batch: the same observations,
+    rewards, dones and auto-resets as the 3 envs in this process; attributes by global index."""
+    register_envs()
+    make_cv = functools.partial(make_predictor, "constant_velocity")
+    kw = dict(KW, data_config=make_cv().data_config)
+    workers = make_vec_env(3, "workers", make_cv, kw, seed=7, workers=2)
+    local = make_vec_env(3, "dummy", make_cv(), kw, seed=7)
+    try:
+        assert workers.num_envs == 3 and list(workers.offsets) == [0, 2, 3]
+        np.testing.assert_array_equal(workers.reset(), local.reset())
+        rng = np.random.default_rng(1)
+        ended = 0
+        for _ in range(14):
+            actions = rng.uniform(-1, 1, (3, 2)).astype(np.float32)
+            obs_w, rew_w, done_w, info_w = workers.step(actions)
+            obs_l, rew_l, done_l, info_l = local.step(actions)
+            np.testing.assert_array_equal(obs_w, obs_l)
+            np.testing.assert_array_equal(rew_w, rew_l)
+            np.testing.assert_array_equal(done_w, done_l)
+            for a, b in zip(info_w, info_l):
+                assert a["progress_m"] == b["progress_m"]
+                if "terminal_observation" in b:
+                    np.testing.assert_array_equal(a["terminal_observation"], b["terminal_observation"])
+            ended += int(done_l.sum())
+        assert ended >= 3
+        assert workers.get_attr("observation_mode", [2, 0]) == ["predicted_occupancy"] * 2
+        assert (
+            workers.env_method("ego_route", indices=[1])[0].shape == local.env_method("ego_route", indices=[1])[0].shape
+        )
+        seconds, scenes = prediction_totals(workers)
+        assert seconds > 0 and scenes == prediction_totals(local)[1]  # every scene once, terminal ones too
+        with pytest.raises(ActionError):  # raised in a worker, raised here as itself
+            workers.step(np.full((3, 2), np.nan, np.float32))
+        assert workers.closed  # a failed worker closes the VecEnv
+    finally:
+        workers.close()
+        local.close()

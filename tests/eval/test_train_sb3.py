@@ -186,13 +186,16 @@ def test_batched_vec_envs_and_pooled_observations_train_and_drive(tmp_path):
     assert policy.predict(np.zeros((23, 100, 100), np.uint8)).shape == (2,)
 
 
-def test_residual_trains_on_batched_envs(tmp_path):
-    """--action residual --n-envs 2: it plans on the batch observation (eval.sb3_actions.BatchedResidual)."""
+@pytest.mark.parametrize("vec", ["dummy", "workers"])
+def test_residual_trains_on_batched_envs(tmp_path, vec):
+    """--action residual --n-envs 2: it plans on the batch observation (eval.sb3_actions.BatchedResidual),
+    in this process or, with --vec workers, in each of 2 workers on its own envs."""
     run = tmp_path / "sb3"
-    assert train_sb3.main([*SMALL, "--action", "residual", "--n-envs", "2", "--vec", "dummy", "--out", str(run)]) == 0
+    assert train_sb3.main([*SMALL, "--action", "residual", "--n-envs", "2", "--vec", vec, "--out", str(run)]) == 0
     policy = SB3Policy.load(run)
     cfg = policy.config
     assert cfg["action"] == "residual" and cfg["n_envs"] == 2 and cfg["timesteps_done"] >= 8
+    assert cfg["vec"] == vec and cfg["workers"] is None
     # The planner it adjusts is recorded, so the harness rebuilds that one whatever the defaults become.
     assert cfg["planner_scoring"] == ScoringConfig().scalars() and policy.planner_scoring == ScoringConfig()
 
