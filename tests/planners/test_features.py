@@ -30,3 +30,17 @@ def test_pool_image_keeps_every_occupied_cell():
     assert pool_image(img, 1) is img
     with pytest.raises(ConfigError, match="pool must be a positive integer"):
         pool_image(img, 0)
+
+
+def test_pool_image_is_the_block_maximum():
+    from planners.features import pool_image
+
+    rng = np.random.default_rng(0)
+    for shape, pool in (((2, 5, 100, 100), 4), ((3, 7, 9), 2), ((4, 10, 10), 3), ((1, 6, 8), 8)):
+        img = rng.integers(0, 256, shape, dtype=np.uint8)
+        H, W = shape[-2:]
+        h, w = -(-H // pool), -(-W // pool)
+        padded = np.zeros((*shape[:-2], h * pool, w * pool), np.uint8)
+        padded[..., :H, :W] = img
+        expected = padded.reshape(*shape[:-2], h, pool, w, pool).max(axis=(-3, -1))
+        np.testing.assert_array_equal(pool_image(img, pool), expected)
