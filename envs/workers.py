@@ -6,9 +6,10 @@ SB3's ``SubprocVecEnv`` puts one env in each process and leaves the rest of the 
 here each worker builds a whole VecEnv (``envs.vector.make_vec_env`` uses it for a group of envs
 with its own batched predictor and action wrappers) and steps it, so the envs, their batched
 prediction and whatever wraps them run in every worker at once. On 2 cores with StopNet occupancy
-at 100 agents, 8 envs in 2 workers (4 each, one batch of 4 per worker and step) step 1.5-2x as many
-envs per second as 8 SubprocVecEnv processes with one batch of 8 predicted here, where the envs
-waited for the prediction and the prediction for the envs (eval/results/bench/sb3_throughput.md).
+at 100 agents, 8 envs in 2 workers (4 each, one batch of 4 per worker and step) step 1.45x as many
+envs per second as 8 SubprocVecEnv processes with one batch of 8 predicted in the main process,
+where the envs waited for the prediction and the prediction for the envs (158 vs 109 a second;
+eval/results/bench/sb3_throughput.md).
 
 The workers' envs are numbered in worker order: worker k holds envs ``offsets[k] ..
 offsets[k + 1] - 1``. ``seed(s)`` gives env i the seed ``s + i``, as every SB3 VecEnv does;
