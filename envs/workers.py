@@ -16,7 +16,8 @@ offsets[k + 1] - 1``. ``seed(s)`` gives env i the seed ``s + i``, as every SB3 V
 ``get_attr`` / ``set_attr`` / ``env_method`` reach the envs by these global indices, and
 ``worker_attr(name)`` reads an attribute of each worker's VecEnv (e.g. a wrapper's timing). An
 exception in a worker is raised here as itself (its class and message; the worker's traceback is
-logged there), and the VecEnv is closed. Steps, observations and infos cross the pipes pickled
+logged there), a worker that died (killed, out of memory) is a ``WorkerError`` naming it and its
+exit code, and either way the VecEnv is closed. Steps, observations and infos cross the pipes pickled
 between our own processes; nothing is read from disk.
 """
 
@@ -31,9 +32,13 @@ import numpy as np
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 from stable_baselines3.common.vec_env.base_vec_env import CloudpickleWrapper
 
-from stopnet.errors import ConfigError
+from stopnet.errors import ConfigError, StopNetError
 
 log = logging.getLogger("envs.workers")
+
+
+class WorkerError(StopNetError):
+    """A worker process of a WorkerVecEnv died (killed, out of memory) instead of replying."""
 
 
 def _worker(remote, parent_remote, make_venv: CloudpickleWrapper) -> None:
@@ -110,8 +115,8 @@ class WorkerVecEnv(VecEnv):
             work_remote.close()
             self.remotes.append(remote)
             self.processes.append(process)
-        for remote in self.remotes:  # every worker builds its VecEnv at once
-            remote.send(("make", None))
+        for k in range(len(self.remotes)):  # every worker builds its VecEnv at once
+            self._send(k, ("make", None))
         shapes = self._gather()
         counts = [n for n, _, _ in shapes]
         _, observation_space, action_space = shapes[0]
@@ -124,13 +129,32 @@ class WorkerVecEnv(VecEnv):
 
     # ------------------------------------------------------------------ plumbing
     def _gather(self, remotes=None) -> list:
-        """Each worker's reply, in order; a worker's exception is raised here after closing every worker."""
-        replies = [remote.recv() for remote in (self.remotes if remotes is None else remotes)]
+        """Each worker's reply, in order; a worker's exception is raised here after closing every worker,
+        a worker that died is a WorkerError naming it and its exit code."""
+        replies = []
+        for remote in self.remotes if remotes is None else remotes:
+            try:
+                replies.append(remote.recv())
+            except (EOFError, ConnectionResetError):
+                self._died(self.remotes.index(remote))
         for status, value in replies:
             if status == "error":
                 self.close()
                 raise value
         return [value for _, value in replies]
+
+    def _send(self, k: int, message: tuple) -> None:
+        try:
+            self.remotes[k].send(message)
+        except (BrokenPipeError, ConnectionResetError):
+            self._died(k)
+
+    def _died(self, k: int) -> None:
+        """Close every worker and raise the WorkerError of worker k, which is gone."""
+        self.processes[k].join(timeout=5)
+        code = self.processes[k].exitcode
+        self.close()
+        raise WorkerError(f"WorkerVecEnv: worker {k} exited (exit code {code}) before replying") from None
 
     def _slices(self) -> list[slice]:
         return [slice(a, b) for a, b in zip(self.offsets[:-1], self.offsets[1:])]
@@ -148,13 +172,13 @@ class WorkerVecEnv(VecEnv):
     def _per_env(self, cmd: str, indices, make_data: Callable[[list[int]], Any]) -> list:
         groups = self._by_worker(indices)
         for k, local in groups.items():
-            self.remotes[k].send((cmd, make_data(local)))
+            self._send(k, (cmd, make_data(local)))
         return [v for values in self._gather([self.remotes[k] for k in groups]) for v in values]
 
     # ------------------------------------------------------------------ VecEnv API
     def reset(self):
-        for remote, sl in zip(self.remotes, self._slices()):
-            remote.send(("reset", (self._seeds[sl], self._options[sl])))
+        for k, sl in enumerate(self._slices()):
+            self._send(k, ("reset", (self._seeds[sl], self._options[sl])))
         replies = self._gather()
         self._reset_seeds()
         self._reset_options()
@@ -162,8 +186,8 @@ class WorkerVecEnv(VecEnv):
         return np.concatenate([obs for obs, _ in replies])
 
     def step_async(self, actions: np.ndarray) -> None:
-        for remote, sl in zip(self.remotes, self._slices()):
-            remote.send(("step", actions[sl]))
+        for k, sl in enumerate(self._slices()):
+            self._send(k, ("step", actions[sl]))
 
     def step_wait(self):
         replies = self._gather()
@@ -201,6 +225,6 @@ class WorkerVecEnv(VecEnv):
 
     def worker_attr(self, name: str) -> list:
         """``getattr(worker_venv, name)`` of every worker's VecEnv, in worker order (through its wrappers)."""
-        for remote in self.remotes:
-            remote.send(("worker_attr", name))
+        for k in range(len(self.remotes)):
+            self._send(k, ("worker_attr", name))
         return self._gather()

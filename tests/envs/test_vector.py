@@ -11,6 +11,7 @@ import pytest
 from envs.crowd_env import ActionError
 from envs.registration import register_envs
 from envs.vector import make_vec_env, prediction_totals
+from envs.workers import WorkerError
 from stopnet.errors import ConfigError
 from stopnet.prediction import make_predictor
 
@@ -140,3 +141,17 @@ def test_workers_equal_one_process_env_for_env_and_reach_envs_by_global_index():
     finally:
         workers.close()
         local.close()
+
+
+def test_a_worker_that_dies_is_an_error_naming_it():
+    register_envs()
+    make_cv = functools.partial(make_predictor, "constant_velocity")
+    venv = make_vec_env(2, "workers", make_cv, dict(KW, data_config=make_cv().data_config), seed=0)
+    try:
+        venv.reset()
+        venv.processes[1].kill()
+        venv.processes[1].join(timeout=10)
+        with pytest.raises(WorkerError, match="worker 1 exited \\(exit code -9\\)"):
+            venv.step(np.zeros((2, 2), np.float32))
+    finally:
+        venv.close()
