@@ -25,6 +25,11 @@ parsed (an error naming the option, e.g. ``--clip`` must be > 0). ``--init-from 
 from a checkpoint's weights and anchors (fine-tuning on other data; a fresh optimizer and schedule),
 recorded in the meta as ``init_from``.
 
+Equal wall-clock: ``--time-budget SECONDS`` stops the run at the first step at which its training
+seconds (the optimizer steps, summed over every command that trained it: meta ``train_seconds_total``)
+reach SECONDS, then ends as at ``--steps`` (checkpoint, held-out evaluation, model.safetensors), so
+models of different cost per step can be given the same training time on the same machine.
+
 Model selection: with ``--eval-every N`` the held-out split is scored every N steps (TensorBoard
 ``heldout/*``) and the best model so far, by held-out minADE@``--eval-k`` (occupancy CE for M_O), is
 kept in ``RUN_DIR/best.safetensors`` (its meta names the step and the score); a resumed run reads
@@ -348,6 +353,8 @@ def train(args: argparse.Namespace) -> dict:
         meta["resumes"] = [*stored.get("resumes", []), {"command": args.command}]
 
     step, ckpt = 0, None
+    # Training-loop seconds of the run so far (earlier commands' from the checkpoint), for --time-budget.
+    trained_s = float(stored.get("train_seconds_total", 0.0)) if stored is not None else 0.0
     if resuming:
         ckpt = _load_for_run(last, cfg, args.model_type, resume=True)
         anchors, step = ckpt.anchors, int(ckpt.train_state["step"])
@@ -392,7 +399,7 @@ def train(args: argparse.Namespace) -> dict:
             model,
             cfg,
             anchors,
-            {**meta, "steps": step, **(extra or {})},
+            {**meta, "steps": step, "train_seconds_total": round(trained_s, 3), **(extra or {})},
             model_type=args.model_type,
             optimizer=optimizer if with_optimizer else None,
             train_state=state,
@@ -427,7 +434,8 @@ def train(args: argparse.Namespace) -> dict:
     n = len(data.train)
     bar = tqdm(total=args.steps, initial=step, disable=rank != 0 or args.quiet, desc="train", dynamic_ncols=True)
     t0 = time.time()
-    while step < args.steps:
+    while step < args.steps and not _budget_spent(trained_s, args.time_budget, world):
+        t_step = time.perf_counter()
         net.train()
         lr = learning_rate(step, args.lr, args.lr_schedule, args.schedule_steps or args.steps, args.warmup_steps)
         for group in optimizer.param_groups:
@@ -450,6 +458,7 @@ def train(args: argparse.Namespace) -> dict:
             raise FloatingPointError(f"loss became {totals['total']} at step {step}")
         optimizer.step()
         step += 1
+        trained_s += time.perf_counter() - t_step  # the optimizer steps only: held-out scoring is not training
         if rank == 0:
             for key, v in totals.items():
                 writer.add_scalar(f"loss/{key}", v, step)
@@ -459,13 +468,17 @@ def train(args: argparse.Namespace) -> dict:
             bar.update(1)
             if select and step % args.eval_every == 0:
                 heldout_selection()
-            if step % args.ckpt_every == 0 or step == args.steps:
+            if step % args.ckpt_every == 0 or step == args.steps or _budget_spent(trained_s, args.time_budget, 1):
                 checkpoint(last, with_optimizer=True)
         if args.stop_after is not None and step >= args.stop_after:
             bar.close()
             return {"stopped_at": step}
     bar.close()
-    result: dict = {"steps": step, "train_seconds": round(time.time() - t0, 1)}
+    result: dict = {
+        "steps": step,
+        "train_seconds": round(time.time() - t0, 1),
+        "train_seconds_total": round(trained_s, 1),
+    }
     if rank == 0:
         if data.eval and not args.no_eval:
             result["eval"] = evaluate(model, data.eval, cfg, k=args.eval_k)
@@ -479,6 +492,18 @@ def train(args: argparse.Namespace) -> dict:
     if world > 1:
         dist.barrier()
     return result
+
+
+def _budget_spent(trained_s: float, budget_s: float | None, world: int) -> bool:
+    """Whether the run's training seconds reached ``--time-budget`` (rank 0's clock decides for every process)."""
+    if budget_s is None:
+        return False
+    spent = trained_s >= budget_s
+    if world > 1:
+        flag = torch.tensor([float(spent)])
+        dist.broadcast(flag, src=0)
+        spent = bool(flag.item())
+    return spent
 
 
 def export(checkpoint_path: str | Path, name: str, models_dir: Path | None = None, overwrite: bool = False) -> Path:
@@ -611,6 +636,15 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.0,
         metavar="DEG",
         help="then turn everything but the ego about it by up to DEG degrees (default: 0, off)",
+    )
+    p.add_argument(
+        "--time-budget",
+        type=positive_float,
+        default=None,
+        metavar="SECONDS",
+        help="stop at the first step at which the run's training seconds (its optimizer steps, over every "
+        "resume; meta train_seconds_total) reach SECONDS, or at --steps if sooner: models trained for the "
+        "same wall-clock (default: no budget; a resume may change it)",
     )
     p.add_argument("--no-eval", action="store_true", help="skip the held-out evaluation at the end")
     p.add_argument(

@@ -379,3 +379,17 @@ def test_init_from_starts_a_new_run_from_the_checkpoints_weights(setup, tmp_path
     cfg2.write_text(json.dumps(other))
     with pytest.raises(StopNetError, match="different config"):
         train.main([*_args(data, cfg2, tmp_path / "y", "--steps", "1"), "--init-from", str(base / "last.safetensors")])
+
+
+def test_time_budget_stops_the_run_and_a_resume_spends_the_rest(setup, tmp_path):
+    data, cfg = setup
+    out = tmp_path / "budget"
+    assert train.main(_args(data, cfg, out, "--steps", "100000", "--time-budget", "0.5", "--no-eval")) == 0
+    first = read_header(out / "model.safetensors")["meta"]
+    assert 1 <= first["steps"] < 100000 and first["train_seconds_total"] >= 0.5
+    assert load_checkpoint(out / "last.safetensors").train_state["step"] == first["steps"]  # resumable there
+    args = _args(data, cfg, out, "--steps", "100000", "--time-budget", "1.0", "--resume", "--no-eval")
+    assert train.main(args) == 0
+    second = read_header(out / "model.safetensors")["meta"]
+    assert second["steps"] > first["steps"] and second["train_seconds_total"] >= 1.0
+    assert second["train_seconds_total"] - first["train_seconds_total"] < 1.0  # counted from the stored total
