@@ -159,21 +159,28 @@ class WorkerVecEnv(VecEnv):
     def _slices(self) -> list[slice]:
         return [slice(a, b) for a, b in zip(self.offsets[:-1], self.offsets[1:])]
 
-    def _by_worker(self, indices) -> dict[int, list[int]]:
-        """Global env indices -> {worker: [local indices]}, in worker order."""
-        out: dict[int, list[int]] = {}
+    def _locate(self, indices) -> list[tuple[int, int]]:
+        """Global env indices -> [(worker, local index)], in the order given."""
+        out = []
         for i in self._get_indices(indices):
             if not 0 <= i < self.num_envs:
                 raise ConfigError(f"WorkerVecEnv: env index {i} out of range [0, {self.num_envs})")
             k = int(np.searchsorted(self.offsets, i, side="right") - 1)
-            out.setdefault(k, []).append(int(i - self.offsets[k]))
+            out.append((k, int(i - self.offsets[k])))
         return out
 
     def _per_env(self, cmd: str, indices, make_data: Callable[[list[int]], Any]) -> list:
-        groups = self._by_worker(indices)
+        """Run ``cmd`` on the envs ``indices`` (each worker once, on its local indices); one value per env,
+        in the order of ``indices``."""
+        where = self._locate(indices)
+        groups: dict[int, list[int]] = {}
+        for k, local in where:
+            groups.setdefault(k, []).append(local)
         for k, local in groups.items():
             self._send(k, (cmd, make_data(local)))
-        return [v for values in self._gather([self.remotes[k] for k in groups]) for v in values]
+        replies = dict(zip(groups, self._gather([self.remotes[k] for k in groups])))
+        taken = {k: iter(values) for k, values in replies.items()}
+        return [next(taken[k]) for k, _ in where]
 
     # ------------------------------------------------------------------ VecEnv API
     def reset(self):

@@ -130,6 +130,12 @@ def test_workers_equal_one_process_env_for_env_and_reach_envs_by_global_index():
             ended += int(done_l.sum())
         assert ended >= 3
         assert workers.get_attr("observation_mode", [2, 0]) == ["predicted_occupancy"] * 2
+        # Values come back in the order asked for, across workers (env 2 is worker 1's, 0 and 1 worker 0's).
+        routes_w = workers.env_method("ego_route", indices=[0, 2, 1])
+        routes_l = local.env_method("ego_route", indices=[0, 2, 1])
+        assert not np.array_equal(routes_l[1], routes_l[2])  # the envs differ, so the order is tested
+        for a, b in zip(routes_w, routes_l):
+            np.testing.assert_array_equal(a, b)
         assert (
             workers.env_method("ego_route", indices=[1])[0].shape == local.env_method("ego_route", indices=[1])[0].shape
         )
