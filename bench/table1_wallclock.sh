@@ -1,0 +1,69 @@
+#!/usr/bin/env bash
+# Table I at equal training wall-clock: every trajectory model of the paper's Table I trained for the
+# same optimizer-step seconds (stopnet.train --time-budget) on the same simulated crowds, then scored
+# on the same held-out scenes (eval.tables).
+#
+#   T1_SECONDS=600 bash bench/table1_wallclock.sh     # 10 minutes of training per model, one at a time
+#
+# Environment (defaults in brackets):
+#   T1_SECONDS [600]     training seconds per model (a rerun with a larger value continues every run)
+#   T1_OUT [runs/table1_wallclock]   data, runs and RUNS.json
+#   T1_PRESET [tiny]     model preset of every model
+#   T1_THREADS [1]       torch threads per training (the models train one after another)
+#   T1_RESULT [eval/results/table1_wallclock/tables.md]
+# The data are bench/tables_train.sh's (256 training scenes of seed 1, 64 test scenes of seed 999, 50-250
+# agents), generated here if absent. A model whose model.json records T1_SECONDS of training is skipped.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PYTHON:-.venv/bin/python}
+SECONDS_PER_MODEL=${T1_SECONDS:-600}
+OUT=${T1_OUT:-runs/table1_wallclock}
+PRESET=${T1_PRESET:-tiny}
+THREADS=${T1_THREADS:-1}
+RESULT=${T1_RESULT:-eval/results/table1_wallclock/tables.md}
+mkdir -p "$OUT" "$(dirname "$RESULT")"
+
+DATA_CFG=$($PY -c "
+from stopnet.config import DATA_PRESETS
+from stopnet.model.config import model_preset
+print(next(n for n, c in DATA_PRESETS.items() if c == model_preset('$PRESET').data))")
+[ -f "$OUT/sim-train/manifest.json" ] || $PY -m envs.generate --agents 50:250 --scenes 256 --seed 1 --data-config "$DATA_CFG" --out "$OUT/sim-train"
+[ -f "$OUT/sim-test/manifest.json" ] || $PY -m envs.generate --agents 50:250 --scenes 64 --seed 999 --data-config "$DATA_CFG" --out "$OUT/sim-test"
+
+trained_seconds() {  # training seconds recorded in RUN_DIR/model.json (0 if none)
+  $PY -c "import json, sys; print(int(json.load(open(sys.argv[1]))['meta'].get('train_seconds_total', 0)))" "$1/model.json" 2>/dev/null || echo 0
+}
+
+train() {  # train NAME ARGS...
+  local name=$1; shift
+  if [ "$(trained_seconds "$OUT/$name")" -ge "$SECONDS_PER_MODEL" ]; then echo "== $name: done (${SECONDS_PER_MODEL} s)"; return; fi
+  echo "== $name (${SECONDS_PER_MODEL} s of training)"
+  $PY -m stopnet.train --data "sim:$OUT/sim-train" --out "$OUT/$name" --steps 10000000 --time-budget "$SECONDS_PER_MODEL" \
+    --preset "$PRESET" --threads "$THREADS" --resume --quiet "$@"
+}
+
+train m_to --variant TO
+train m_t --variant T
+train raster_t --variant T --model-type raster
+train pointnet_t --variant T --model-type pointnet
+train vectornet_t --variant T --model-type vectornet
+
+$PY - "$OUT" <<'PYEOF'
+import json, sys
+out = sys.argv[1]
+ck = lambda name: f"{out}/{name}/model.safetensors"
+runs = {
+    "sim_test": {"data_dir": f"{out}/sim-test"},
+    "table1": [
+        {"label": "MultiPath (raster) + MultiPath", "checkpoint": ck("raster_t")},
+        {"label": "VectorNet + MultiPath", "checkpoint": ck("vectornet_t")},
+        {"label": "PointNet + MultiPath", "checkpoint": ck("pointnet_t")},
+        {"label": "M_T (ours)", "checkpoint": ck("m_t")},
+        {"label": "M_TO (ours)", "checkpoint": ck("m_to")},
+        {"label": "Constant velocity", "predictor": "constant_velocity"},
+    ],
+}
+json.dump(runs, open(f"{out}/RUNS.json", "w"), indent=2)
+print(f"wrote {out}/RUNS.json")
+PYEOF
+$PY -m eval.tables --runs "$OUT/RUNS.json" --out "$RESULT"
