@@ -50,18 +50,11 @@ train vectornet_t --variant T --model-type vectornet
 
 $PY - "$OUT" <<'PYEOF'
 import json, sys
+from eval.tables import table1_rows
 out = sys.argv[1]
-ck = lambda name: f"{out}/{name}/model.safetensors"
 runs = {
     "sim_test": {"data_dir": f"{out}/sim-test"},
-    "table1": [
-        {"label": "MultiPath (raster) + MultiPath", "checkpoint": ck("raster_t")},
-        {"label": "VectorNet + MultiPath", "checkpoint": ck("vectornet_t")},
-        {"label": "PointNet + MultiPath", "checkpoint": ck("pointnet_t")},
-        {"label": "M_T (ours)", "checkpoint": ck("m_t")},
-        {"label": "M_TO (ours)", "checkpoint": ck("m_to")},
-        {"label": "Constant velocity", "predictor": "constant_velocity"},
-    ],
+    "table1": table1_rows(out),
 }
 json.dump(runs, open(f"{out}/RUNS.json", "w"), indent=2)
 print(f"wrote {out}/RUNS.json")

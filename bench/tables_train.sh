@@ -103,18 +103,12 @@ train vectornet_t "$AC_STEPS" "$SIM" --preset "$PRESET" --variant T --model-type
 # RUNS.json for eval.tables.
 $PY - "$OUT" "$ETH_DIR" $ETH_FOLDS <<'PYEOF'
 import json, sys
+from eval.tables import table1_rows
 out, eth_dir, folds = sys.argv[1], sys.argv[2], sys.argv[3:]
 ck = lambda name: f"{out}/{name}/model.safetensors"
 runs = {
     "sim_test": {"data_dir": f"{out}/sim-test"},
-    "table1": [
-        {"label": "MultiPath (raster) + MultiPath", "checkpoint": ck("raster_t")},
-        {"label": "VectorNet + MultiPath", "checkpoint": ck("vectornet_t")},
-        {"label": "PointNet + MultiPath", "checkpoint": ck("pointnet_t")},
-        {"label": "M_T (ours)", "checkpoint": ck("m_t")},
-        {"label": "M_TO (ours)", "checkpoint": ck("m_to")},
-        {"label": "Constant velocity", "predictor": "constant_velocity"},
-    ],
+    "table1": table1_rows(out),
     "table2": [{"label": "Raster", "pillars": None, "checkpoint": ck("raster_o")}]
     + [{"label": "Sparse", "pillars": p, "checkpoint": ck(f"sparse{p}_road_o")} for p in (20, 40, 80, 160)]
     + [

@@ -54,6 +54,24 @@ HORIZONS = ("3s", "6s")
 
 
 # ---------------------------------------------------------------------- predictors and scenes
+# Table I's rows: (label, run folder of bench/tables_train.sh and bench/table1_wallclock.sh).
+TABLE1_RUNS = (
+    ("MultiPath (raster) + MultiPath", "raster_t"),
+    ("VectorNet + MultiPath", "vectornet_t"),
+    ("PointNet + MultiPath", "pointnet_t"),
+    ("M_T (ours)", "m_t"),
+    ("M_TO (ours)", "m_to"),
+)
+
+
+def table1_rows(out_dir: str) -> list[dict]:
+    """RUNS.json's "table1" for the runs under ``out_dir`` (``TABLE1_RUNS``), then constant velocity."""
+    rows: list[dict] = [
+        {"label": label, "checkpoint": f"{out_dir}/{name}/model.safetensors"} for label, name in TABLE1_RUNS
+    ]
+    return rows + [{"label": "Constant velocity", "predictor": "constant_velocity"}]
+
+
 def row_predictor(row: dict, default_config: DataConfig, checkpoint: str | None = None) -> tuple[Predictor, DataConfig]:
     """A RUNS.json row -> (predictor, its data config). Checkpoints load through ``make_predictor("stopnet")``."""
     path = checkpoint or row.get("checkpoint")
