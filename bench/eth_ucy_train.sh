@@ -12,6 +12,8 @@
 #   ETH_ARGS []              extra stopnet.train options for every fold (e.g. --augment-scale 1.5);
 #                            a resume must repeat them
 #   ETH_RESULT [eval/results/eth_ucy_loo/table.md]  the Markdown table (JSON beside it)
+#   ETH_FOLDS [every scene in the data]  held-out scenes to train, e.g. "eth hotel" (two processes
+#                            may train disjoint folds side by side; the table lists the folds trained)
 # A fold whose model.json records ETH_STEPS steps is skipped, so a rerun continues where it stopped.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -27,7 +29,7 @@ mkdir -p "$OUT" "$(dirname "$RESULT")"
 
 FOLDS=""
 for S in eth hotel univ zara1 zara2; do [ -d "$ETH_DIR/$S" ] && FOLDS="$FOLDS$S "; done
-for S in $FOLDS; do
+for S in ${ETH_FOLDS:-$FOLDS}; do
   done_steps=$($PY -c "import json, sys; print(json.load(open(sys.argv[1]))['meta']['steps'])" "$OUT/$S/model.json" 2>/dev/null || echo 0)
   if [ "$done_steps" -ge "$STEPS" ]; then echo "== $S: done ($STEPS steps)"; continue; fi
   echo "== $S ($STEPS steps)"
@@ -38,7 +40,9 @@ done
 
 $PY - "$OUT" "$ETH_DIR" $FOLDS <<'PYEOF'
 import json, sys
-out, eth_dir, folds = sys.argv[1], sys.argv[2], sys.argv[3:]
+from pathlib import Path
+out, eth_dir = sys.argv[1], sys.argv[2]
+folds = [s for s in sys.argv[3:] if Path(f"{out}/{s}/best.safetensors").exists()]  # the folds trained so far
 runs = {"eth_ucy": {"data_dir": eth_dir, "rows": [
     {"label": "StopNet M_TO (ours)", "folds": {s: f"{out}/{s}/best.safetensors" for s in folds}},
     {"label": "Constant velocity", "predictor": "constant_velocity"},

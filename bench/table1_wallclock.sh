@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Table I at equal training wall-clock: every trajectory model of the paper's Table I trained for the
 # same optimizer-step seconds (stopnet.train --time-budget) on the same simulated crowds, then scored
-# on the same held-out scenes (eval.tables).
+# on the same held-out scenes (eval.tables). One more row, "M_TO, patch-only decoder", is M_TO with the
+# paper's decoder (no embedding of the agent's own history: ModelConfig.agent_history_in_head off).
+# Train on an otherwise idle machine: a second busy core slows a run's steps by ~25% (AMD EPYC, 2 cores).
 #
 #   T1_SECONDS=600 bash bench/table1_wallclock.sh     # 10 minutes of training per model, one at a time
 #
@@ -43,10 +45,16 @@ train() {  # train NAME ARGS...
 }
 
 train m_to --variant TO
+PATCH_ONLY_CFG="$OUT/tiny_patch_only.json"
+$PY -c "
+import json, sys
+from stopnet.model.config import model_preset
+json.dump(model_preset('$PRESET', agent_history_in_head=False).to_dict(), open(sys.argv[1], 'w'), indent=1)" "$PATCH_ONLY_CFG"
 train m_t --variant T
 train raster_t --variant T --model-type raster
 train pointnet_t --variant T --model-type pointnet
 train vectornet_t --variant T --model-type vectornet
+train m_to_patch --variant TO --config "$PATCH_ONLY_CFG"  # --config replaces --preset
 
 $PY - "$OUT" <<'PYEOF'
 import json, sys
@@ -54,7 +62,9 @@ from eval.tables import table1_rows
 out = sys.argv[1]
 runs = {
     "sim_test": {"data_dir": f"{out}/sim-test"},
-    "table1": table1_rows(out),
+    "table1": table1_rows(out)[:-1]
+    + [{"label": "M_TO, patch-only decoder", "checkpoint": f"{out}/m_to_patch/model.safetensors"}]
+    + table1_rows(out)[-1:],
 }
 json.dump(runs, open(f"{out}/RUNS.json", "w"), indent=2)
 print(f"wrote {out}/RUNS.json")

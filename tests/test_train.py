@@ -16,9 +16,12 @@ import torch
 from tiny_stopnet import tiny_config, write_sim_dir
 
 from stopnet import train
+from stopnet.batch import collate_scenes
 from stopnet.checkpoint import load_checkpoint, read_header
 from stopnet.checkpoint import main as checkpoint_cli
 from stopnet.errors import ConfigError, StopNetError
+from stopnet.model.patches import widen_to_history
+from stopnet.model.registry import build_model
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -379,6 +382,34 @@ def test_init_from_starts_a_new_run_from_the_checkpoints_weights(setup, tmp_path
     cfg2.write_text(json.dumps(other))
     with pytest.raises(StopNetError, match="different config"):
         train.main([*_args(data, cfg2, tmp_path / "y", "--steps", "1"), "--init-from", str(base / "last.safetensors")])
+
+
+def test_init_from_a_patch_only_decoder_widens_it_with_the_history_embedding(setup, tmp_path, scene_maker):
+    """--init-from a checkpoint without the history embedding into its config with it: the FC gets zero
+    columns, so the new run starts as the same function; any other config change stays refused."""
+    data, cfg = setup
+    base = tmp_path / "base"
+    assert train.main(_args(data, cfg, base, "--steps", "2", "--no-eval")) == 0
+    src = load_checkpoint(base / "last.safetensors")
+    assert not src.config.agent_history_in_head
+    wide = tmp_path / "wide.json"
+    wide.write_text(json.dumps(src.config.replace(agent_history_in_head=True).to_dict()))
+    model = build_model("stopnet", src.config.replace(agent_history_in_head=True), src.anchors)
+    model.load_state_dict(widen_to_history(src.state_dict, model))
+    narrow = build_model("stopnet", src.config, src.anchors)
+    narrow.load_state_dict(src.state_dict)
+    batch = collate_scenes([scene_maker(6, src.config.data, seed=1)])
+    with torch.no_grad():
+        a, b = model.eval()(batch), narrow.eval()(batch)
+    torch.testing.assert_close(a.trajectories, b.trajectories, rtol=0, atol=1e-6)
+    args = _args(data, wide, tmp_path / "tuned", "--steps", "1", "--no-eval", "--lr", "1e-12")
+    assert train.main([*args, "--init-from", str(base / "last.safetensors")]) == 0
+    out = load_checkpoint(tmp_path / "tuned" / "last.safetensors")
+    assert out.config.agent_history_in_head and "patch_encoder.history.net.0.weight" in out.state_dict
+    wider = tmp_path / "wider.json"  # the embedding and another change: not a widening
+    wider.write_text(json.dumps(src.config.replace(agent_history_in_head=True, traj_hidden=12).to_dict()))
+    with pytest.raises(StopNetError, match="different config"):
+        train.main([*_args(data, wider, tmp_path / "z", "--steps", "1"), "--init-from", str(base / "last.safetensors")])
 
 
 def test_time_budget_stops_the_run_and_a_resume_spends_the_rest(setup, tmp_path):

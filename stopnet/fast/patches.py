@@ -58,12 +58,16 @@ class FastPatchEncoder(nn.Module):
         # The FC split into the conv-output part, its columns in channels-last (p, p, ch) order, and the
         # agent-state part: no NCHW copy of the conv output and no concatenation.
         linear, ch = encoder.fc[0], encoder.convs[-2].out_channels
-        n_patch = linear.in_features - (NUM_AGENT_STATE if encoder.with_state else 0)
+        n_state = NUM_AGENT_STATE if encoder.with_state else 0
+        n_history = 0 if encoder.history is None else encoder.out_features
+        n_patch = linear.in_features - n_state - n_history
         p = math.isqrt(n_patch // ch)
         w = linear.weight  # [F, ch * p * p (+ state)]
         w_patch = w[:, :n_patch].reshape(-1, ch, p, p).permute(0, 2, 3, 1).reshape(-1, n_patch)
         self.register_buffer("fc_w_patch", w_patch.t().contiguous(), persistent=False)  # [p * p * ch, F]
-        self.register_buffer("fc_w_state", w[:, n_patch:].t().contiguous(), persistent=False)  # [state, F]
+        w_state, w_history = w[:, n_patch : n_patch + n_state], w[:, n_patch + n_state :]
+        self.register_buffer("fc_w_state", w_state.t().contiguous(), persistent=False)  # [state, F]
+        self.register_buffer("fc_w_history", w_history.t().contiguous(), persistent=False)  # [history, F]
         self.register_buffer("fc_bias", linear.bias.detach().clone(), persistent=False)  # [F]
         self._patches: torch.Tensor | None = None  # reused patch buffer
 
@@ -100,6 +104,8 @@ class FastPatchEncoder(nn.Module):
                 out.numpy(),
                 NUM_AGENT_TYPES,
             )
+        if enc.history is not None:  # a small per-agent MLP: the reference module, in float32
+            out.addmm_(enc.history_features(batch).reshape(B * A, -1).float(), self.fc_w_history)
         return out.relu_().view(B, A, -1)
 
     def _sample(

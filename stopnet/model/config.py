@@ -49,6 +49,10 @@ class ModelConfig:
         traj_hidden: hidden width of the per-agent MLP before MultiPathHead.
         num_anchors: K anchors (trajectory modes).
         agent_state_in_head: concatenate the agent's current state (agent frame) to its patch features.
+        agent_history_in_head: also concatenate an embedding of the agent's whole history in its own
+            frame (``stopnet.baselines.decoder.StateEmbedding``, the agent-centric baselines' own-state
+            embedding) to its patch features. Not in the paper, whose decoder reads the patch only;
+            the scene context still comes from the whole-scene encoder alone.
         lambda_o, lambda_s, lambda_r, lambda_c: loss weights (occupancy, anchor softmax, regression,
             consistency); the paper's defaults.
         regression_loss: "l2" (squared L2 in the assigned anchor, the paper) or "nll" (Gaussian NLL).
@@ -74,6 +78,7 @@ class ModelConfig:
     traj_hidden: int = 128
     num_anchors: int = 16
     agent_state_in_head: bool = True
+    agent_history_in_head: bool = False
     lambda_o: float = 100.0
     lambda_s: float = 1.0
     lambda_r: float = 0.16
@@ -117,6 +122,7 @@ class ModelConfig:
         for name in ("lambda_o", "lambda_s", "lambda_r", "lambda_c"):
             check_float(own, name, getattr(self, name), 0.0, MAX_LOSS_WEIGHT, lo_open=False)
         check_bool(own, "agent_state_in_head", self.agent_state_in_head)
+        check_bool(own, "agent_history_in_head", self.agent_history_in_head)
         weights = self.occupancy_class_weights
         if not isinstance(weights, tuple) or len(weights) not in (0, self.data.num_occupancy_classes):
             raise ConfigError(
@@ -173,10 +179,13 @@ _TINY = ModelConfig(
     occupancy_hidden=16,
     patch_spacing_m=1.6,
     traj_hidden=96,
+    agent_history_in_head=True,
 )
 
 MODEL_PRESETS: dict[str, ModelConfig] = {
-    # The paper: 160 m FOV, 80 x 80 pillars, 400 x 400 x 10 occupancy, 8 x 8 points per box.
+    # The paper: 160 m FOV, 80 x 80 pillars, 400 x 400 x 10 occupancy, 8 x 8 points per box, its
+    # patch-only trajectory decoder. The CPU presets below also embed each agent's own history in the
+    # decoder (agent_history_in_head; Table I at equal wall-clock: minADE6 0.89 -> 0.4x, docs/training.md).
     "paper": ModelConfig(data=data_preset("paper")),
     # CPU-friendly: 80 m FOV, 40 x 40 pillars, 100 x 100 occupancy, narrower network.
     "small": ModelConfig(
@@ -188,12 +197,15 @@ MODEL_PRESETS: dict[str, ModelConfig] = {
         occupancy_hidden=32,
         patch_spacing_m=1.6,
         traj_hidden=128,
+        agent_history_in_head=True,
     ),
     # Smaller still, for training on a shared 2-core CPU in ~20 minutes (small data preset, 4 x 4 points).
     "tiny": _TINY,
     # The next `crowd` model (bench/crowd_train.sh): `tiny` with the pedestrian cross entropy weighted x5
     # (docs/training.md: held-out pedestrian AUC at 3 s 0.27 -> 0.48 after 1,500 steps).
-    "crowd": _TINY.replace(occupancy_class_weights=(1.0, 5.0)),
+    # Its decoder is the patch-only one, as the bundled `crowd` model was trained (and bench/crowd_train.sh
+    # fine-tunes it); a retrain with the history embedding is open (issue 17).
+    "crowd": _TINY.replace(occupancy_class_weights=(1.0, 5.0), agent_history_in_head=False),
     # ETH/UCY: 8 observed / 12 predicted at 2.5 Hz, 40 m FOV, pedestrians only, K = 20.
     "eth_ucy": ModelConfig(
         data=data_preset("eth_ucy"),
@@ -205,6 +217,7 @@ MODEL_PRESETS: dict[str, ModelConfig] = {
         patch_spacing_m=0.8,
         traj_hidden=128,
         num_anchors=20,
+        agent_history_in_head=True,
     ),
 }
 

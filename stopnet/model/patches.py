@@ -3,7 +3,8 @@
 The patch is sampled bilinearly (``grid_sample``) on a square of ``patch_size`` x ``patch_size``
 points ``spacing_m`` apart, centred on the agent's t = 0 position and rotated to its heading, then
 reduced by two strided convs (no BatchNorm, so agents never interact) and a Linear. The agent's
-current state in its own frame is concatenated (``agent_state_features``).
+current state in its own frame is concatenated (``agent_state_features``), and optionally an
+embedding of its whole history in its own frame (``ModelConfig.agent_history_in_head``).
 """
 
 from __future__ import annotations
@@ -12,6 +13,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from stopnet.baselines import agent_frame
+from stopnet.baselines.decoder import StateEmbedding
 from stopnet.batch import SceneBatch
 from stopnet.grid import Grid
 from stopnet.model.frames import agent_pose, rotate
@@ -71,10 +74,21 @@ def sample_patches(
 
 
 class AgentPatchEncoder(nn.Module):
-    """Scene features [B, D, H, W] -> per-agent features [B, A, out_features]."""
+    """Scene features [B, D, H, W] -> per-agent features [B, A, out_features].
+
+    The FC's input is [conv output (ch * p * p), t = 0 state (NUM_AGENT_STATE, if ``with_state``),
+    history embedding (out_features, if ``history_steps``)], in that order.
+    """
 
     def __init__(
-        self, in_channels: int, out_features: int, grid: Grid, size: int, spacing_m: float, with_state: bool
+        self,
+        in_channels: int,
+        out_features: int,
+        grid: Grid,
+        size: int,
+        spacing_m: float,
+        with_state: bool,
+        history_steps: int | None = None,
     ) -> None:
         super().__init__()
         self.grid, self.size, self.spacing_m, self.with_state = grid, size, spacing_m, with_state
@@ -88,6 +102,8 @@ class AgentPatchEncoder(nn.Module):
         reduced = (size + 1) // 2
         reduced = (reduced + 1) // 2
         extra = NUM_AGENT_STATE if with_state else 0
+        self.history = None if history_steps is None else StateEmbedding(history_steps, out_features)
+        extra += 0 if self.history is None else out_features
         self.fc = nn.Sequential(nn.Linear(ch * reduced * reduced + extra, out_features), nn.ReLU(inplace=True))
         self.out_features = out_features
 
@@ -99,4 +115,31 @@ class AgentPatchEncoder(nn.Module):
         x = x.reshape(B, A, -1)  # [B, A, ch * p * p]
         if self.with_state:
             x = torch.cat([x, agent_state_features(batch)], -1)
+        if self.history is not None:
+            x = torch.cat([x, self.history_features(batch).to(x.dtype)], -1)
         return self.fc(x)  # [B, A, out_features]
+
+    def history_features(self, batch: SceneBatch) -> torch.Tensor:
+        """[B, A, out_features]: the embedding of each agent's history in its own t = 0 frame."""
+        return self.history(batch, agent_frame.agent_pose(batch))  # [B, A, out_features]
+
+
+def widen_to_history(state: dict[str, torch.Tensor], model: nn.Module) -> dict[str, torch.Tensor]:
+    """Weights of a patch-only decoder -> a state dict for ``model``, the same network with the history
+    embedding (``agent_history_in_head``): the FC gains zero columns for the embedding (the last part of
+    its input), whose own weights keep ``model``'s initialisation, so the widened network computes the
+    same function as ``state`` until training moves them (a function-preserving widening, Net2Net-style).
+    """
+    out = dict(state)
+    target = model.state_dict()
+    fc = "patch_encoder.fc.0.weight"
+    old, new = state[fc], target[fc]
+    if old.shape[0] != new.shape[0] or old.shape[1] >= new.shape[1]:
+        raise ValueError(f"{fc}: cannot widen {tuple(old.shape)} to {tuple(new.shape)}")
+    widened = torch.zeros_like(new)
+    widened[:, : old.shape[1]] = old
+    out[fc] = widened
+    for k, v in target.items():
+        if k.startswith("patch_encoder.history."):
+            out[k] = v.clone()
+    return out

@@ -19,7 +19,12 @@ from stopnet.errors import ConfigError, StopNetError
 from stopnet.model.config import ModelConfig
 
 MODELS: dict[str, Callable[[ModelConfig], nn.Module]] = {}
-_LAZY_MODULES = ("stopnet.model.stopnet", "stopnet.baselines")
+_LAZY_MODULES = (
+    "stopnet.model.stopnet",
+    "stopnet.baselines.raster",
+    "stopnet.baselines.pointnet",
+    "stopnet.baselines.vectornet",
+)
 
 
 def register_model(name: str) -> Callable:

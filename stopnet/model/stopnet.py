@@ -66,6 +66,7 @@ class StopNet(nn.Module):
                 cfg.patch_size,
                 cfg.patch_spacing_m,
                 cfg.agent_state_in_head,
+                data.history_steps if cfg.agent_history_in_head else None,
             )
             self.trajectory_head = MultiPathHead(cfg.traj_hidden, cfg.num_anchors, T, hidden=cfg.traj_hidden)
 

@@ -106,11 +106,12 @@ def test_locality_order_is_a_permutation_of_near_neighbours():
     assert np.median(step) < 0.2 * np.median(np.linalg.norm(np.diff(xy, axis=0), axis=1))
 
 
-def _encoder_and_inputs(scene_maker, with_state):
+def _encoder_and_inputs(scene_maker, with_state, with_history=False):
     cfg = model_preset("tiny").data
     torch.manual_seed(1)
     D, C = 6, cfg.num_occupancy_classes
-    enc = AgentPatchEncoder(D + C, 16, cfg.occupancy_grid, 5, 1.5, with_state).eval().requires_grad_(False)
+    history = cfg.history_steps if with_history else None
+    enc = AgentPatchEncoder(D + C, 16, cfg.occupancy_grid, 5, 1.5, with_state, history).eval().requires_grad_(False)
     batch = collate_scenes([scene_maker(12, cfg, seed=2), scene_maker(7, cfg, seed=3)])
     S = cfg.occupancy_size
     features = torch.randn(2, D, S, S).contiguous(memory_format=torch.channels_last)
@@ -120,9 +121,12 @@ def _encoder_and_inputs(scene_maker, with_state):
     return enc, features, occ_now, batch, want
 
 
-@pytest.mark.parametrize("with_state", [True, False])
-def test_fast_patch_encoder_equals_reference(scene_maker, with_state):
-    enc, features, occ_now, batch, want = _encoder_and_inputs(scene_maker, with_state)
+@pytest.mark.parametrize("with_state, with_history", [(True, False), (False, False), (True, True), (False, True)])
+def test_fast_patch_encoder_equals_reference(scene_maker, with_state, with_history):
+    enc, features, occ_now, batch, want = _encoder_and_inputs(scene_maker, with_state, with_history)
+    if with_history:  # the history embedding changes the features
+        enc_without = AgentPatchEncoder(8, 16, enc.grid, 5, 1.5, with_state)
+        assert enc.fc[0].in_features == enc_without.fc[0].in_features + 16
     with torch.no_grad():
         got = FastPatchEncoder(enc)(features, occ_now, batch, *agent_pose(batch.agent_history))
     torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)

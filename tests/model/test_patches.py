@@ -1,13 +1,17 @@
-"""Agent patches: bilinear samples at the rotated patch points; the per-thread chunking is exact."""
+"""Agent patches: bilinear samples at the rotated patch points; the per-thread chunking is exact; the
+optional history embedding reads each agent's own past."""
 
 from __future__ import annotations
 
+import copy
 import math
 
 import torch
 
+from stopnet.batch import collate_scenes
 from stopnet.grid import Grid
-from stopnet.model.patches import sample_patches
+from stopnet.model.config import ModelConfig, model_preset
+from stopnet.model.patches import AgentPatchEncoder, sample_patches
 
 
 def _linear_map(grid: Grid) -> torch.Tensor:
@@ -46,3 +50,31 @@ def test_single_scene_chunks_equal_the_batched_path():
     )
     assert single.shape == (1, 7, 5, 5, 5)
     torch.testing.assert_close(single[0], batched[0], rtol=0, atol=0)
+
+
+def test_history_embedding_reads_each_agents_own_past_only(scene_maker):
+    """With ``agent_history_in_head`` an agent's features change with its earlier history (not only its
+    t = 0 state) and no other agent's do; without it the earlier history does not reach the FC."""
+    cfg = model_preset("tiny").data
+    batch = collate_scenes([scene_maker(9, cfg, seed=4)])
+    D = 6 + cfg.num_occupancy_classes
+    features = torch.randn(1, D, cfg.occupancy_size, cfg.occupancy_size)
+    moved = copy.deepcopy(batch)
+    moved.agent_history[0, 3, :-1, :2] += 1.5  # agent 3's past, not its t = 0 pose
+    for history_steps in (cfg.history_steps, None):
+        torch.manual_seed(0)
+        enc = AgentPatchEncoder(D, 16, cfg.occupancy_grid, 5, 1.5, True, history_steps).eval()
+        with torch.no_grad():
+            before, after = enc(features, batch), enc(features, moved)
+        changed = (before - after).abs().amax(-1)[0] > 1e-6  # [A]
+        want = torch.zeros_like(changed)
+        want[3] = history_steps is not None
+        assert torch.equal(changed, want), (history_steps, changed)
+
+
+def test_configs_saved_before_the_history_embedding_load_without_it():
+    """A checkpoint config written before ``agent_history_in_head`` existed is the patch-only decoder."""
+    old = model_preset("tiny").to_dict()
+    del old["agent_history_in_head"]
+    assert ModelConfig.from_dict(old).agent_history_in_head is False
+    assert model_preset("tiny").agent_history_in_head and not model_preset("paper").agent_history_in_head
