@@ -13,6 +13,8 @@
 #   T1_PRESET [tiny]     model preset of every model
 #   T1_THREADS [1]       torch threads per training (the models train one after another)
 #   T1_RESULT [eval/results/table1_wallclock/tables.md]
+#   T1_MODELS [all]      the runs to train, e.g. "m_to m_t raster_t" (two processes may train disjoint
+#                        sets side by side; the table is written once every run has T1_SECONDS)
 # The data are bench/tables_train.sh's (256 training scenes of seed 1, 64 test scenes of seed 999, 50-250
 # agents), generated here if absent. A model whose model.json records T1_SECONDS of training is skipped.
 set -euo pipefail
@@ -38,6 +40,7 @@ trained_seconds() {  # training seconds recorded in RUN_DIR/model.json (0 if non
 
 train() {  # train NAME ARGS...
   local name=$1; shift
+  if [ -n "${T1_MODELS:-}" ] && [[ " $T1_MODELS " != *" $name "* ]]; then return; fi
   if [ "$(trained_seconds "$OUT/$name")" -ge "$SECONDS_PER_MODEL" ]; then echo "== $name: done (${SECONDS_PER_MODEL} s)"; return; fi
   echo "== $name (${SECONDS_PER_MODEL} s of training)"
   $PY -m stopnet.train --data "sim:$OUT/sim-train" --out "$OUT/$name" --steps 10000000 --time-budget "$SECONDS_PER_MODEL" \
@@ -56,6 +59,9 @@ train pointnet_t --variant T --model-type pointnet
 train vectornet_t --variant T --model-type vectornet
 train m_to_patch --variant TO --config "$PATCH_ONLY_CFG"  # --config replaces --preset
 
+for name in m_to m_t raster_t pointnet_t vectornet_t m_to_patch; do
+  if [ "$(trained_seconds "$OUT/$name")" -lt "$SECONDS_PER_MODEL" ]; then echo "== $name not trained yet: no table"; exit 0; fi
+done
 $PY - "$OUT" <<'PYEOF'
 import json, sys
 from eval.tables import table1_rows
