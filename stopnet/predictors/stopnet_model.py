@@ -48,7 +48,7 @@ from stopnet.types import AGENT_TYPE_NAMES
 MODELS_DIR = Path(__file__).resolve().parent.parent / "models"
 RETRAIN = {
     "crowd": "python -m envs.generate --agents 50:400 --scenes 800 --seed 1 --out runs/crowd-data && "
-    "python -m stopnet.train --preset tiny --variant TO --data sim:runs/crowd-data --out runs/crowd "
+    "python -m stopnet.train --preset crowd --variant TO --data sim:runs/crowd-data --out runs/crowd "
     "--steps 8000 --lr 1e-3 --threads 1 --export crowd",
     "eth_ucy": "python -m stopnet.train --preset eth_ucy --variant TO --data eth_ucy:../shared/data/eth_ucy:zara1 "
     "--augment-rotation --eval-k 20 --out runs/eth_ucy --steps 1200 --lr 1e-3 --threads 1 --export eth_ucy",
