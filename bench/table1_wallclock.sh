@@ -3,7 +3,7 @@
 # same optimizer-step seconds (stopnet.train --time-budget) on the same simulated crowds, then scored
 # on the same held-out scenes (eval.tables). One more row, "M_TO, patch-only decoder", is M_TO with the
 # paper's decoder (no embedding of the agent's own history: ModelConfig.agent_history_in_head off).
-# Train on an otherwise idle machine: a second busy core slows a run's steps by ~25% (AMD EPYC, 2 cores).
+# Train every model under the same load: a second busy core slows a run's steps by ~25% (AMD EPYC, 2 cores).
 #
 #   T1_SECONDS=600 bash bench/table1_wallclock.sh     # 10 minutes of training per model, one at a time
 #
@@ -47,12 +47,13 @@ train() {  # train NAME ARGS...
     --preset "$PRESET" --threads "$THREADS" --resume --quiet "$@"
 }
 
-train m_to --variant TO
-PATCH_ONLY_CFG="$OUT/tiny_patch_only.json"
+PATCH_ONLY_CFG="$OUT/${PRESET}_patch_only.json"  # the preset without the history embedding
 $PY -c "
 import json, sys
 from stopnet.model.config import model_preset
 json.dump(model_preset('$PRESET', agent_history_in_head=False).to_dict(), open(sys.argv[1], 'w'), indent=1)" "$PATCH_ONLY_CFG"
+
+train m_to --variant TO
 train m_t --variant T
 train raster_t --variant T --model-type raster
 train pointnet_t --variant T --model-type pointnet

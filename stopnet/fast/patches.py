@@ -55,14 +55,14 @@ class FastPatchEncoder(nn.Module):
         if layers != [nn.Conv2d, nn.ReLU, nn.Conv2d, nn.ReLU, nn.Linear, nn.ReLU]:
             raise ValueError(f"FastPatchEncoder expects (conv, ReLU) x 2, Linear, ReLU, got {layers}")
         self.reference, self.packed = encoder, packed
-        # The FC split into the conv-output part, its columns in channels-last (p, p, ch) order, and the
-        # agent-state part: no NCHW copy of the conv output and no concatenation.
+        # The FC split into the conv-output part, its columns in channels-last (p, p, ch) order, the
+        # agent-state part and the history part: no NCHW copy of the conv output and no concatenation.
         linear, ch = encoder.fc[0], encoder.convs[-2].out_channels
         n_state = NUM_AGENT_STATE if encoder.with_state else 0
         n_history = 0 if encoder.history is None else encoder.out_features
         n_patch = linear.in_features - n_state - n_history
         p = math.isqrt(n_patch // ch)
-        w = linear.weight  # [F, ch * p * p (+ state)]
+        w = linear.weight  # [F, ch * p * p (+ state) (+ history)]
         w_patch = w[:, :n_patch].reshape(-1, ch, p, p).permute(0, 2, 3, 1).reshape(-1, n_patch)
         self.register_buffer("fc_w_patch", w_patch.t().contiguous(), persistent=False)  # [p * p * ch, F]
         w_state, w_history = w[:, n_patch : n_patch + n_state], w[:, n_patch + n_state :]

@@ -185,7 +185,7 @@ _TINY = ModelConfig(
 MODEL_PRESETS: dict[str, ModelConfig] = {
     # The paper: 160 m FOV, 80 x 80 pillars, 400 x 400 x 10 occupancy, 8 x 8 points per box, its
     # patch-only trajectory decoder. The CPU presets below also embed each agent's own history in the
-    # decoder (agent_history_in_head; Table I at equal wall-clock: minADE6 0.89 -> 0.4x, docs/training.md).
+    # decoder (agent_history_in_head; Table I, M_TO after 480 s: minADE6 0.91 -> 0.47, docs/training.md).
     "paper": ModelConfig(data=data_preset("paper")),
     # CPU-friendly: 80 m FOV, 40 x 40 pillars, 100 x 100 occupancy, narrower network.
     "small": ModelConfig(
@@ -203,8 +203,8 @@ MODEL_PRESETS: dict[str, ModelConfig] = {
     "tiny": _TINY,
     # The next `crowd` model (bench/crowd_train.sh): `tiny` with the pedestrian cross entropy weighted x5
     # (docs/training.md: held-out pedestrian AUC at 3 s 0.27 -> 0.48 after 1,500 steps).
-    # Its decoder is the patch-only one, as the bundled `crowd` model was trained (and bench/crowd_train.sh
-    # fine-tunes it); a retrain with the history embedding is open (issue 17).
+    # Its decoder is the patch-only one, as the bundled `crowd` model was trained (bench/crowd_train.sh);
+    # a 4,000-step fine-tune of that model with the history embedding did not help (docs/training.md).
     "crowd": _TINY.replace(occupancy_class_weights=(1.0, 5.0), agent_history_in_head=False),
     # ETH/UCY: 8 observed / 12 predicted at 2.5 Hz, 40 m FOV, pedestrians only, K = 20.
     "eth_ucy": ModelConfig(
