@@ -13,10 +13,12 @@
 #   T1_PRESET [tiny]     model preset of every model
 #   T1_THREADS [1]       torch threads per training (the models train one after another)
 #   T1_RESULT [eval/results/table1_wallclock/tables.md]
+#   T1_TRAIN_SCENES [256] simulated training scenes (seed 1; 4096 so that no model sees a scene many times)
 #   T1_MODELS [all]      the runs to train, e.g. "m_to m_t raster_t" (two processes may train disjoint
 #                        sets side by side; the table is written once every run has T1_SECONDS)
 # The data are bench/tables_train.sh's (256 training scenes of seed 1, 64 test scenes of seed 999, 50-250
-# agents), generated here if absent. A model whose model.json records T1_SECONDS of training is skipped.
+# agents), generated here if absent; T1_TRAIN_SCENES makes more of the same seed (the first 256 are
+# the same). A model whose model.json records T1_SECONDS of training is skipped.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-.venv/bin/python}
@@ -25,13 +27,18 @@ OUT=${T1_OUT:-runs/table1_wallclock}
 PRESET=${T1_PRESET:-tiny}
 THREADS=${T1_THREADS:-1}
 RESULT=${T1_RESULT:-eval/results/table1_wallclock/tables.md}
+TRAIN_SCENES=${T1_TRAIN_SCENES:-256}
 mkdir -p "$OUT" "$(dirname "$RESULT")"
 
 DATA_CFG=$($PY -c "
 from stopnet.config import DATA_PRESETS
 from stopnet.model.config import model_preset
 print(next(n for n, c in DATA_PRESETS.items() if c == model_preset('$PRESET').data))")
-[ -f "$OUT/sim-train/manifest.json" ] || $PY -m envs.generate --agents 50:250 --scenes 256 --seed 1 --data-config "$DATA_CFG" --out "$OUT/sim-train"
+[ -f "$OUT/sim-train/manifest.json" ] || $PY -m envs.generate --agents 50:250 --scenes "$TRAIN_SCENES" --seed 1 --data-config "$DATA_CFG" --out "$OUT/sim-train"
+have=$($PY -c "import json, sys; print(json.load(open(sys.argv[1]))['config']['scenes'])" "$OUT/sim-train/manifest.json")
+if [ "$have" != "$TRAIN_SCENES" ]; then
+  echo "error: $OUT/sim-train holds $have scenes, T1_TRAIN_SCENES asks for $TRAIN_SCENES: use another T1_OUT" >&2; exit 2
+fi
 [ -f "$OUT/sim-test/manifest.json" ] || $PY -m envs.generate --agents 50:250 --scenes 64 --seed 999 --data-config "$DATA_CFG" --out "$OUT/sim-test"
 
 trained_seconds() {  # training seconds recorded in RUN_DIR/model.json (0 if none)

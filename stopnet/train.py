@@ -23,8 +23,8 @@ into ``stopnet/models/NAME.*`` so ``make_predictor("stopnet", model=NAME)`` load
 name; an existing model is replaced only with ``--overwrite``). Every numeric option is checked when
 parsed (an error naming the option, e.g. ``--clip`` must be > 0). ``--init-from CKPT`` starts a new run
 from a checkpoint's weights and anchors (fine-tuning on other data; a fresh optimizer and schedule),
-recorded in the meta as ``init_from``; a checkpoint of the patch-only decoder may start a run of the same
-config with ``agent_history_in_head``, widened so that it starts as the same function.
+recorded in the meta as ``init_from``; a checkpoint may also start a run of a grown config (the history
+embedding added, backbone stages appended: ``stopnet.model.growth``) that starts as the same function.
 
 Equal wall-clock: ``--time-budget SECONDS`` stops the run at the first step at which its training
 seconds (the optimizer steps, summed over every command that trained it: meta ``train_seconds_total``)
@@ -67,8 +67,8 @@ from stopnet.errors import ConfigError
 from stopnet.metrics import summarize_trajectory_errors, trajectory_errors
 from stopnet.model.anchors import agent_frame_futures, fit_anchors
 from stopnet.model.config import MODEL_PRESETS, VARIANTS, ModelConfig, model_preset
+from stopnet.model.growth import grow_state, grows_into
 from stopnet.model.losses import compute_losses, occupancy_loss, trajectory_agents
-from stopnet.model.patches import widen_to_history
 from stopnet.model.registry import build_model
 from stopnet.scene import VX, VY, Scene, X, Y
 from stopnet.train_data import Augmentation, TrainData, load_dataset, make_batch, sample_indices
@@ -195,19 +195,13 @@ def _load_for_run(path: Path, cfg: ModelConfig, model_type: str, resume: bool) -
     if not path.is_file():
         raise ConfigError(f"{where}: no such checkpoint file")
     ckpt = load_checkpoint(path)
-    if ckpt.config != cfg and (resume or not widens_to_history(ckpt.config, cfg)):
+    if ckpt.config != cfg and (resume or model_type != "stopnet" or not grows_into(ckpt.config, cfg)):
         load_checkpoint(path, expected_config=cfg)  # raises the error that names the differences
     if ckpt.model_type != model_type:
         raise ConfigError(f"{where}: a {ckpt.model_type!r} run, --model-type asks for {model_type!r}")
     if resume and (ckpt.train_state is None or ckpt.optimizer_state is None):
         raise ConfigError(f"{path}: has no training state to resume from")
     return ckpt
-
-
-def widens_to_history(stored: ModelConfig, cfg: ModelConfig) -> bool:
-    """``cfg`` is ``stored`` with the history embedding added to its patch-only decoder (``--init-from``
-    may start such a run: ``stopnet.model.patches.widen_to_history``)."""
-    return not stored.agent_history_in_head and stored.replace(agent_history_in_head=True) == cfg
 
 
 RUN_FILES = ("last", "best", "model")  # the checkpoint pairs a run writes into RUN_DIR
@@ -385,9 +379,9 @@ def train(args: argparse.Namespace) -> dict:
     model = build_model(args.model_type, cfg, anchors)
     optimizer = torch.optim.Adam(model.parameters(), lr=args.lr)
     if ckpt is None and args.init_from:
-        if widens_to_history(init.config, cfg):
-            model.load_state_dict(widen_to_history(init.state_dict, model))
-            log.info("widened %s's patch-only decoder with the history embedding (zero columns)", args.init_from)
+        if init.config != cfg:  # a growth (checked in _load_for_run)
+            model.load_state_dict(grow_state(init.state_dict, init.config, model))
+            log.info("grew %s into this run's config as the same function (stopnet.model.growth)", args.init_from)
         else:
             model.load_state_dict(init.state_dict)
         log.info("started from the weights of %s (step %s)", args.init_from, init.meta.get("steps"))

@@ -20,7 +20,7 @@ from stopnet.batch import collate_scenes
 from stopnet.checkpoint import load_checkpoint, read_header
 from stopnet.checkpoint import main as checkpoint_cli
 from stopnet.errors import ConfigError, StopNetError
-from stopnet.model.patches import widen_to_history
+from stopnet.model.growth import grow_state
 from stopnet.model.registry import build_model
 
 REPO = Path(__file__).resolve().parents[1]
@@ -395,7 +395,7 @@ def test_init_from_a_patch_only_decoder_widens_it_with_the_history_embedding(set
     wide = tmp_path / "wide.json"
     wide.write_text(json.dumps(src.config.replace(agent_history_in_head=True).to_dict()))
     model = build_model("stopnet", src.config.replace(agent_history_in_head=True), src.anchors)
-    model.load_state_dict(widen_to_history(src.state_dict, model))
+    model.load_state_dict(grow_state(src.state_dict, src.config, model))
     narrow = build_model("stopnet", src.config, src.anchors)
     narrow.load_state_dict(src.state_dict)
     batch = collate_scenes([scene_maker(6, src.config.data, seed=1)])
@@ -406,7 +406,7 @@ def test_init_from_a_patch_only_decoder_widens_it_with_the_history_embedding(set
     assert train.main([*args, "--init-from", str(base / "last.safetensors")]) == 0
     out = load_checkpoint(tmp_path / "tuned" / "last.safetensors")
     assert out.config.agent_history_in_head and "patch_encoder.history.net.0.weight" in out.state_dict
-    wider = tmp_path / "wider.json"  # the embedding and another change: not a widening
+    wider = tmp_path / "wider.json"  # the embedding and another change: not a growth
     wider.write_text(json.dumps(src.config.replace(agent_history_in_head=True, traj_hidden=12).to_dict()))
     with pytest.raises(StopNetError, match="different config"):
         train.main([*_args(data, wider, tmp_path / "z", "--steps", "1"), "--init-from", str(base / "last.safetensors")])

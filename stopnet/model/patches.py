@@ -122,24 +122,3 @@ class AgentPatchEncoder(nn.Module):
     def history_features(self, batch: SceneBatch) -> torch.Tensor:
         """[B, A, out_features]: the embedding of each agent's history in its own t = 0 frame."""
         return self.history(batch, agent_frame.agent_pose(batch))  # [B, A, out_features]
-
-
-def widen_to_history(state: dict[str, torch.Tensor], model: nn.Module) -> dict[str, torch.Tensor]:
-    """Weights of a patch-only decoder -> a state dict for ``model``, the same network with the history
-    embedding (``agent_history_in_head``): the FC gains zero columns for the embedding (the last part of
-    its input), whose own weights keep ``model``'s initialisation, so the widened network computes the
-    same function as ``state`` until training moves them (a function-preserving widening, Net2Net-style).
-    """
-    out = dict(state)
-    target = model.state_dict()
-    fc = "patch_encoder.fc.0.weight"
-    old, new = state[fc], target[fc]
-    if old.shape[0] != new.shape[0] or old.shape[1] >= new.shape[1]:
-        raise ValueError(f"{fc}: cannot widen {tuple(old.shape)} to {tuple(new.shape)}")
-    widened = torch.zeros_like(new)
-    widened[:, : old.shape[1]] = old
-    out[fc] = widened
-    for k, v in target.items():
-        if k.startswith("patch_encoder.history."):
-            out[k] = v.clone()
-    return out
