@@ -72,7 +72,9 @@ def format_markdown(rows: dict[str, dict], header: str) -> str:
     out = [header, "", "| predictor | " + " | ".join(names) + " |", "| --- |" + " ---: |" * len(names)]
     out.append("| ground-truth cells | " + " | ".join(str(first[n]["cells"]) for n in names) + " |")
     for label, by in rows.items():
-        out.append(f"| {label} | " + " | ".join(f"{by[n]['mean_p']:.2f} / {by[n]['above_0.5']:.2f}" for n in names) + " |")
+        out.append(
+            f"| {label} | " + " | ".join(f"{by[n]['mean_p']:.2f} / {by[n]['above_0.5']:.2f}" for n in names) + " |"
+        )
     return "\n".join(out) + "\n"
 
 
