@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # ETH/UCY leave-one-out: one M_TO per held-out scene, trained on the other scenes' train files, the
-# checkpoint kept by best-of-20 minADE on their val files (best.safetensors), then the table.
+# checkpoint kept by best-of-20 minADE on their val files (best.safetensors), then the table. Scenes are
+# rotated and scaled by up to 1.5x (ETH's test walkers are ~2x faster than its training files'; the
+# scaling helped every fold: average best-of-20 0.38 / 0.61 -> 0.33 / 0.57, eval/README.md).
 #
 #   bash bench/eth_ucy_train.sh                       # 4,000 steps a fold, cosine schedule
 #   ETH_STEPS=8000 bash bench/eth_ucy_train.sh        # continues every fold (resumable)
@@ -8,9 +10,9 @@
 # Environment (defaults in brackets):
 #   ETH_STEPS [4000]         optimizer steps per fold (the cosine schedule spans ETH_SCHEDULE_STEPS)
 #   ETH_SCHEDULE_STEPS [4000] length of the cosine schedule; keep it when continuing a run
-#   ETH_OUT [runs/eth_ucy_loo] run folders and RUNS.json
-#   ETH_ARGS []              extra stopnet.train options for every fold (e.g. --augment-scale 1.5);
-#                            a resume must repeat them
+#   ETH_OUT [runs/eth_ucy_scale] run folders and RUNS.json
+#   ETH_ARGS [--augment-scale 1.5]  extra stopnet.train options for every fold (ETH_ARGS="" trains
+#                            without scaling); a resume must repeat them
 #   ETH_RESULT [eval/results/eth_ucy_loo/table.md]  the Markdown table (JSON beside it)
 #   ETH_FOLDS [every scene in the data]  held-out scenes to train, e.g. "eth hotel" (two processes
 #                            may train disjoint folds side by side; the table lists the folds trained)
@@ -20,11 +22,11 @@ cd "$(dirname "$0")/.."
 PY=${PYTHON:-.venv/bin/python}
 STEPS=${ETH_STEPS:-4000}
 SCHEDULE=${ETH_SCHEDULE_STEPS:-4000}
-OUT=${ETH_OUT:-runs/eth_ucy_loo}
+OUT=${ETH_OUT:-runs/eth_ucy_scale}
 ETH_DIR=${STOPNET_SHARED_DATA:-../shared/data}/eth_ucy
 RESULT=${ETH_RESULT:-eval/results/eth_ucy_loo/table.md}
 # shellcheck disable=SC2206
-EXTRA=(${ETH_ARGS:-})
+EXTRA=(${ETH_ARGS---augment-scale 1.5})
 mkdir -p "$OUT" "$(dirname "$RESULT")"
 
 FOLDS=""
