@@ -69,10 +69,10 @@ def conv2d_relu(
         if packed is not None:
             weight = packed(x, conv, weight)
         geometry = (list(conv.padding), list(conv.stride), list(conv.dilation), conv.groups)
-        unary = "relu" if relu else "none"
         if residual is None:
-            return _POINTWISE(x, weight, bias, *geometry, unary, [], "")
-        return _POINTWISE.binary(x, residual, weight, bias, *geometry, "add", None, unary, [], "")
+            return _POINTWISE(x, weight, bias, *geometry, "relu" if relu else "none", [], "")
+        # The binary form takes None, not "none", for no unary post-op (torch 2.13).
+        return _POINTWISE.binary(x, residual, weight, bias, *geometry, "add", None, "relu" if relu else None, [], "")
     y = F.conv2d(x, weight, bias, conv.stride, conv.padding, conv.dilation, conv.groups)
     if residual is not None:
         y = y + residual

@@ -31,6 +31,7 @@ from stopnet.model.config import ModelConfig
 from stopnet.model.frames import agent_pose
 from stopnet.model.output import ModelOutput
 from stopnet.model.pillars import PillarEncoder
+from stopnet.model.render import mode_density
 from stopnet.prediction import BACKBONE, ENCODER, OCCUPANCY_HEAD, TRAJECTORY_HEAD, StageClock
 
 log = logging.getLogger(__name__)
@@ -211,14 +212,17 @@ class InferenceStopNet(nn.Module):
         occ_now = current_occupancy(batch, self.cfg.data)  # bool [B, C, H, W]
         clock(BACKBONE)
         out = ModelOutput()
-        if self.occupancy_head is not None:
-            out.occupancy_logits = self._run_occupancy_head(features, occ_now)  # [B, C, T, H, W]
-            clock(OCCUPANCY_HEAD)
         if self.trajectory_head is not None:
             origin, heading = agent_pose(batch.agent_history)  # [B, A, 2], [B, A]
             agent_features = self.patch_encoder(features, occ_now, batch, origin, heading)  # [B, A, F]
             out.anchor_logits, out.trajectories, out.log_std = self.trajectory_head(agent_features, origin, heading)
             clock(TRAJECTORY_HEAD)
+        if self.occupancy_head is not None:
+            prior = None
+            if self.cfg.occupancy_reads_modes:  # [B, C * T, H, W]
+                prior = mode_density(out.trajectories, out.anchor_logits, batch, self.cfg.data)
+            out.occupancy_logits = self._run_occupancy_head(features, occ_now, prior)  # [B, C, T, H, W]
+            clock(OCCUPANCY_HEAD)
         return out
 
 

@@ -4,6 +4,8 @@ The head's input is ``cat([features, current occupancy])``; here the two stay ap
 is split by input channel: the features' part a oneDNN conv, the occupancy's part the 3 x 3 stamps of
 the occupied cells (a numba kernel, with the ReLU) instead of a dense conv of an almost empty map
 (docs/fast_path.md, "Occupancy head"). Elsewhere, or under ``torch.compile``, the reference head runs.
+A head that reads the modes' density (``prior_channels``) adds its part of the first conv, a dense
+oneDNN conv of that map, before the stamps.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from stopnet.model.occupancy_head import OccupancyHead
 
 
 class FastOccupancyHead(nn.Module):
-    """``OccupancyHead(cat([features, occ_now]))`` -> float32 logits [B, C, T, H, W].
+    """``OccupancyHead(cat([features, occ_now]), prior)`` -> float32 logits [B, C, T, H, W].
 
     On the CPU the logits are a view of [B, T, C, H, W] memory: the per-step 1 x 1 conv is a matmul
     that writes whole planes (``_per_step``).
@@ -46,17 +48,28 @@ class FastOccupancyHead(nn.Module):
             raise ValueError(f"FastOccupancyHead expects the conv, BatchNorm (folded), ReLU x 2, got {layers}")
         self.reference, self.packed, self.reference_only = head, packed, reference_only
         self.first, self.second = head.shared[0], head.shared[3]
-        D, w = feature_channels, head.shared[0].weight  # the first conv split by input channel
+        # The first conv split by input channel: features [:D], current occupancy [D:E], prior [E:].
+        D, P, w = feature_channels, head.prior_channels, head.shared[0].weight
+        E = w.shape[1] - P
         self.register_buffer("w_features", w[:, :D].contiguous(memory_format=torch.channels_last), persistent=False)
-        stamps = w[:, D:].float().permute(2, 3, 1, 0).contiguous()  # [3, 3, C, hidden] for add_occupancy_relu
+        stamps = w[:, D:E].float().permute(2, 3, 1, 0).contiguous()  # [3, 3, C, hidden] for add_occupancy_relu
         self.register_buffer("stamps", stamps, persistent=False)
+        self.register_buffer("w_prior", w[:, E:].contiguous(memory_format=torch.channels_last), persistent=False)
 
-    def forward(self, features: torch.Tensor, occ_now: torch.Tensor) -> torch.Tensor:
-        """Features [B, D, H, W] and the current occupancy (bool [B, C, H, W]) -> logits [B, C, T, H, W]."""
+    def forward(self, features: torch.Tensor, occ_now: torch.Tensor, prior: torch.Tensor | None = None) -> torch.Tensor:
+        """Features [B, D, H, W], the current occupancy (bool [B, C, H, W]) and, for a head that reads one,
+        the prior [B, P, H, W] -> logits [B, C, T, H, W]."""
         if self.reference_only or not kernels_run_on(features):
-            return self.reference(torch.cat([features, occ_now.to(features.dtype)], 1)).float()
-        first = self.first
-        h = conv2d_relu(features, first, self.w_features, first.bias, relu=False, packed=self.packed)
+            return self.reference(torch.cat([features, occ_now.to(features.dtype)], 1), prior).float()
+        if (prior is None) != (self.reference.prior_channels == 0):
+            raise ValueError(f"FastOccupancyHead: built for {self.reference.prior_channels} prior channels")
+        first, prior_part = self.first, None
+        if prior is not None:  # added to the features' part as the oneDNN conv's residual
+            x = prior.to(features.dtype).contiguous(memory_format=torch.channels_last)
+            prior_part = conv2d_relu(x, first, self.w_prior, None, relu=False, packed=self.packed)
+        h = conv2d_relu(
+            features, first, self.w_features, first.bias, residual=prior_part, relu=False, packed=self.packed
+        )
         B, hidden, H, W = h.shape
         kernel_threads()
         call_kernel(

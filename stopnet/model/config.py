@@ -61,6 +61,12 @@ class ModelConfig:
             or () for 1 everywhere. A class weight scales that channel's gradient, not its optimum
             (the minimiser of a weighted BCE is still the cell's probability), so a rare class (a few
             pedestrian cells among 10^4) learns faster without inflated probabilities.
+        occupancy_reads_modes: the occupancy head also reads the trajectory head's modes, as the
+            expected density of agent centres per class and step (``stopnet.model.render.mode_density``,
+            C x T more input channels of its first conv; gradients stop at the modes). Not in the
+            paper: its occupancy decoder sees only the scene features, and the one of our ``crowd``
+            model did not carry vehicles' occupancy as far as they drive although its trajectory head
+            did (docs/training.md, "Why the vehicle channel is weak"). Needs variant "TO".
     """
 
     data: DataConfig = field(default_factory=DataConfig)
@@ -86,6 +92,7 @@ class ModelConfig:
     regression_loss: str = "l2"
     consistency_softness_m: float = 0.2  # [m]
     occupancy_class_weights: tuple[float, ...] = ()
+    occupancy_reads_modes: bool = False
 
     def __post_init__(self) -> None:
         own = "ModelConfig"
@@ -123,6 +130,9 @@ class ModelConfig:
             check_float(own, name, getattr(self, name), 0.0, MAX_LOSS_WEIGHT, lo_open=False)
         check_bool(own, "agent_state_in_head", self.agent_state_in_head)
         check_bool(own, "agent_history_in_head", self.agent_history_in_head)
+        check_bool(own, "occupancy_reads_modes", self.occupancy_reads_modes)
+        if self.occupancy_reads_modes and self.variant != "TO":
+            raise ConfigError(f"{own}.occupancy_reads_modes needs variant 'TO' (both heads), got {self.variant!r}")
         weights = self.occupancy_class_weights
         if not isinstance(weights, tuple) or len(weights) not in (0, self.data.num_occupancy_classes):
             raise ConfigError(
@@ -206,6 +216,11 @@ MODEL_PRESETS: dict[str, ModelConfig] = {
     # Its decoder is the patch-only one, as the bundled `crowd` model was trained (bench/crowd_train.sh);
     # a 4,000-step fine-tune of that model with the history embedding did not help (docs/training.md).
     "crowd": _TINY.replace(occupancy_class_weights=(1.0, 5.0), agent_history_in_head=False),
+    # The bundled `crowd` model: `crowd` whose occupancy head also reads the trajectory modes, grown
+    # from the `crowd` fine-tune (bench/crowd_train.sh; docs/training.md: vehicle AUC at 3 s 0.81 -> 0.87).
+    "crowd_modes": _TINY.replace(
+        occupancy_class_weights=(1.0, 5.0), agent_history_in_head=False, occupancy_reads_modes=True
+    ),
     # ETH/UCY: 8 observed / 12 predicted at 2.5 Hz, 40 m FOV, pedestrians only, K = 20.
     "eth_ucy": ModelConfig(
         data=data_preset("eth_ucy"),

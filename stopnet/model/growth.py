@@ -1,7 +1,7 @@
 """Function-preserving growth of a trained StopNet (Net2Net-style): a bigger config that starts as the
 same function, so ``stopnet.train --init-from`` can fine-tune a bundled model into it.
 
-Two growths, alone or together:
+Three growths, alone or together:
 
 * **the history embedding** (``ModelConfig.agent_history_in_head`` off -> on): the patch encoder's FC
   gains zero columns for the embedding (the last part of its input); the embedding's own weights
@@ -11,6 +11,8 @@ Two growths, alone or together:
   lateral projections start at zero, so the light FPN adds exactly zero until training moves them.
   Each stride-2 stage roughly doubles the receptive field, which the occupancy head needs for
   vehicles that move farther than the old one reached (docs/training.md).
+* **the occupancy head reading the modes** (``ModelConfig.occupancy_reads_modes`` off -> on): the
+  head's first conv gains zero input columns for the modes' density (the last part of its input).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from stopnet.model.config import ModelConfig
 
 _STAGE_FIELDS = ("backbone_channels", "backbone_blocks", "backbone_strides")
 _HISTORY_FC = "patch_encoder.fc.0.weight"
+_OCCUPANCY_CONV = "occupancy_head.shared.0.weight"
 
 
 def _stages_added(stored: ModelConfig, cfg: ModelConfig) -> int:
@@ -34,14 +37,18 @@ def _stages_added(stored: ModelConfig, cfg: ModelConfig) -> int:
 
 
 def grows_into(stored: ModelConfig, cfg: ModelConfig) -> bool:
-    """``cfg`` is ``stored`` grown by the history embedding and/or appended backbone stages (and no other
-    change), so ``grow_state`` can start ``cfg`` from ``stored``'s weights as the same function."""
+    """``cfg`` is ``stored`` grown by the history embedding, appended backbone stages and/or the occupancy
+    head reading the modes (and no other change), so ``grow_state`` can start ``cfg`` from ``stored``'s
+    weights as the same function."""
     added = _stages_added(stored, cfg)
     history = not stored.agent_history_in_head and cfg.agent_history_in_head
-    if added < 0 or (added == 0 and not history):
+    modes = not stored.occupancy_reads_modes and cfg.occupancy_reads_modes
+    if added < 0 or (added == 0 and not history and not modes):
         return False
     same = stored.replace(
-        agent_history_in_head=cfg.agent_history_in_head, **{f: getattr(cfg, f) for f in _STAGE_FIELDS}
+        agent_history_in_head=cfg.agent_history_in_head,
+        occupancy_reads_modes=cfg.occupancy_reads_modes,
+        **{f: getattr(cfg, f) for f in _STAGE_FIELDS},
     )
     return same == cfg
 
@@ -55,11 +62,13 @@ def grow_state(state: dict[str, torch.Tensor], stored: ModelConfig, model: nn.Mo
     target = model.state_dict()
     out = {k: v.clone() for k, v in target.items()}  # new weights keep the new model's initialisation
     out.update(state)
-    if cfg.agent_history_in_head and not stored.agent_history_in_head and _HISTORY_FC in state:
-        old, new = state[_HISTORY_FC], target[_HISTORY_FC]
+    widen = {_HISTORY_FC: cfg.agent_history_in_head and not stored.agent_history_in_head}
+    widen[_OCCUPANCY_CONV] = cfg.occupancy_reads_modes and not stored.occupancy_reads_modes
+    for key in (k for k, grows in widen.items() if grows and k in state):
+        old, new = state[key], target[key]
         widened = torch.zeros_like(new)
-        widened[:, : old.shape[1]] = old
-        out[_HISTORY_FC] = widened
+        widened[:, : old.shape[1]] = old  # the new input channels come last, with zero weights
+        out[key] = widened
     for k in range(len(stored.backbone_channels), len(cfg.backbone_channels)):
         bn = f"backbone.laterals.{k}.1"
         out[f"{bn}.weight"] = torch.zeros_like(target[f"{bn}.weight"])

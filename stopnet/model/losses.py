@@ -32,7 +32,7 @@ from stopnet.model.render import (
     heading_along,
     last_extent,
     occupancy_class_lut,
-    output_occupancy_classes,
+    predicted_agent_layers,
     render_boxes,
 )
 
@@ -108,10 +108,9 @@ def most_likely_occupancy(output: ModelOutput, batch: SceneBatch, cfg: ModelConf
     heading = heading_along(traj, origin, heading0)  # [B, A, T]
     ext = last_extent(batch.agent_history, batch.agent_history_valid)  # [B, A, 2]
     boxes = torch.cat([traj, heading[..., None], ext[:, :, None].expand(B, A, T, 2)], -1)  # [B, A, T, 5]
-    cls = output_occupancy_classes(batch, data)  # [B, A]
-    valid = batch.agent_mask & batch.agent_history_valid[:, :, -1] & (cls >= 0)
+    cls = predicted_agent_layers(batch, data)  # [B, A]
     t_idx = torch.arange(T, device=cls.device)
-    layer = torch.where(valid[..., None], cls[..., None] * T + t_idx, -1)  # [B, A, T]
+    layer = torch.where(cls[..., None] >= 0, cls[..., None] * T + t_idx, -1)  # [B, A, T]
     occ = render_boxes(
         boxes.reshape(B, A * T, 5),
         layer.reshape(B, A * T),

@@ -36,6 +36,14 @@ def output_occupancy_classes(batch, cfg: DataConfig) -> torch.Tensor:
     return cls if cfg.ego_in_occupancy else torch.where(batch.agent_is_ego, -1, cls)
 
 
+def predicted_agent_layers(batch, cfg: DataConfig) -> torch.Tensor:
+    """int64 [B, A] output class of every agent whose predicted future is drawn into a grid (the
+    consistency loss, ``mode_density``): agents seen at t = 0, -1 for the others (``output_occupancy_classes``)."""
+    cls = output_occupancy_classes(batch, cfg)
+    valid = batch.agent_mask & batch.agent_history_valid[:, :, -1] & (cls >= 0)
+    return torch.where(valid, cls, -1)
+
+
 def render_boxes(
     boxes: torch.Tensor,
     layer: torch.Tensor,
@@ -57,72 +65,103 @@ def render_boxes(
         bool [B, L, H, W] (hard) or float [B, L, H, W] in [0, 1] (soft, differentiable in boxes and weights).
     """
     B, N, _ = boxes.shape
-    S, cell = grid.size, grid.cell_m
+    S = grid.size
     device = boxes.device
     soft = softness_m is not None
     out_numel = B * num_layers * S * S
     keep = layer >= 0  # [B, N]
-    if not bool(keep.any()):
+    b, n = keep.nonzero(as_tuple=True)  # the M drawn boxes
+    if b.numel() == 0:
         shape = (B, num_layers, S, S)
         return torch.zeros(shape, device=device) if soft else torch.zeros(shape, dtype=torch.bool, device=device)
+    box = boxes[b, n]  # [M, 5]
+    plane = b * num_layers + layer[b, n]  # [M] index of the box's (batch, layer) plane
+    p_box = None if weights is None or not soft else weights[b, n]
+    margin = 3.0 * softness_m if soft else 0.0  # [m] soft edges reach past the box
+    x, y, h, length, width = box.unbind(-1)
+    c, s = torch.cos(h), torch.sin(h)
+    ex = c.abs() * length / 2 + s.abs() * width / 2  # half extents of the axis-aligned bounding square
+    ey = s.abs() * length / 2 + c.abs() * width / 2
+    with torch.no_grad():  # cells per side of each box's window, rounded up to a power of two
+        span = torch.maximum(
+            grid.axis_index(x + ex + margin) - grid.axis_index(x - ex - margin),
+            grid.axis_index(y + ey + margin) - grid.axis_index(y - ey - margin),
+        )
+        win = torch.pow(2, torch.log2(span + 1).ceil()).clamp(max=S).long()
+    # Boxes are drawn in groups of equal window size: one window for all (the largest box's) made a
+    # pedestrian's 0.6 m box fill a truck's 16 x 16 cells.
+    parts = []
+    for w in win.unique().tolist():
+        g = (win == w).nonzero(as_tuple=True)[0]
+        p_g = None if p_box is None else p_box[g]
+        parts.append(_render_window(box[g], plane[g], w, grid, softness_m, p_g))
+    flat = torch.cat([f for f, _ in parts])
+    if not soft:
+        out = torch.zeros(out_numel, dtype=torch.bool, device=device)
+        out[flat] = True
+        return out.reshape(B, num_layers, S, S)
+    log_free = torch.cat([v for _, v in parts])
+    acc = torch.zeros(out_numel, dtype=log_free.dtype, device=device).index_add(0, flat, log_free)
+    return (1.0 - torch.exp(acc)).reshape(B, num_layers, S, S)
 
-    x, y, h, length, width = boxes.unbind(-1)  # each [B, N]
+
+def _render_window(
+    box: torch.Tensor,
+    plane: torch.Tensor,
+    win: int,
+    grid: Grid,
+    softness_m: float | None,
+    weights: torch.Tensor | None,
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The cells of M boxes [M, 5] within a win x win window from each box's bounding square's corner.
+
+    Returns the flat output indices of the cells (``plane * S * S + row * S + column``) and, for the
+    soft rasteriser, each one's log(1 - w p) (hard: only the overlapped cells, and None)."""
+    S, cell = grid.size, grid.cell_m
+    soft = softness_m is not None
+    x, y, h, length, width = box.unbind(-1)  # each [M]
     c, s = torch.cos(h), torch.sin(h)
     hl, hw = length / 2, width / 2
-    ex = c.abs() * hl + s.abs() * hw  # half extents of the axis-aligned bounding square
+    ex = c.abs() * hl + s.abs() * hw
     ey = s.abs() * hl + c.abs() * hw
-    margin = 3.0 * softness_m if soft else 0.0  # [m] soft edges reach past the box
+    margin = 3.0 * softness_m if soft else 0.0
     with torch.no_grad():  # first and last column / row of each bounding square (may lie outside the grid)
         j0 = grid.axis_index(x - ex - margin).long()
         i0 = grid.axis_index(y - ey - margin).long()
         j1 = grid.axis_index(x + ex + margin).long()
         i1 = grid.axis_index(y + ey + margin).long()
-        span = torch.maximum(j1 - j0, i1 - i0)[keep].max()
-        win = int(min(S, int(span) + 1))
-    offs = torch.arange(win, device=device)
-    ii = i0[..., None, None] + offs[:, None]  # [B, N, win, 1]
-    jj = j0[..., None, None] + offs[None, :]  # [B, N, 1, win]
+    offs = torch.arange(win, device=box.device)
+    ii = i0[:, None, None] + offs[:, None]  # [M, win, 1]
+    jj = j0[:, None, None] + offs[None, :]  # [M, 1, win]
     # Cell centres relative to the box centre [m].
-    dx = grid.axis_center(jj) - x[..., None, None]  # [B, N, 1, win]
-    dy = grid.axis_center(ii) - y[..., None, None]  # [B, N, win, 1]
-    cs, sn = c[..., None, None], s[..., None, None]
-    u = dx * cs + dy * sn  # along the box length  [B, N, win, win]
+    dx = grid.axis_center(jj) - x[:, None, None]  # [M, 1, win]
+    dy = grid.axis_center(ii) - y[:, None, None]  # [M, win, 1]
+    cs, sn = c[:, None, None], s[:, None, None]
+    u = dx * cs + dy * sn  # along the box length  [M, win, win]
     v = -dx * sn + dy * cs  # along the box width
-    inside = (ii >= 0) & (ii < S) & (jj >= 0) & (jj < S) & keep[..., None, None]
-    inside = inside & (ii <= i1[..., None, None]) & (jj <= j1[..., None, None])
-    flat = (
-        torch.arange(B, device=device)[:, None, None, None] * (num_layers * S * S)
-        + layer.clamp(min=0)[..., None, None] * (S * S)
-        + ii.clamp(0, S - 1) * S
-        + jj.clamp(0, S - 1)
-    )  # [B, N, win, win]
-    flat = flat.expand(inside.shape)
+    inside = (ii >= 0) & (ii < S) & (jj >= 0) & (jj < S) & (ii <= i1[:, None, None]) & (jj <= j1[:, None, None])
+    flat = plane[:, None, None] * (S * S) + ii.clamp(0, S - 1) * S + jj.clamp(0, S - 1)  # [M, win, win]
     # Separating-axis margins (> 0 where the box and the cell overlap): world x, world y, box length, box width.
     hc = cell / 2
     proj = hc * (cs.abs() + sn.abs())
     sat = (
-        hc + ex[..., None, None] - dx.abs(),
-        hc + ey[..., None, None] - dy.abs(),
-        hl[..., None, None] + proj - u.abs(),
-        hw[..., None, None] + proj - v.abs(),
+        hc + ex[:, None, None] - dx.abs(),
+        hc + ey[:, None, None] - dy.abs(),
+        hl[:, None, None] + proj - u.abs(),
+        hw[:, None, None] + proj - v.abs(),
     )
     if not soft:
         ok = inside
         for m in sat:
             ok = ok & (m > RENDER_EPS_M)
-        out = torch.zeros(out_numel, dtype=torch.bool, device=device)
-        out[flat[ok]] = True
-        return out.reshape(B, num_layers, S, S)
-
+        return flat.expand(ok.shape)[ok], None
     p = torch.ones_like(u)
     for m in sat:
         p = p * torch.sigmoid(m / softness_m)
     if weights is not None:
-        p = p * weights[..., None, None]
-    log_free = torch.log1p(-p.clamp(max=1 - 1e-6)) * inside  # [B, N, win, win]
-    acc = torch.zeros(out_numel, dtype=log_free.dtype, device=device)
-    acc = acc.index_add(0, flat.reshape(-1), log_free.reshape(-1))
-    return (1.0 - torch.exp(acc)).reshape(B, num_layers, S, S)
+        p = p * weights[:, None, None]
+    log_free = torch.log1p(-p.clamp(max=1 - 1e-6)) * inside  # [M, win, win]
+    return flat.expand(log_free.shape).reshape(-1), log_free.reshape(-1)
 
 
 def current_boxes(agent_history: torch.Tensor) -> torch.Tensor:
@@ -176,3 +215,55 @@ def heading_along(
     moving = d.norm(dim=-1) >= min_step_m
     safe = torch.where(moving[..., None], d, torch.ones_like(d))
     return torch.where(moving, torch.atan2(safe[..., 1], safe[..., 0]), start_heading[..., None].expand_as(moving))
+
+
+def splat_modes(
+    trajectories: torch.Tensor, mode_logits: torch.Tensor, layer: torch.Tensor, num_classes: int, grid: Grid
+) -> torch.Tensor:
+    """Every agent's trajectory modes as an expected density of agent centres [B, C * T, H, W].
+
+    Each waypoint adds its mode's probability (softmax of ``mode_logits``) to the four cells around it,
+    bilinearly, in the layer of its class and step (class-major: ``c * T + t``); a cell holds the expected
+    number of agent centres there. Centres only, no boxes: for 200 agents x 16 modes x 10 steps on a
+    100 x 100 grid this takes 2.8 ms, the soft box renderer (``render_boxes``) on the same waypoints as
+    4.5 x 1.8 m boxes 157 ms (one thread, AMD EPYC with AVX512-BF16); the head's convs draw the extent.
+
+    Args:
+        trajectories: [B, A, K, T, 2] waypoints in the scene frame [m].
+        mode_logits: [B, A, K] mode logits.
+        layer: int64 [B, A] each agent's occupancy class, < 0 for agents not drawn.
+        num_classes: C.
+        grid: the grid to draw on.
+    Returns:
+        float32 [B, C * T, H, W], >= 0 (summing over the cells gives, per class and step, the number of
+        drawn agents whose waypoints lie inside the grid).
+    """
+    B, A, K, T, _ = trajectories.shape
+    S = grid.size
+    prob = torch.softmax(mode_logits.float(), -1)  # [B, A, K]
+    uv = grid.continuous_cell(trajectories.float()) - 0.5  # [B, A, K, T, 2] (column, row); cell centres at integers
+    base = uv.floor()
+    frac = uv - base
+    base = base.long()
+    t_idx = torch.arange(T, device=trajectories.device)
+    plane = layer[:, :, None, None] * T + t_idx  # [B, A, 1, T]
+    plane = plane + torch.arange(B, device=trajectories.device)[:, None, None, None] * (num_classes * T)
+    out = torch.zeros(B * num_classes * T * S * S, device=trajectories.device)
+    for dj in (0, 1):
+        for di in (0, 1):
+            j, i = base[..., 0] + dj, base[..., 1] + di  # [B, A, K, T]
+            wj = frac[..., 0] if dj else 1 - frac[..., 0]
+            wi = frac[..., 1] if di else 1 - frac[..., 1]
+            keep = (layer[:, :, None, None] >= 0) & (i >= 0) & (i < S) & (j >= 0) & (j < S)
+            w = torch.where(keep, prob[..., None] * wj * wi, 0.0)
+            flat = (plane.clamp(min=0) * S + i.clamp(0, S - 1)) * S + j.clamp(0, S - 1)
+            out.index_add_(0, flat.reshape(-1), w.reshape(-1))
+    return out.reshape(B, num_classes * T, S, S)
+
+
+def mode_density(trajectories: torch.Tensor, mode_logits: torch.Tensor, batch, cfg: DataConfig) -> torch.Tensor:
+    """``splat_modes`` of the predicted agents (``predicted_agent_layers``) on the occupancy grid:
+    [B, A, K, T, 2], [B, A, K] -> float32 [B, C * T, H, W]; what ``ModelConfig.occupancy_reads_modes``
+    feeds the occupancy head."""
+    layer = predicted_agent_layers(batch, cfg)
+    return splat_modes(trajectories, mode_logits, layer, cfg.num_occupancy_classes, cfg.occupancy_grid)

@@ -6,6 +6,9 @@
           ├─OccupancyHead──> occupancy logits [B, C, T, H, W]                 (variants O, TO)
           └─AgentPatchEncoder + MultiPathHead──> modes [B, A, K], trajectories [B, A, K, T, 2]  (T, TO)
 
+With ``occupancy_reads_modes`` the trajectory head runs first and the occupancy head also reads its
+modes' density (``mode_density``, detached).
+
 ``forward(batch, timing)`` records its stages under ``stopnet.prediction``'s keys: ENCODER (points,
 pillars), BACKBONE (backbone, current occupancy), OCCUPANCY_HEAD, TRAJECTORY_HEAD (patches, head, decoding).
 
@@ -28,7 +31,7 @@ from stopnet.model.patches import AgentPatchEncoder
 from stopnet.model.pillars import PillarEncoder
 from stopnet.model.points import build_points, num_point_features
 from stopnet.model.registry import register_model
-from stopnet.model.render import current_occupancy
+from stopnet.model.render import current_occupancy, mode_density
 from stopnet.model.trajectory_head import MultiPathHead, decode_to_scene
 from stopnet.prediction import BACKBONE, ENCODER, OCCUPANCY_HEAD, TRAJECTORY_HEAD, StageClock
 
@@ -53,8 +56,11 @@ class StopNet(nn.Module):
             data.occupancy_size,
         )
         scene_channels = cfg.decoder_channels + C  # features ++ current occupancy
+        prior_channels = C * T if cfg.occupancy_reads_modes else 0
         self.occupancy_head = (
-            OccupancyHead(scene_channels, cfg.occupancy_hidden, C, T) if cfg.predicts_occupancy else None
+            OccupancyHead(scene_channels, cfg.occupancy_hidden, C, T, prior_channels)
+            if cfg.predicts_occupancy
+            else None
         )
         self.patch_encoder = None
         self.trajectory_head = None
@@ -86,9 +92,6 @@ class StopNet(nn.Module):
         """Scene features [B, D + C, H, W] -> ModelOutput (scene frame); ``clock`` records each head's stage."""
         clock = clock or StageClock(None)
         out = ModelOutput()
-        if self.occupancy_head is not None:
-            out.occupancy_logits = self.occupancy_head(scene)  # [B, C, T, H, W]
-            clock(OCCUPANCY_HEAD)
         if self.trajectory_head is not None:
             agent_features = self.patch_encoder(scene, batch)  # [B, A, F]
             logits, deltas, log_std = self.trajectory_head(
@@ -98,6 +101,12 @@ class StopNet(nn.Module):
             out.anchor_logits = logits
             out.trajectories, out.log_std = decode_to_scene(self.anchors, deltas, log_std, origin, heading)
             clock(TRAJECTORY_HEAD)
+        if self.occupancy_head is not None:
+            prior = None
+            if self.cfg.occupancy_reads_modes:  # [B, C * T, H, W]
+                prior = mode_density(out.trajectories.detach(), out.anchor_logits.detach(), batch, self.cfg.data)
+            out.occupancy_logits = self.occupancy_head(scene, prior)  # [B, C, T, H, W]
+            clock(OCCUPANCY_HEAD)
         return out
 
     def forward(self, batch: SceneBatch, timing: dict[str, float] | None = None) -> ModelOutput:

@@ -14,6 +14,7 @@ from stopnet.fast import (
     PROBABILITY_TOLERANCE,
     TRAJECTORY_TOLERANCE_M,
     fold_batchnorm,
+    numba_runtime,
     optimize_for_inference,
     tune_malloc,
 )
@@ -78,6 +79,20 @@ def test_fast_model_bf16_within_tolerance(scene_maker, model_maker, name, preset
     out = optimize_for_inference(model, dtype=torch.bfloat16, channels_last=True)(batch)
     _compare(out, ref, batch, STATED)
     assert not torch.equal(out.occupancy_logits, ref.occupancy_logits)  # bf16 really changes the numbers
+
+
+@pytest.mark.parametrize("dtype,tolerances", [(None, STRICT), (torch.bfloat16, STATED)])
+@pytest.mark.parametrize("kernels", [True, False])
+def test_an_occupancy_head_that_reads_the_modes(scene_maker, model_maker, monkeypatch, dtype, tolerances, kernels):
+    """The head's prior conv (random weights here) on the fast path, with the kernels and without."""
+    if not kernels:
+        monkeypatch.setattr(numba_runtime, "_KERNELS", False)
+    model = model_maker("stopnet", "tiny", 17, occupancy_reads_modes=True)
+    assert model.occupancy_head.shared[0].weight[:, -model.occupancy_head.prior_channels :].abs().sum() > 0
+    batch = _batch(scene_maker, model.cfg, 30, 18)
+    with torch.no_grad():
+        ref = model(batch)
+    _compare(optimize_for_inference(model, dtype=dtype)(batch), ref, batch, tolerances)
 
 
 @pytest.mark.parametrize("name", ["stopnet", "raster"])

@@ -20,6 +20,9 @@ def test_which_configs_grow_from_which():
     assert grows_into(BASE, BASE.replace(agent_history_in_head=True))
     assert grows_into(BASE, DEEPER)
     assert grows_into(BASE, DEEPER.replace(agent_history_in_head=True))
+    assert grows_into(BASE, BASE.replace(occupancy_reads_modes=True))
+    assert grows_into(BASE, DEEPER.replace(occupancy_reads_modes=True, agent_history_in_head=True))
+    assert not grows_into(BASE.replace(occupancy_reads_modes=True), BASE)  # the modes' input removed
     assert not grows_into(BASE, BASE)  # nothing grown
     assert not grows_into(DEEPER, BASE)  # a stage removed
     assert not grows_into(BASE, DEEPER.replace(backbone_channels=(8, 16, 16)))  # an existing stage changed
@@ -40,10 +43,10 @@ def _trained_like(cfg, seed):
     return model.eval()
 
 
-@pytest.mark.parametrize("history", [False, True])
-def test_a_grown_network_computes_the_same_function(history):
+@pytest.mark.parametrize("history, modes", [(False, False), (True, False), (False, True)])
+def test_a_grown_network_computes_the_same_function(history, modes):
     small = _trained_like(BASE, seed=0)
-    grown_cfg = DEEPER.replace(agent_history_in_head=history)
+    grown_cfg = DEEPER.replace(agent_history_in_head=history, occupancy_reads_modes=modes)
     grown = _trained_like(grown_cfg, seed=1)
     grown.anchors.copy_(small.anchors)
     grown.load_state_dict(grow_state(small.state_dict(), BASE, grown))
@@ -59,6 +62,9 @@ def test_a_grown_network_computes_the_same_function(history):
     grown.train()
     grown(batch).occupancy_logits.sum().backward()
     assert grown.backbone.laterals[2][1].weight.grad.abs().sum() > 0
+    if modes:  # and so do the modes' new input columns of the occupancy head
+        prior_columns = grown.occupancy_head.shared[0].weight.grad[:, -grown.occupancy_head.prior_channels :]
+        assert prior_columns.abs().sum() > 0
 
 
 def test_grow_state_refuses_a_config_that_is_not_a_growth():

@@ -7,7 +7,7 @@ import torch
 from tiny_stopnet import make_scene, timed_forward, tiny_config
 
 from stopnet.batch import collate_scenes
-from stopnet.errors import StopNetError
+from stopnet.errors import ConfigError, StopNetError
 from stopnet.model.losses import compute_losses
 from stopnet.model.registry import MODELS, build_model, register_model
 from stopnet.prediction import BACKBONE, ENCODER, OCCUPANCY_HEAD, TRAJECTORY_HEAD
@@ -67,8 +67,9 @@ def test_trajectories_are_anchors_plus_deltas_in_scene_frame():
 
 
 @pytest.mark.parametrize("train_mode", [False, True])
-def test_padding_changes_no_output(train_mode):
-    cfg = tiny_config()
+@pytest.mark.parametrize("modes", [False, True])
+def test_padding_changes_no_output(train_mode, modes):
+    cfg = tiny_config(occupancy_reads_modes=modes)
     model = _model(cfg).train(train_mode)
     scenes = [make_scene(3), make_scene(4, num_agents=4)]
     a = model(collate_scenes(scenes))
@@ -115,3 +116,21 @@ def test_registry_refuses_duplicates_and_unknown_names():
         register_model("stopnet")(type("Other", (torch.nn.Module,), {}))
     with pytest.raises(StopNetError, match="unknown model type"):
         build_model("no-such-model", tiny_config())
+
+
+def test_an_occupancy_head_that_reads_the_modes_follows_them_and_stops_their_gradient():
+    cfg = tiny_config(occupancy_reads_modes=True)
+    model = _model(cfg).train()
+    batch = collate_scenes([make_scene(0), make_scene(1, num_agents=4)])
+    out = model(batch)
+    out.occupancy_logits.sum().backward()
+    assert all(p.grad is None for p in model.trajectory_head.parameters())  # detached: L_o trains no mode
+    assert model.occupancy_head.shared[0].weight.grad[:, -model.occupancy_head.prior_channels :].abs().sum() > 0
+    model.eval()
+    with torch.no_grad():
+        before = model(batch).occupancy_logits
+        model.anchors.add_(3.0)  # every mode moves 3 m along its agent's heading (and sideways)
+        after = model(batch)
+    assert not torch.allclose(before, after.occupancy_logits)
+    with pytest.raises(ConfigError, match="occupancy_reads_modes needs variant 'TO'"):
+        tiny_config(variant="O", occupancy_reads_modes=True)

@@ -10,7 +10,7 @@ from stopnet.batch import collate_scenes
 from stopnet.grid import Grid
 from stopnet.model.render import current_occupancy as torch_current
 from stopnet.model.render import future_occupancy as torch_future
-from stopnet.model.render import render_boxes
+from stopnet.model.render import render_boxes, splat_modes
 from stopnet.occupancy import current_occupancy, future_occupancy, rasterize_boxes
 
 
@@ -49,3 +49,42 @@ def test_soft_render_tends_to_hard_and_is_differentiable():
     soft = render_boxes(boxes, layer, 2, grid, softness_m=0.3)
     soft.sum().backward()
     assert boxes.grad is not None and boxes.grad[0, :, :2].abs().sum() > 0
+
+
+def test_soft_render_of_boxes_of_every_size_combines_the_boxes_one_by_one():
+    """Boxes are drawn in groups by window size; together they equal 1 - prod(1 - w p) of each alone."""
+    grid = Grid(40, 32.0)
+    rng = np.random.default_rng(1)
+    n = 12
+    boxes = torch.from_numpy(
+        np.c_[rng.uniform(-14, 14, (n, 2)), rng.uniform(-3, 3, n), rng.uniform(0.3, 12, n), rng.uniform(0.3, 2.5, n)]
+    )[None]
+    layer = torch.from_numpy(rng.integers(0, 2, n))[None]
+    weights = torch.from_numpy(rng.uniform(0.2, 1.0, n))[None]
+    together = render_boxes(boxes, layer, 2, grid, softness_m=0.3, weights=weights)
+    free = torch.ones_like(together)
+    for i in range(n):
+        alone = render_boxes(
+            boxes[:, i : i + 1], layer[:, i : i + 1], 2, grid, softness_m=0.3, weights=weights[:, i : i + 1]
+        )
+        free = free * (1 - alone)
+    torch.testing.assert_close(together, 1 - free, atol=1e-5, rtol=0)
+
+
+def test_splat_modes_puts_each_mode_probability_at_its_waypoints():
+    grid = Grid(fov_m=10.0, size=10)  # 1 m cells, centres at -4.5 .. 4.5
+    B, A, K, T = 1, 3, 2, 2
+    traj = torch.zeros(B, A, K, T, 2)
+    traj[0, 0, 0] = torch.tensor([[0.5, 0.5], [1.5, 0.5]])  # on cell centres: one cell each
+    traj[0, 0, 1] = torch.tensor([[-4.5, 4.5], [9.0, 9.0]])  # the second waypoint leaves the grid
+    traj[0, 1] = torch.tensor([1.0, -0.5])  # halfway between two cells along x
+    logits = torch.log(torch.tensor([[[0.75, 0.25], [0.5, 0.5], [0.5, 0.5]]]))
+    layer = torch.tensor([[0, 1, -1]])  # agent 2 is not drawn
+    out = splat_modes(traj, logits, layer, num_classes=2, grid=grid)  # [1, C * T, 10, 10]
+    assert out.shape == (1, 4, 10, 10)
+    at = out[0, [0, 1, 0], [5, 5, 9], [5, 6, 0]]  # class 0 at steps 0, 1, 0: (row, col) of (x, y)
+    torch.testing.assert_close(at, torch.tensor([0.75, 0.75, 0.25]))
+    torch.testing.assert_close(out[0, 1].sum(), torch.tensor(0.75))  # step 1 of mode 1 is off the grid
+    torch.testing.assert_close(out[0, 2, 4, 5:7], torch.tensor([0.5, 0.5]))  # class 1: split between two cells
+    torch.testing.assert_close(out[0, 2:].sum((1, 2)), torch.tensor([1.0, 1.0]))  # both modes of agent 1
+    assert out.min() >= 0
