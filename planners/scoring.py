@@ -68,10 +68,11 @@ class ScoringConfig:
             probabilities before they become risk (``calibrated``): below the floor they count as
             0, above ``full`` as 1, linear between. A probabilistic predictor spreads low
             probabilities around every agent (neighbouring lanes, intersections far ahead); these
-            should not brake the ego, while confident occupancy still does. 0.1 / 0.5 was chosen
-            for the fine-tuned ``crowd`` model on the hard suite's tuning seeds (docs/closed_loop.md,
-            "The soft threshold for the fine-tuned model"; 0.5 / 0.9 before). Binary grids
-            (constant velocity, oracle) are unchanged where they are 0 or 1.
+            should not brake the ego, while confident occupancy still does. 0.075 / 0.4 was chosen
+            for the bundled ``crowd`` model on the hard suite's tuning seeds (docs/closed_loop.md,
+            "The soft threshold for the model whose head reads the modes"; 0.1 / 0.5 for the model
+            before it, 0.5 / 0.9 before that). Binary grids (constant velocity, oracle) are
+            unchanged where they are 0 or 1.
         own_box_classes: occupancy classes whose cells under the ego's current box the occupancy
             planner leaves out (self-occupancy of a learned model, which puts vehicle mass on the ego;
             ``planners.occupancy_planner``); () counts every cell. Other classes keep those cells: a
@@ -115,8 +116,8 @@ class ScoringConfig:
     red_light: float = 100.0
     off_lane: float = 20.0
     discount: float = 0.5  # [1/s]
-    occupancy_floor: float = 0.1
-    occupancy_full: float = 0.5
+    occupancy_floor: float = 0.075
+    occupancy_full: float = 0.4
     own_box_classes: tuple[str, ...] = ("vehicle",)
     check_stride: int = 2
     lane_width: float = 3.5  # [m]
