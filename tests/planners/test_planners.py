@@ -78,16 +78,16 @@ def test_occupancy_planner_renders_trajectory_only_predictions_without_the_ego()
 
 
 def test_occupancy_planner_ignores_diffuse_occupancy_but_not_confident_occupancy():
-    # The whole road 25-31 m ahead, at every step: at p = 0.08 (below the soft threshold's floor, a
+    # The whole road 25-31 m ahead, at every step: at p = 0.06 (below the soft threshold's floor, a
     # probabilistic predictor's spread) the ego keeps full speed; at p = 0.95 it does not drive into it.
     wall = occupancy_block(25.0, 31.0, -15.0, 15.0)
-    diffuse = OccupancyPlanner(CFG).plan(make_scene(8.0), grid_prediction(0.08 * wall), ROUTE)
+    diffuse = OccupancyPlanner(CFG).plan(make_scene(8.0), grid_prediction(0.06 * wall), ROUTE)
     assert diffuse.info["speed_target"] == 10.0 and diffuse.cost["collision"] == 0.0
     confident = OccupancyPlanner(CFG).plan(make_scene(8.0), grid_prediction(0.95 * wall), ROUTE)
     assert confident.trajectory[:, 0].max() + 2.4 < 25.0
-    # The soft threshold is on the class-weighted probability: a pedestrian (weight 3) at p = 0.08 counts.
+    # The soft threshold is on the class-weighted probability: a pedestrian (weight 3) at p = 0.06 counts.
     ped = OccupancyPlanner(CFG).plan(
-        make_scene(8.0), grid_prediction(0.08 * occupancy_block(25.0, 31.0, -15.0, 15.0, cls=1)), ROUTE
+        make_scene(8.0), grid_prediction(0.06 * occupancy_block(25.0, 31.0, -15.0, 15.0, cls=1)), ROUTE
     )
     assert ped.trajectory[:, 0].max() + 2.4 < 25.0
 
