@@ -76,25 +76,39 @@ def render_boxes(
         return torch.zeros(shape, device=device) if soft else torch.zeros(shape, dtype=torch.bool, device=device)
     box = boxes[b, n]  # [M, 5]
     plane = b * num_layers + layer[b, n]  # [M] index of the box's (batch, layer) plane
-    p_box = None if weights is None or not soft else weights[b, n]
     margin = 3.0 * softness_m if soft else 0.0  # [m] soft edges reach past the box
-    x, y, h, length, width = box.unbind(-1)
+    x, y, h, length, width = box.unbind(-1)  # each [M]
     c, s = torch.cos(h), torch.sin(h)
-    ex = c.abs() * length / 2 + s.abs() * width / 2  # half extents of the axis-aligned bounding square
-    ey = s.abs() * length / 2 + c.abs() * width / 2
-    with torch.no_grad():  # cells per side of each box's window, rounded up to a power of two
-        span = torch.maximum(
-            grid.axis_index(x + ex + margin) - grid.axis_index(x - ex - margin),
-            grid.axis_index(y + ey + margin) - grid.axis_index(y - ey - margin),
-        )
-        win = torch.pow(2, torch.log2(span + 1).ceil()).clamp(max=S).long()
+    geometry = {  # per box [M]
+        "x": x,
+        "y": y,
+        "c": c,
+        "s": s,
+        "hl": length / 2,
+        "hw": width / 2,
+        "ex": c.abs() * length / 2 + s.abs() * width / 2,  # half extents of the axis-aligned bounding square
+        "ey": s.abs() * length / 2 + c.abs() * width / 2,
+        "plane": plane,
+    }
+    if soft and weights is not None:
+        geometry["weight"] = weights[b, n]
+    with torch.no_grad():  # first and last column / row of each bounding square (may lie outside the grid)
+        ex, ey = geometry["ex"], geometry["ey"]
+        for key, v in (
+            ("j0", x - ex - margin),
+            ("i0", y - ey - margin),
+            ("j1", x + ex + margin),
+            ("i1", y + ey + margin),
+        ):
+            geometry[key] = grid.axis_index(v).long()
+        span = torch.maximum(geometry["j1"] - geometry["j0"], geometry["i1"] - geometry["i0"])
+        win = torch.pow(2, torch.log2(span.float() + 1).ceil()).clamp(max=S).long()  # rounded up to a power of two
     # Boxes are drawn in groups of equal window size: one window for all (the largest box's) made a
     # pedestrian's 0.6 m box fill a truck's 16 x 16 cells.
     parts = []
     for w in win.unique().tolist():
         g = (win == w).nonzero(as_tuple=True)[0]
-        p_g = None if p_box is None else p_box[g]
-        parts.append(_render_window(box[g], plane[g], w, grid, softness_m, p_g))
+        parts.append(_render_window({k: v[g] for k, v in geometry.items()}, w, grid, softness_m))
     flat = torch.cat([f for f, _ in parts])
     if not soft:
         out = torch.zeros(out_numel, dtype=torch.bool, device=device)
@@ -106,51 +120,37 @@ def render_boxes(
 
 
 def _render_window(
-    box: torch.Tensor,
-    plane: torch.Tensor,
-    win: int,
-    grid: Grid,
-    softness_m: float | None,
-    weights: torch.Tensor | None,
+    box: dict[str, torch.Tensor], win: int, grid: Grid, softness_m: float | None
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """The cells of M boxes [M, 5] within a win x win window from each box's bounding square's corner.
+    """The cells of M boxes within a win x win window from each box's bounding square's corner.
 
-    Returns the flat output indices of the cells (``plane * S * S + row * S + column``) and, for the
-    soft rasteriser, each one's log(1 - w p) (hard: only the overlapped cells, and None)."""
+    ``box`` holds ``render_boxes``' per-box geometry [M] (centre, cos / sin of the heading, half length
+    and width, bounding half extents and cells, output plane, optional weight). Returns the flat output
+    indices of the cells (``plane * S * S + row * S + column``) and, for the soft rasteriser, each one's
+    log(1 - w p) (hard: only the overlapped cells, and None)."""
     S, cell = grid.size, grid.cell_m
-    soft = softness_m is not None
-    x, y, h, length, width = box.unbind(-1)  # each [M]
-    c, s = torch.cos(h), torch.sin(h)
-    hl, hw = length / 2, width / 2
-    ex = c.abs() * hl + s.abs() * hw
-    ey = s.abs() * hl + c.abs() * hw
-    margin = 3.0 * softness_m if soft else 0.0
-    with torch.no_grad():  # first and last column / row of each bounding square (may lie outside the grid)
-        j0 = grid.axis_index(x - ex - margin).long()
-        i0 = grid.axis_index(y - ey - margin).long()
-        j1 = grid.axis_index(x + ex + margin).long()
-        i1 = grid.axis_index(y + ey + margin).long()
-    offs = torch.arange(win, device=box.device)
-    ii = i0[:, None, None] + offs[:, None]  # [M, win, 1]
-    jj = j0[:, None, None] + offs[None, :]  # [M, 1, win]
+    i0, j0, i1, j1 = (box[k][:, None, None] for k in ("i0", "j0", "i1", "j1"))
+    offs = torch.arange(win, device=i0.device)
+    ii = i0 + offs[:, None]  # [M, win, 1]
+    jj = j0 + offs[None, :]  # [M, 1, win]
     # Cell centres relative to the box centre [m].
-    dx = grid.axis_center(jj) - x[:, None, None]  # [M, 1, win]
-    dy = grid.axis_center(ii) - y[:, None, None]  # [M, win, 1]
-    cs, sn = c[:, None, None], s[:, None, None]
+    dx = grid.axis_center(jj) - box["x"][:, None, None]  # [M, 1, win]
+    dy = grid.axis_center(ii) - box["y"][:, None, None]  # [M, win, 1]
+    cs, sn = box["c"][:, None, None], box["s"][:, None, None]
     u = dx * cs + dy * sn  # along the box length  [M, win, win]
     v = -dx * sn + dy * cs  # along the box width
-    inside = (ii >= 0) & (ii < S) & (jj >= 0) & (jj < S) & (ii <= i1[:, None, None]) & (jj <= j1[:, None, None])
-    flat = plane[:, None, None] * (S * S) + ii.clamp(0, S - 1) * S + jj.clamp(0, S - 1)  # [M, win, win]
+    inside = (ii >= 0) & (ii < S) & (jj >= 0) & (jj < S) & (ii <= i1) & (jj <= j1)
+    flat = box["plane"][:, None, None] * (S * S) + ii.clamp(0, S - 1) * S + jj.clamp(0, S - 1)  # [M, win, win]
     # Separating-axis margins (> 0 where the box and the cell overlap): world x, world y, box length, box width.
     hc = cell / 2
     proj = hc * (cs.abs() + sn.abs())
     sat = (
-        hc + ex[:, None, None] - dx.abs(),
-        hc + ey[:, None, None] - dy.abs(),
-        hl[:, None, None] + proj - u.abs(),
-        hw[:, None, None] + proj - v.abs(),
+        hc + box["ex"][:, None, None] - dx.abs(),
+        hc + box["ey"][:, None, None] - dy.abs(),
+        box["hl"][:, None, None] + proj - u.abs(),
+        box["hw"][:, None, None] + proj - v.abs(),
     )
-    if not soft:
+    if softness_m is None:
         ok = inside
         for m in sat:
             ok = ok & (m > RENDER_EPS_M)
@@ -158,8 +158,8 @@ def _render_window(
     p = torch.ones_like(u)
     for m in sat:
         p = p * torch.sigmoid(m / softness_m)
-    if weights is not None:
-        p = p * weights[:, None, None]
+    if "weight" in box:
+        p = p * box["weight"][:, None, None]
     log_free = torch.log1p(-p.clamp(max=1 - 1e-6)) * inside  # [M, win, win]
     return flat.expand(log_free.shape).reshape(-1), log_free.reshape(-1)
 
